@@ -143,6 +143,14 @@ class Logger:
         self.f.flush()
 
 
+def tfm_t_grid(a, cfg):
+    """None (t uniform on [0, 1)) or the sampler's own times k/N."""
+    if a.tfm_t == "uniform":
+        return None
+    n = cfg["sampler"]["steps"]
+    return [k / n for k in range(n)]
+
+
 def parse_iters(s):
     return [int(x) for x in s.split(",")] if s else None
 
@@ -211,8 +219,24 @@ def train(a):
         torch.set_rng_state(ck["rng"]["torch"])
         log(event="resume", step=st["step"], phase=st["phase"], elapsed=st["elapsed"])
         print("resumed at step %d (%s, %.1f min)" % (st["step"], st["phase"], st["elapsed"] / 60))
-    elif a.resume:
+    elif a.resume and not a.init:
         print("no checkpoint at %s: starting fresh" % ckpt_path)
+    if a.init and st["step"] == 0:
+        # warm start: the EMA weights of another run, with a fresh optimizer and schedule
+        ck = torch.load(a.init, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["ema"]["state"])
+        ema = EMA(model, a.ema)
+        log(event="init", path=a.init, from_step=ck["state"]["step"])
+        print("initialised from %s (step %d, EMA weights)" % (a.init, ck["state"]["step"]))
+    if a.init_dit and st["step"] == 0:
+        # the StereoDiTs of yet another run (e.g. pretrained on an earlier matcher)
+        ck = torch.load(a.init_dit, map_location="cpu", weights_only=False)
+        sd = model.state_dict()
+        sd.update({k: v for k, v in ck["ema"]["state"].items() if k.startswith(DIT)})
+        model.load_state_dict(sd)
+        ema = EMA(model, a.ema)
+        log(event="init_dit", path=a.init_dit, from_step=ck["state"]["step"])
+        print("StereoDiTs from %s (step %d, EMA weights)" % (a.init_dit, ck["state"]["step"]))
     if st["step"] == 0:
         log(event="start", args=vars(a), config=cfg["name"], iters=iters, max_disp=max_disp,
             texture_source=library().source)
@@ -265,7 +289,8 @@ def train(a):
         if phase == "matching":
             losses = matching_losses(model, left, right, gt, valid, iters)
         else:
-            losses = training_losses(model, left, right, gt, valid, gen, iters)
+            losses = training_losses(model, left, right, gt, valid, gen, iters, a.tfm_norm,
+                                     tfm_t_grid(a, cfg), a.tfm_t == "rollout")
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         gn = torch.nn.utils.clip_grad_norm_(phase_params(model, phase, a.full_train), a.clip)
@@ -460,6 +485,10 @@ def main(argv=None):
     ap.add_argument("--budget-minutes", type=float, default=110.0,
                     help="training wall-clock budget (summed over resumes)")
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init-dit", metavar="CKPT",
+                    help="after --init: the StereoDiT weights of this checkpoint (EMA)")
+    ap.add_argument("--init", metavar="CKPT",
+                    help="warm start from another run's checkpoint (its EMA weights); new schedule")
     ap.add_argument("--full-train", choices=["all", "dit"], default="all",
                     help="phase 2 trains every parameter, or only the StereoDiTs on a frozen matcher")
     ap.add_argument("--stage1-fraction", type=float, default=0.4,
@@ -476,6 +505,11 @@ def main(argv=None):
     ap.add_argument("--max-disp", type=float, default=None,
                     help="largest synthetic disparity (default 64 * width / 256)")
     ap.add_argument("--train-iters", default=None, help="GRU iterations per stage, e.g. 8,8")
+    ap.add_argument("--tfm-norm", choices=["l2", "l1"], default="l2",
+                    help="TFM velocity error: squared (flow matching) or absolute (median)")
+    ap.add_argument("--tfm-t", choices=["uniform", "grid", "rollout"], default="uniform",
+                    help="TFM training times: uniform on [0,1), the sampler's grid k/N, or the "
+                         "grid with x_t the sampler's own state (losses._dit_loss)")
     ap.add_argument("--seed", type=int, default=0, help="training data / init seed")
     ap.add_argument("--ckpt-minutes", type=float, default=5.0)
     ap.add_argument("--log-every", type=int, default=10)

@@ -33,9 +33,21 @@ def tfm_target(d0, d1, eps, sigma_min, sigma_max):
     return (d1 - d0) + (sigma_min - sigma_max) * eps
 
 
-def tfm_loss(v, u, valid):
+def tfm_loss(v, u, valid, norm="l2"):
+    """Mean over valid pixels of |v - u|^2 ("l2", the flow-matching objective) or |v - u|
+    ("l1": the conditional median instead of the mean; a training choice, see train.py)."""
     m = valid > 0.5
-    return ((v - u) ** 2)[m.expand_as(v)].mean()
+    r = (v - u)[m.expand_as(v)]
+    return (r ** 2).mean() if norm == "l2" else r.abs().mean()
+
+
+def sample_t(batch, generator, grid=None):
+    """Training times: uniform on [0, 1), or drawn from a finite grid (e.g. the sampler's own
+    times 0, 1/N, ...)."""
+    if grid is None:
+        return torch.rand(batch, generator=generator)
+    g = torch.tensor(grid, dtype=torch.float32)
+    return g[torch.randint(len(grid), (batch,), generator=generator)]
 
 
 def repa_loss(proj, target):
@@ -45,21 +57,47 @@ def repa_loss(proj, target):
     return (1 - F.cosine_similarity(proj, tgt.detach(), dim=-1)).mean()
 
 
-def _dit_loss(model, dit, prior, gt, valid, lookup, scale, lp, rp, generator, repa_tokens):
-    """One TFM training sample for one stage: d0 = prior (detached), d1 = gt."""
+def rollout_target(x, d1, eps, t, sigma_min):
+    """(d1 + sigma_min eps - x_t) / (1 - t): the straight line from the state x_t to the end of
+    the path. On the path (x_t = tfm_path) it equals tfm_target; off it (a sampler state) it is
+    the velocity whose remaining Euler steps land on the ground truth."""
+    t = t.view(-1, 1, 1, 1)
+    return (d1 + sigma_min * eps - x) / (1 - t)
+
+
+def _dit_inputs(lookup, scale, lp, rp, x):
+    cost = lookup(F.avg_pool2d(x, scale, scale) / scale)
+    return ops.nearest_up(cost, scale), ops.warp_uncertainty(lp, rp, x)
+
+
+def _dit_loss(model, dit, prior, gt, valid, lookup, scale, lp, rp, generator, repa_tokens,
+              norm="l2", t_grid=None, rollout=False):
+    """One TFM training sample for one stage: d0 = prior (detached), d1 = gt. With rollout
+    (t on the sampler grid k/N), x_t is the sampler's own state after k Euler steps from
+    x_0 = d0 + sigma_max eps (no grad) instead of the path's, and the target is
+    rollout_target: the model learns to correct its own earlier steps."""
     cfg = model.cfg
     sm = cfg["sampler"]
     B = prior.shape[0]
     d0 = prior.detach()
     d1 = torch.where(valid > 0.5, gt, d0)
     eps = torch.randn(d0.shape, generator=generator)
-    t = torch.rand(B, generator=generator)
-    xt = tfm_path(d0, d1, eps, t, sm["sigma_min"], sm["sigma_max"])
-    cost = lookup(F.avg_pool2d(xt, scale, scale) / scale)
-    unc = ops.warp_uncertainty(lp, rp, xt)
-    v, repa = dit(xt, t, ops.nearest_up(cost, scale), unc, want_repa=True)
-    u = tfm_target(d0, d1, eps, sm["sigma_min"], sm["sigma_max"])
-    loss = tfm_loss(v, u, valid)
+    t = sample_t(B, generator, t_grid)
+    if rollout:
+        n = cfg["sampler"]["steps"]
+        k = torch.round(t * n).long()
+        xt = d0 + sm["sigma_max"] * eps
+        with torch.no_grad():
+            for j in range(int(k.max())):
+                tj = torch.full((B,), j / n)
+                v = dit(xt, tj, *_dit_inputs(lookup, scale, lp, rp, xt))
+                xt = torch.where((k > j).view(-1, 1, 1, 1), xt + v / n, xt)
+        u = rollout_target(xt, d1, eps, t, sm["sigma_min"])
+    else:
+        xt = tfm_path(d0, d1, eps, t, sm["sigma_min"], sm["sigma_max"])
+        u = tfm_target(d0, d1, eps, sm["sigma_min"], sm["sigma_max"])
+    v, repa = dit(xt, t, *_dit_inputs(lookup, scale, lp, rp, xt), want_repa=True)
+    loss = tfm_loss(v, u, valid, norm)
     rl = None
     if repa is not None and repa_tokens is not None:
         rl = repa_loss(repa, repa_tokens[:B])
@@ -122,10 +160,12 @@ def matching_losses(model, left, right, gt, valid, iters=None):
     return {"match1": match1, "match2": match2, "total": match1 + match2}
 
 
-def training_losses(model, left, right, gt, valid, generator, iters=None):
+def training_losses(model, left, right, gt, valid, generator, iters=None, tfm_norm="l2",
+                    t_grid=None, rollout=False):
     """gt, valid: (B,1,H,W) at the input size (cropped). Returns a dict of losses and 'total'.
     Stage priors come from the GRUs (all iterations upsampled for the matching loss); each
-    StereoDiT is trained with TFM at a random t from its own stage's prior."""
+    StereoDiT is trained with TFM at a random t (uniform, or from t_grid) from its own stage's
+    prior, with the squared ("l2") or absolute ("l1") velocity error (rollout: see _dit_loss)."""
     cfg = model.cfg
     iters = iters or cfg["iters"]
     s1, s2 = cfg["stage1"], cfg["stage2"]
@@ -137,7 +177,7 @@ def training_losses(model, left, right, gt, valid, generator, iters=None):
     out = {"match1": match1}
     repa_tokens = f["dfeats"]["vit_tokens_last"] if f["dfeats"] is not None else None
     out["tfm1"], r1 = _dit_loss(model, model.dit1, prior1, gt_p, valid_p, look1, s1["scale"],
-                                lp, rp, generator, repa_tokens)
+                                lp, rp, generator, repa_tokens, tfm_norm, t_grid, rollout)
     # stage 2 starts from the stage-1 prior refined by one DiT sampling pass (no grad)
     with torch.no_grad():
         eps = torch.randn(prior1.shape, generator=generator)
@@ -145,7 +185,7 @@ def training_losses(model, left, right, gt, valid, generator, iters=None):
                                cfg["sampler"]["steps"], None, "")
     prior2, look2, out["match2"] = _stage2_matching(model, f, x1, gt_p, valid_p, iters[1])
     out["tfm2"], r2 = _dit_loss(model, model.dit2, prior2, gt_p, valid_p, look2, s2["scale"],
-                                lp, rp, generator, repa_tokens)
+                                lp, rp, generator, repa_tokens, tfm_norm, t_grid, rollout)
     total = out["match1"] + out["match2"] + lc["tfm_weight"] * (out["tfm1"] + out["tfm2"])
     w = cfg["repa"]["weight"]
     for k, r in (("repa1", r1), ("repa2", r2)):

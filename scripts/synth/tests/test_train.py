@@ -85,3 +85,29 @@ def test_train_resume_export_eval(tmp_path, capsys):
     res2 = train.main(["--eval", os.path.join(out, "ckpt.pt"), "--data", "synth:5:1:128x96",
                        "--eval-iters", "1,1"])
     assert res2["final"]["all"]["epe"] == pytest.approx(res["final"]["all"]["epe"], rel=0.05)
+
+
+def test_warm_start_dit_phase(tmp_path):
+    """--init (matcher + DiTs of one run, EMA) then --init-dit (DiTs of another), phase 2 only
+    on a frozen matcher with the L1 rollout objective: the matcher stays the --init run's."""
+    src = str(tmp_path / "src")
+    train.main(["--out", src, "--budget-minutes", "0.05", "--final-eval", "0"] + TINY[:-2])
+    other = str(tmp_path / "other")
+    train.main(["--out", other, "--budget-minutes", "0.05", "--seed", "7", "--final-eval", "0"]
+               + TINY[:-2])
+    out = str(tmp_path / "warm")
+    train.main(["--out", out, "--init", os.path.join(src, "ckpt.pt"), "--init-dit",
+                os.path.join(other, "ckpt.pt"), "--stage1-fraction", "0", "--full-train", "dit",
+                "--tfm-norm", "l1", "--tfm-t", "rollout", "--budget-minutes", "0.05",
+                "--max-steps", "2", "--final-eval", "0"] + TINY[:-2])
+    events = [e.get("event") for e in read_log(out)]
+    assert "init" in events and "init_dit" in events
+    assert {e["phase"] for e in read_log(out) if "loss" in e} == {"full"}
+    a = torch.load(os.path.join(src, "ckpt.pt"), weights_only=False)["ema"]["state"]
+    b = torch.load(os.path.join(other, "ckpt.pt"), weights_only=False)["ema"]["state"]
+    w = torch.load(os.path.join(out, "ckpt.pt"), weights_only=False)["model"]
+    k = "stage1.classifier.weight"
+    assert torch.equal(w[k], a[k]) and not torch.equal(w[k], b[k])
+    # DiT weights started from `other` and moved (trained), the matcher did not
+    d = "dit1.dec_head.weight"
+    assert not torch.equal(w[d], a[d])
