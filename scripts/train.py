@@ -82,6 +82,33 @@ def set_phase_mode(model, phase, full_train):
         p.requires_grad_(not (frozen and not n.startswith(DIT)))
 
 
+class DisparityInputBoost:
+    """Multiplies the optimizer's update of the weights that read the disparity d_t/s_d (each
+    StereoDiT's patch embedding, and the d_t column of its pixel-decoder embedding) by `gain`.
+    With s_d = 64 px a 1 px change of d_t is 0.016 input units; at the default init
+    (|w| ~ 1/sqrt(fan_in)) and Adam steps of ~lr, those weights cannot grow in a few thousand
+    steps to resolve the sampler's sigma_max = 1 px noise. Scaling their updates is Adam on a
+    reparameterised input (w = gain * w'), so it leaves the model and the contract unchanged."""
+
+    def __init__(self, model, gain):
+        self.gain = float(gain)
+        self.items = []
+        for dit in (model.dit1, model.dit2):
+            self.items.append((dit.x_embedder.proj.weight, (slice(None),)))
+            self.items.append((dit.dec_embed.weight, (slice(None), 0)))
+        self.old = None
+
+    def before_step(self):
+        if self.gain != 1.0:
+            self.old = [p.detach()[i].clone() for p, i in self.items]
+
+    @torch.no_grad()
+    def after_step(self):
+        if self.gain != 1.0:
+            for (p, i), o in zip(self.items, self.old):
+                p[i] = o + self.gain * (p[i] - o)
+
+
 class EMA:
     """Exponential moving average of the state dict (float tensors averaged, others copied).
     decay_t = min(decay, (1 + n) / (10 + n)) for the n-th update."""
@@ -256,6 +283,7 @@ def train(a):
         stop.append(signum)
 
     old = {sg: signal.signal(sg, on_signal) for sg in (signal.SIGTERM, signal.SIGINT)}
+    boost = DisparityInputBoost(model, a.dit_input_gain)
     model.train()
     last_ckpt = time.time()
     win = []
@@ -295,7 +323,9 @@ def train(a):
         losses["total"].backward()
         gn = torch.nn.utils.clip_grad_norm_(phase_params(model, phase, a.full_train), a.clip)
         lr_used = opt.param_groups[0]["lr"]
+        boost.before_step()
         opt.step()
+        boost.after_step()
         if sched is not None and sched.last_epoch < st["total_steps"] - 1:
             sched.step()
         ema.update(model)
@@ -510,6 +540,8 @@ def main(argv=None):
     ap.add_argument("--tfm-t", choices=["uniform", "grid", "rollout"], default="uniform",
                     help="TFM training times: uniform on [0,1), the sampler's grid k/N, or the "
                          "grid with x_t the sampler's own state (losses._dit_loss)")
+    ap.add_argument("--dit-input-gain", type=float, default=1.0,
+                    help="update gain of the StereoDiT weights reading d_t (DisparityInputBoost)")
     ap.add_argument("--seed", type=int, default=0, help="training data / init seed")
     ap.add_argument("--ckpt-minutes", type=float, default=5.0)
     ap.add_argument("--log-every", type=int, default=10)

@@ -111,3 +111,25 @@ def test_warm_start_dit_phase(tmp_path):
     # DiT weights started from `other` and moved (trained), the matcher did not
     d = "dit1.dec_head.weight"
     assert not torch.equal(w[d], a[d])
+
+
+def test_disparity_input_boost_scales_only_the_d_weights():
+    torch.manual_seed(0)
+    m = train.StereoFlow(load_config("stereoflow-tiny"))
+    for p in m.parameters():
+        p.grad = torch.ones_like(p)
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    opt = torch.optim.SGD(m.parameters(), lr=0.01)
+    boost = train.DisparityInputBoost(m, 8.0)
+    boost.before_step()
+    opt.step()
+    boost.after_step()
+    after = m.state_dict()
+    delta = lambda k: after[k] - before[k]  # noqa: E731
+    assert torch.allclose(delta("dit1.x_embedder.proj.weight"), torch.full_like(
+        before["dit1.x_embedder.proj.weight"], -0.08))
+    d = delta("dit2.dec_embed.weight")
+    assert torch.allclose(d[:, 0], torch.full_like(d[:, 0], -0.08))
+    assert torch.allclose(d[:, 1:], torch.full_like(d[:, 1:], -0.01))
+    assert torch.allclose(delta("dit1.dec_head.weight"), torch.full_like(
+        before["dit1.dec_head.weight"], -0.01))
