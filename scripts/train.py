@@ -217,6 +217,8 @@ def train(a):
     log = Logger(os.path.join(a.out, "log.jsonl"))
     W, H = parse_size(a.crop)
     cfg = load_config(a.config)
+    if a.sigma_max is not None:  # an experiment: the exported metadata carries the change
+        cfg["sampler"]["sigma_max"] = a.sigma_max
     iters = parse_iters(a.train_iters) or cfg["iters"]
     max_disp = a.max_disp if a.max_disp is not None else 64.0 * W / 256.0
     data = SynthStream(seed=a.seed, width=W, height=H, batch=a.batch, max_disp=max_disp)
@@ -542,6 +544,8 @@ def main(argv=None):
                          "grid with x_t the sampler's own state (losses._dit_loss)")
     ap.add_argument("--dit-input-gain", type=float, default=1.0,
                     help="update gain of the StereoDiT weights reading d_t (DisparityInputBoost)")
+    ap.add_argument("--sigma-max", type=float, default=None,
+                    help="override the config's sampler.sigma_max (experiments)")
     ap.add_argument("--seed", type=int, default=0, help="training data / init seed")
     ap.add_argument("--ckpt-minutes", type=float, default=5.0)
     ap.add_argument("--log-every", type=int, default=10)

@@ -99,7 +99,10 @@ def test_warm_start_dit_phase(tmp_path):
     train.main(["--out", out, "--init", os.path.join(src, "ckpt.pt"), "--init-dit",
                 os.path.join(other, "ckpt.pt"), "--stage1-fraction", "0", "--full-train", "dit",
                 "--tfm-norm", "l1", "--tfm-t", "rollout", "--budget-minutes", "0.05",
-                "--max-steps", "2", "--final-eval", "0"] + TINY[:-2])
+                "--max-steps", "2", "--final-eval", "0", "--sigma-max", "0.5"] + TINY[:-2])
+    from safetensors import safe_open
+    with safe_open(os.path.join(out, "weights-f16.safetensors"), framework="pt") as f:
+        assert json.loads(f.metadata()["config"])["sampler"]["sigma_max"] == 0.5
     events = [e.get("event") for e in read_log(out)]
     assert "init" in events and "init_dit" in events
     assert {e["phase"] for e in read_log(out) if "loss" in e} == {"full"}
