@@ -3,7 +3,7 @@
 as the f16 safetensors file the engine loads (inference tensors of the manifest, config
 JSON in the metadata), e.g. the shipped default model:
 
-  .venv-ref/bin/python scripts/export_weights.py runs/tiny-v3-g1/ckpt.pt weights/stereoflow-tiny.safetensors
+  .venv-ref/bin/python scripts/export_weights.py runs/tiny-v4/ckpt.pt weights/stereoflow-tiny.safetensors
 """
 import os
 import sys
