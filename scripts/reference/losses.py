@@ -65,9 +65,10 @@ def rollout_target(x, d1, eps, t, sigma_min):
     return (d1 + sigma_min * eps - x) / (1 - t)
 
 
-def _dit_inputs(lookup, scale, lp, rp, x):
-    cost = lookup(F.avg_pool2d(x, scale, scale) / scale)
-    return ops.nearest_up(cost, scale), ops.warp_uncertainty(lp, rp, x)
+def _dit_inputs(model, lookup, scale, lp, rp, x):
+    """The sampler's conditioning (StereoFlow.dit_inputs), C upsampled as the DiT reads it."""
+    cost, unc = model.dit_inputs(lookup, scale, lp, rp, x)
+    return ops.nearest_up(cost, scale), unc
 
 
 def _dit_loss(model, dit, prior, gt, valid, lookup, scale, lp, rp, generator, repa_tokens,
@@ -90,13 +91,13 @@ def _dit_loss(model, dit, prior, gt, valid, lookup, scale, lp, rp, generator, re
         with torch.no_grad():
             for j in range(int(k.max())):
                 tj = torch.full((B,), j / n)
-                v = dit(xt, tj, *_dit_inputs(lookup, scale, lp, rp, xt))
+                v = dit(xt, tj, *_dit_inputs(model, lookup, scale, lp, rp, xt))
                 xt = torch.where((k > j).view(-1, 1, 1, 1), xt + v / n, xt)
         u = rollout_target(xt, d1, eps, t, sm["sigma_min"])
     else:
         xt = tfm_path(d0, d1, eps, t, sm["sigma_min"], sm["sigma_max"])
         u = tfm_target(d0, d1, eps, sm["sigma_min"], sm["sigma_max"])
-    v, repa = dit(xt, t, *_dit_inputs(lookup, scale, lp, rp, xt), want_repa=True)
+    v, repa = dit(xt, t, *_dit_inputs(model, lookup, scale, lp, rp, xt), want_repa=True)
     loss = tfm_loss(v, u, valid, norm)
     rl = None
     if repa is not None and repa_tokens is not None:

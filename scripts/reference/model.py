@@ -73,6 +73,13 @@ class StereoFlow(nn.Module):
         return {"stage1": torch.randn(shape, generator=generator),
                 "stage2": torch.randn(shape, generator=generator)}
 
+    @staticmethod
+    def dit_inputs(lookup, scale, img_l, img_r, x):
+        """StereoDiT conditioning at the disparity x: C = lookup(avgpool_s(x)/s) at the stage
+        resolution (not yet upsampled) and U = |I_l - warp(I_r, x)|."""
+        cost = lookup(F.avg_pool2d(x, scale, scale) / scale)
+        return cost, ops.warp_uncertainty(img_l, img_r, x)
+
     def run_sampler(self, dit, prior, lookup, scale, img_l, img_r, eps, steps, tap, prefix):
         """Transition Flow Matching Euler sampler.
         x = prior + sigma_max * eps; for k in 0..N-1: t = k/N,
@@ -83,9 +90,7 @@ class StereoFlow(nn.Module):
             tap(prefix + "x0", x)
         for k in range(steps):
             t = k / steps
-            pooled = F.avg_pool2d(x, scale, scale) / scale
-            cost = lookup(pooled)
-            unc = ops.warp_uncertainty(img_l, img_r, x)
+            cost, unc = self.dit_inputs(lookup, scale, img_l, img_r, x)
             v = dit(x, t, ops.nearest_up(cost, scale), unc, tap=tap,
                     prefix=prefix + "step%d." % k)
             x = x + v / steps
