@@ -16,9 +16,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")))
-from scripts.reference import ops  # noqa: E402
-from scripts.reference.model import Taps  # noqa: E402
-from scripts.train import _to_t, load_for_eval, parse_size, synth_samples  # noqa: E402
+from scripts.train import load_for_eval, parse_size, synth_samples, tap_errors  # noqa: E402
 
 
 def tap_rows(steps):
@@ -32,7 +30,6 @@ def tap_rows(steps):
     return rows
 
 
-@torch.no_grad()
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("weights")
@@ -45,17 +42,12 @@ def main():
     model = load_for_eval(a.weights)
     rows = tap_rows(model.cfg["sampler"]["steps"])
     W, H = parse_size(a.size)
-    errs = {k: [] for _, _, k in rows}
-    for _, l, r, gt, _ in synth_samples(a.count, a.seed, W, H, 64.0 * W / 256.0):
-        tap = Taps()
-        model(_to_t(l), _to_t(r), generator=torch.Generator().manual_seed(0), tap=tap)
-        pads = ops.pad_amounts(H, W, model.cfg["pad_multiple"])
-        valid = np.isfinite(gt)
-        for _, _, k in rows:
-            d = tap.t[k]
-            if d.shape[-2:] != (H, W):
-                d = ops.crop(d, pads)
-            errs[k].append(d[0, 0].numpy()[valid] - gt[valid])
+    keys = [k for _, _, k in rows]
+    errs = {k: [] for k in keys}
+    samples = synth_samples(a.count, a.seed, W, H, 64.0 * W / 256.0)
+    for e, valid, _ in tap_errors(model, samples, keys):
+        for k in keys:
+            errs[k].append(e[k][valid])
     print("%s: %d synthetic pairs (seed %d, %dx%d)" % (a.weights, a.count, a.seed, W, H))
     print("%-6s %-30s %7s %7s %7s %7s" % ("stage", "state", "EPE", "bad-1", "median", "RMS"))
     for stage, name, k in rows:

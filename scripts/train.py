@@ -286,7 +286,6 @@ def train(a):
 
     old = {sg: signal.signal(sg, on_signal) for sg in (signal.SIGTERM, signal.SIGINT)}
     boost = DisparityInputBoost(model, a.dit_input_gain)
-    model.train()
     last_ckpt = time.time()
     win = []
     while st["phase"] in PHASES:
@@ -445,22 +444,30 @@ def _to_t(img):
 
 
 @torch.no_grad()
-def evaluate_model(model, samples, iters=None, noise_seed=0):
-    cfg = model.cfg
-    acc = {k: {m: [] for m in ("all", "noc")} for _, k in TAPS}
-    n = 0
+def tap_errors(model, samples, keys, iters=None, noise_seed=0):
+    """Per sample: ({tap key: signed error d - gt (H, W), cropped}, valid, nocc)."""
     for _, l, r, gt, nocc in samples:
         H, W = gt.shape
         tap = Taps()
         model(_to_t(l), _to_t(r), generator=torch.Generator().manual_seed(noise_seed),
               iters=iters, tap=tap)
-        pads = ops.pad_amounts(H, W, cfg["pad_multiple"])
+        pads = ops.pad_amounts(H, W, model.cfg["pad_multiple"])
         valid = np.isfinite(gt)
-        for _, k in TAPS:
+        errs = {}
+        for k in keys:
             d = tap.t[k]
             if d.shape[-2:] != (H, W):
                 d = ops.crop(d, pads)
-            err = np.abs(d[0, 0].numpy() - np.where(valid, gt, 0))
+            errs[k] = d[0, 0].numpy() - np.where(valid, gt, 0)
+        yield errs, valid, nocc
+
+
+def evaluate_model(model, samples, iters=None, noise_seed=0):
+    acc = {k: {m: [] for m in ("all", "noc")} for _, k in TAPS}
+    n = 0
+    for errs, valid, nocc in tap_errors(model, samples, [k for _, k in TAPS], iters, noise_seed):
+        for _, k in TAPS:
+            err = np.abs(errs[k])
             for m, mask in (("all", valid), ("noc", valid & nocc if nocc is not None else None)):
                 if mask is None or not mask.any():
                     continue
