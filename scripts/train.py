@@ -18,11 +18,24 @@ inference, evaluated and exported. Checkpoints (model, EMA, optimizer, scheduler
 RNG states, elapsed time) every --ckpt-minutes to OUT/ckpt.pt; --resume continues from it.
 Logs: OUT/log.jsonl. At the end: OUT/weights-f16.safetensors (EMA, manifest inference tensors
 only, f16, config JSON in metadata "config").
+
+Long runs (several sessions, possibly on fresh machines):
+- --curve-every N appends a row to the learning curve OUT/curve.csv every N steps: losses (mean
+  since the previous row), lr, EPE / bad-2 of every tap on a fixed held-out synthetic set
+  (--curve-heldout SEED:COUNT, a seed the training stream never uses) and on the Motorcycle
+  pair (--curve-motorcycle DIR; validation only, never trained on), step and wall minutes,
+  peak RSS.
+- every checkpoint also writes OUT/ckpt-small.pt (save_small_ckpt): model and EMA weights in
+  f16, Adam's second moments in bf16 (its first moments are dropped: they refill within ~10
+  steps), scheduler, step, RNG states -- small enough to commit. --resume-from FILE continues
+  from such a file (or a full ckpt.pt); the curve rows after its step are dropped.
 """
 import argparse
+import csv
 import json
 import math
 import os
+import resource
 import sys
 import time
 
@@ -207,6 +220,120 @@ def save_ckpt(path, st):
     os.replace(tmp, path)
 
 
+SMALL_FORMAT = "stereoflow-train-small-1"
+
+
+def _half(sd):
+    return {k: (v.detach().to(torch.float16) if v.dtype.is_floating_point else v.detach().clone())
+            for k, v in sd.items()}
+
+
+def small_ckpt(full):
+    """The resumable essentials of a full checkpoint dict (see checkpoint() in train), small
+    enough to commit: weights f16, EMA f16, Adam exp_avg_sq bf16 (exp_avg dropped)."""
+    o = full["optimizer"]
+    state = {}
+    for i, s in o["state"].items():
+        state[i] = {k: (v.to(torch.bfloat16) if k == "exp_avg_sq" else v)
+                    for k, v in s.items() if k != "exp_avg"}
+    return dict(format=SMALL_FORMAT, model=_half(full["model"]),
+                ema=dict(full["ema"], state=_half(full["ema"]["state"])),
+                optimizer=dict(state=state, param_groups=o["param_groups"]),
+                scheduler=full["scheduler"], state=full["state"], args=full["args"],
+                config=full["config"], rng=full["rng"])
+
+
+def expand_small_ckpt(ck, model):
+    """A small checkpoint as a full one: f32 weights, exp_avg = 0, exp_avg_sq f32."""
+    if ck.get("format") != SMALL_FORMAT:
+        return ck
+    ref = model.state_dict()
+    f32 = lambda sd: {k: (v.to(ref[k].dtype) if v.dtype.is_floating_point else v)  # noqa: E731
+                      for k, v in sd.items()}
+    state = {}
+    for i, s in ck["optimizer"]["state"].items():
+        s = dict(s)
+        s["exp_avg_sq"] = s["exp_avg_sq"].float()
+        s["exp_avg"] = torch.zeros_like(s["exp_avg_sq"])
+        state[i] = s
+    return dict(ck, model=f32(ck["model"]), ema=dict(ck["ema"], state=f32(ck["ema"]["state"])),
+                optimizer=dict(ck["optimizer"], state=state))
+
+
+# ----------------------------------------------------------------------------- learning curve
+CURVE_LOSSES = ["total", "match1", "match2", "tfm1", "tfm2"]
+CURVE_TAPS = [("s1prior", "stage1.prior"), ("dit1", "dit1.out"), ("s2prior", "stage2.prior"),
+              ("final", "final")]
+CURVE_SETS = ["heldout", "moto"]
+CURVE_COLUMNS = (["step", "phase", "train_min", "wall_min", "utc", "lr"]
+                 + ["loss_" + k for k in CURVE_LOSSES]
+                 + ["%s_%s_%s" % (s, t, m) for s in CURVE_SETS for t, _ in CURVE_TAPS
+                    for m in ("epe", "bad2")]
+                 + ["eval_s", "peak_rss_gb"])
+
+
+def peak_rss_gb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB on Linux
+
+
+class Curve:
+    """OUT/curve.csv: one row per --curve-every steps (CURVE_COLUMNS)."""
+
+    def __init__(self, path, a, W, H, max_disp):
+        self.path = path
+        self.iters = parse_iters(a.eval_iters)
+        seed, count = (int(x) for x in a.curve_heldout.split(":"))
+        if seed == a.seed:
+            raise SystemExit("--curve-heldout seed %d is the training seed" % seed)
+        self.heldout = list(synth_samples(count, seed, W, H, max_disp, a.data_profile))
+        self.moto = None
+        if a.curve_motorcycle and os.path.exists(os.path.join(a.curve_motorcycle, "im0.png")):
+            self.moto = list(folder_samples(a.curve_motorcycle))
+
+    def truncate_after(self, step):
+        """Drop rows past `step` (a resume from an older checkpoint)."""
+        if not os.path.exists(self.path):
+            return
+        with open(self.path) as f:
+            rows = list(csv.DictReader(f))
+        keep = [r for r in rows if int(r["step"]) <= step]
+        if len(keep) != len(rows):
+            self._write(keep)
+
+    def _write(self, rows):
+        tmp = self.path + ".tmp"
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, CURVE_COLUMNS)
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: r.get(k, "") for k in CURVE_COLUMNS})
+        os.replace(tmp, self.path)
+
+    def row(self, model, st, phase, lr, losses):
+        t0 = time.time()
+        r = dict(step=st["step"], phase=phase, train_min=round(st["elapsed"] / 60, 3),
+                 wall_min=round(st["wall"] / 60, 3),
+                 utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), lr="%.3e" % lr)
+        for k in CURVE_LOSSES:
+            r["loss_" + k] = round(losses[k], 5) if k in losses else ""
+        for name, samples in (("heldout", self.heldout), ("moto", self.moto)):
+            if not samples:
+                continue
+            res = evaluate_model(model, samples, self.iters)
+            for t, k in CURVE_TAPS:
+                r["%s_%s_epe" % (name, t)] = round(res[k]["all"]["epe"], 4)
+                r["%s_%s_bad2" % (name, t)] = round(res[k]["all"]["bad2"], 3)
+        r["eval_s"] = round(time.time() - t0, 1)
+        r["peak_rss_gb"] = round(peak_rss_gb(), 3)
+        new = not os.path.exists(self.path)
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, CURVE_COLUMNS)
+            if new:
+                w.writeheader()
+            w.writerow({k: r.get(k, "") for k in CURVE_COLUMNS})
+        return r
+
+
 def train(a):
     torch.set_num_threads(a.threads)
     try:
@@ -221,7 +348,8 @@ def train(a):
         cfg["sampler"]["sigma_max"] = a.sigma_max
     iters = parse_iters(a.train_iters) or cfg["iters"]
     max_disp = a.max_disp if a.max_disp is not None else 64.0 * W / 256.0
-    data = SynthStream(seed=a.seed, width=W, height=H, batch=a.batch, max_disp=max_disp)
+    data = SynthStream(seed=a.seed, width=W, height=H, batch=a.batch, max_disp=max_disp,
+                       profile=a.data_profile)
     ckpt_path = os.path.join(a.out, "ckpt.pt")
     budget = a.budget_minutes * 60.0
     phase_budget = {"matching": budget * a.stage1_fraction}  # "full": whatever is left
@@ -231,14 +359,17 @@ def train(a):
     ema = EMA(model, a.ema)
     gen = torch.Generator().manual_seed(a.seed + 1)
     st = dict(step=0, phase="matching", phase_step=0, elapsed=0.0, phase_elapsed=0.0,
-              total_steps=None, warm_times=[])
+              total_steps=None, warm_times=[], wall=0.0)
     opt = make_optimizer(model, st["phase"], a)
     sched = None
-    if a.resume and os.path.exists(ckpt_path):
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    resume_path = a.resume_from or (ckpt_path if a.resume else None)
+    if resume_path and os.path.exists(resume_path):
+        ck = expand_small_ckpt(torch.load(resume_path, map_location="cpu", weights_only=False),
+                               model)
         model.load_state_dict(ck["model"])
         ema.load_state_dict(ck["ema"])
         st = ck["state"]
+        st.setdefault("wall", st["elapsed"])
         opt = make_optimizer(model, st["phase"], a)
         opt.load_state_dict(ck["optimizer"])
         if ck["scheduler"] is not None and st["total_steps"] is not None:
@@ -246,8 +377,11 @@ def train(a):
             sched.load_state_dict(ck["scheduler"])
         gen.set_state(ck["rng"]["loss_gen"])
         torch.set_rng_state(ck["rng"]["torch"])
-        log(event="resume", step=st["step"], phase=st["phase"], elapsed=st["elapsed"])
+        log(event="resume", step=st["step"], phase=st["phase"], elapsed=st["elapsed"],
+            path=resume_path, small=ck.get("format") == SMALL_FORMAT)
         print("resumed at step %d (%s, %.1f min)" % (st["step"], st["phase"], st["elapsed"] / 60))
+    elif a.resume_from:
+        raise SystemExit("--resume-from %s: no such file" % a.resume_from)
     elif a.resume and not a.init:
         print("no checkpoint at %s: starting fresh" % ckpt_path)
     if a.init and st["step"] == 0:
@@ -270,12 +404,23 @@ def train(a):
         log(event="start", args=vars(a), config=cfg["name"], iters=iters, max_disp=max_disp,
             texture_source=library().source)
 
+    curve = None
+    if a.curve_every > 0:
+        curve = Curve(os.path.join(a.out, "curve.csv"), a, W, H, max_disp)
+        curve.truncate_after(st["step"])
+        eval_model = StereoFlow(cfg)
+    curve_win = []
+    wall0 = [time.time(), st["wall"]]
+
     def checkpoint(path=ckpt_path):
-        save_ckpt(path, dict(model=model.state_dict(), ema=ema.state_dict(),
-                             optimizer=opt.state_dict(),
-                             scheduler=sched.state_dict() if sched is not None else None,
-                             state=st, args=vars(a), config=cfg,
-                             rng=dict(loss_gen=gen.get_state(), torch=torch.get_rng_state())))
+        st["wall"] = wall0[1] + time.time() - wall0[0]
+        full = dict(model=model.state_dict(), ema=ema.state_dict(), optimizer=opt.state_dict(),
+                    scheduler=sched.state_dict() if sched is not None else None,
+                    state=st, args=vars(a), config=cfg,
+                    rng=dict(loss_gen=gen.get_state(), torch=torch.get_rng_state()))
+        save_ckpt(path, full)
+        if path == ckpt_path:
+            save_ckpt(os.path.join(a.out, "ckpt-small.pt"), small_ckpt(full))
         log(event="checkpoint", step=st["step"], phase=st["phase"], path=path)
 
     stop = []
@@ -336,6 +481,7 @@ def train(a):
         st["elapsed"] += dt
         st["phase_elapsed"] += dt
         win.append({k: float(v.detach()) for k, v in losses.items()})
+        curve_win.append(win[-1])
         # ---- warm-up: measure the step time, then size the one-cycle schedule
         if sched is None:
             if st["phase_step"] > 1:
@@ -359,6 +505,18 @@ def train(a):
                   % (st["step"], phase, lr, " ".join("%s=%.3f" % kv for kv in mean.items()),
                      dt, st["elapsed"] / 60), flush=True)
             win = []
+        if curve is not None and st["step"] % a.curve_every == 0:
+            st["wall"] = wall0[1] + time.time() - wall0[0]
+            eval_model.load_state_dict(ema.state)
+            keys = set().union(*curve_win)
+            mean = {k: float(np.mean([w[k] for w in curve_win if k in w])) for k in keys}
+            r = curve.row(eval_model.eval(), st, phase, lr_used, mean)
+            curve_win = []
+            log(event="curve", **{k: v for k, v in r.items()})
+            print("curve step %d: held-out final EPE %s bad-2 %s | Motorcycle final EPE %s "
+                  "bad-2 %s (eval %.0f s)" % (st["step"], r.get("heldout_final_epe"),
+                                              r.get("heldout_final_bad2"), r.get("moto_final_epe"),
+                                              r.get("moto_final_bad2"), r["eval_s"]), flush=True)
         if stop:
             checkpoint()
             print("signal %d: checkpointed at step %d; continue with --resume"
@@ -377,13 +535,13 @@ def train(a):
     ema_model.load_state_dict(ema.state)
     path = os.path.join(a.out, "weights-f16.safetensors")
     export_f16(ema.state, cfg, path, {"train_steps": str(st["step"]),
-                                      "train_data": "scripts.synth seed %d %dx%d max_disp %g"
-                                      % (a.seed, W, H, max_disp)})
+                                      "train_data": "scripts.synth seed %d %dx%d max_disp %g "
+                                      "profile %s" % (a.seed, W, H, max_disp, a.data_profile)})
     log(event="export", path=path, step=st["step"])
     print("exported", path)
     if a.final_eval > 0:
-        res = evaluate_model(ema_model.eval(), synth_samples(a.final_eval, a.eval_seed, W, H,
-                                                             max_disp), parse_iters(a.eval_iters))
+        held = synth_samples(a.final_eval, a.eval_seed, W, H, max_disp, a.data_profile)
+        res = evaluate_model(ema_model.eval(), held, parse_iters(a.eval_iters))
         log(event="final_eval", pairs=a.final_eval, seed=a.eval_seed, metrics=res)
         print_metrics(res)
     return st
@@ -429,10 +587,10 @@ def folder_samples(root, limit=None):
         yield os.path.relpath(d, root), l, r, gt, nocc
 
 
-def synth_samples(count, seed, W, H, max_disp):
+def synth_samples(count, seed, W, H, max_disp, profile=None):
     from scripts.synth.scene import generate
     for i in range(count):
-        g = generate(seed, i, width=W, height=H, max_disp=max_disp)
+        g = generate(seed, i, width=W, height=H, max_disp=max_disp, profile=profile)
         yield "synth%05d" % i, np.round(g["left"]), np.round(g["right"]), g["disp"], g["nocc"]
 
 
@@ -502,10 +660,12 @@ def run_eval(a):
     torch.set_num_threads(a.threads)
     model = load_for_eval(a.eval)
     if a.data.startswith("synth:"):
-        # synth:SEED:COUNT[:WxH] -- generate in memory
+        # synth:SEED:COUNT[:WxH[:PROFILE]] -- generate in memory
         parts = a.data.split(":")
         W, H = parse_size(parts[3]) if len(parts) > 3 else parse_size(a.crop)
-        samples = synth_samples(int(parts[2]), int(parts[1]), W, H, 64.0 * W / 256.0)
+        md = a.max_disp if a.max_disp is not None else 64.0 * W / 256.0
+        samples = synth_samples(int(parts[2]), int(parts[1]), W, H, md,
+                                parts[4] if len(parts) > 4 else a.data_profile)
     else:
         samples = folder_samples(a.data, a.limit)
     res = evaluate_model(model, samples, parse_iters(a.eval_iters))
@@ -524,6 +684,20 @@ def main(argv=None):
     ap.add_argument("--budget-minutes", type=float, default=110.0,
                     help="training wall-clock budget (summed over resumes)")
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--resume-from", metavar="CKPT",
+                    help="resume from this checkpoint (full or ckpt-small.pt format) instead "
+                         "of OUT/ckpt.pt")
+    ap.add_argument("--data-profile", default="v1",
+                    help="synthetic scene profile (scripts.synth.scene.PROFILES: v1, v2)")
+    ap.add_argument("--curve-every", type=int, default=0,
+                    help="append a learning-curve row to OUT/curve.csv every N steps (0: off)")
+    ap.add_argument("--curve-heldout", default="2000001:12",
+                    help="SEED:COUNT of the curve's held-out synthetic pairs (training crop, "
+                         "--max-disp, --data-profile; never the training seed)")
+    ap.add_argument("--curve-motorcycle", default=os.path.join(REPO, "tests", "data",
+                                                               "motorcycle"),
+                    help="a folder with im0.png, im1.png, disp0GT.pfm evaluated on the curve "
+                         "(validation only); empty: none")
     ap.add_argument("--init-dit", metavar="CKPT",
                     help="after --init: the StereoDiT weights of this checkpoint (EMA)")
     ap.add_argument("--init", metavar="CKPT",

@@ -19,7 +19,7 @@ index, same scene, bit for bit (given the same texture library).
 """
 import numpy as np
 
-from .textures import library
+from .textures import library, mip_pyramid
 
 DEFAULTS = dict(
     height=192,
@@ -33,7 +33,37 @@ DEFAULTS = dict(
     use_photos=True,
     p_procedural=0.25,
     p_lowtex=0.1,           # probability that a layer's texture contrast is reduced
+    # --- options of the richer "v2" profile (off by default: "v1" scenes stay bit-identical)
+    p_thin=0.0,             # an object is a thin pole / wire 0.6..3 px wide
+    p_ring=0.0,             # an object is an elliptic ring (a wheel, a frame)
+    p_repeat=0.0,           # a layer's texture is a small tile repeated (periodic, ambiguous)
+    lowtex_contrast=(0.05, 0.3),  # contrast factor range of the low-texture layers
+    photo_ranges=None,      # None: the v1 photometric ranges; else a dict (see PROFILES)
+    vignette=0.0,           # max per-view brightness ramp (fraction), drawn for each view
+    eraser=0.0,             # probability of 1..2 mean-colour patches in the right view only
+    eraser_size=(20, 80),   # side range of an eraser patch, px (RAFT-Stereo uses 50..100)
 )
+
+# Named sets of options. "v1" is the generator as first published (the shipped tiny model's
+# training and held-out data); "v2" adds what real pairs have and v1 lacked: more objects,
+# thin structures, rings, periodic and near-textureless surfaces, stronger asymmetric
+# photometric changes (gamma, gain, colour, bias, a brightness ramp, blur, noise) and
+# RAFT-Stereo's eraser occlusions in the right view.
+PROFILES = {
+    "v1": {},
+    "v2": dict(
+        objects=(10, 32),
+        p_thin=0.18,
+        p_ring=0.07,
+        p_repeat=0.15,
+        p_lowtex=0.2,
+        lowtex_contrast=(0.0, 0.15),
+        photo_ranges=dict(gain=(0.7, 1.3), chan=0.08, bias=20.0, gamma=(0.7, 1.4),
+                          noise=(0.0, 5.0), blur=(0.0, 1.5), p_blur=0.5),
+        vignette=0.15,
+        eraser=0.5,
+    ),
+}
 
 
 def scene_rng(seed, index):
@@ -76,10 +106,40 @@ def _texture_map(rng, pyr, cx, cy):
     return tex, M, t
 
 
-def sample_scene(seed, index=0, **cfg):
-    """A scene description (plain dict of numpy arrays / floats)."""
+def options(cfg):
+    """DEFAULTS, then the named profile's options (cfg["profile"], default "v1"), then cfg."""
+    cfg = dict(cfg)
+    prof = cfg.pop("profile", None) or "v1"
+    if prof not in PROFILES:
+        raise ValueError("unknown synth profile %r (known: %s)" % (prof, ", ".join(PROFILES)))
     o = dict(DEFAULTS)
+    o.update(PROFILES[prof])
     o.update(cfg)
+    o["profile"] = prof
+    return o
+
+
+def repeat_texture(rng, size=128):
+    """A periodic texture (size, size, 3) float32: a random tile of period 4..24 px repeated,
+    optionally with a second, finer period (bricks, tiles, fences, text-like rows)."""
+    p = int(rng.integers(4, 25))
+    q = int(rng.integers(4, 25)) if rng.random() < 0.5 else p
+    tile = rng.uniform(0, 1, size=(q, p))
+    if rng.random() < 0.5:  # hard-edged (two colours) instead of smooth values
+        tile = (tile > 0.5).astype(np.float64)
+    reps = (size // q + 1, size // p + 1)
+    g = np.tile(tile, reps)[:size, :size]
+    g = (g - g.mean()) / (g.std() + 1e-6)
+    base = rng.uniform(40, 215, size=3)
+    contrast = rng.uniform(20, 70, size=3)
+    tex = base[None, None, :] + g[:, :, None] * contrast[None, None, :]
+    return np.clip(tex, 0, 255).astype(np.float32)
+
+
+def sample_scene(seed, index=0, **cfg):
+    """A scene description (plain dict of numpy arrays / floats). cfg: DEFAULTS keys and
+    `profile` (a PROFILES name)."""
+    o = options(cfg)
     rng = scene_rng(seed, index)
     H, W = int(o["height"]), int(o["width"])
     dmin, dmax = float(o["min_disp"]), float(o["max_disp"])
@@ -87,10 +147,15 @@ def sample_scene(seed, index=0, **cfg):
     layers = []
 
     def texture(cx, cy):
-        tex, M, t = _texture_map(rng, lib.pick(rng, o["p_procedural"]), cx, cy)
+        if o["p_repeat"] > 0 and rng.random() < o["p_repeat"]:
+            pyr = mip_pyramid(repeat_texture(rng))
+        else:
+            pyr = lib.pick(rng, o["p_procedural"])
+        tex, M, t = _texture_map(rng, pyr, cx, cy)
         gain = rng.uniform(0.6, 1.4, size=3) * rng.uniform(0.7, 1.3)
         bias = rng.uniform(-30, 30, size=3)
-        contrast = rng.uniform(0.05, 0.3) if rng.random() < o["p_lowtex"] else 1.0
+        lo, hi = o["lowtex_contrast"]
+        contrast = rng.uniform(lo, hi) if rng.random() < o["p_lowtex"] else 1.0
         # shading attached to the surface: linear brightness ramp
         shade = rng.uniform(-0.4, 0.4, size=2) / max(H, W)
         mean = tex.mean(axis=(0, 1)) if contrast != 1.0 else None
@@ -110,7 +175,28 @@ def sample_scene(seed, index=0, **cfg):
         cy = rng.uniform(-0.1 * H, 1.1 * H)
         r = R0 * np.exp(rng.uniform(np.log(0.06), np.log(0.5)))
         kind = rng.choice(["ellipse", "polygon", "bar"], p=[0.35, 0.5, 0.15])
-        if kind == "ellipse":
+        if o["p_thin"] > 0 or o["p_ring"] > 0:
+            u = rng.random()
+            if u < o["p_thin"]:
+                kind = "thin"
+            elif u < o["p_thin"] + o["p_ring"]:
+                kind = "ring"
+        if kind == "ring":  # elliptic annulus, inner/outer radius ratio 0.55..0.93
+            rx, ry = r, r * np.exp(rng.uniform(-0.6, 0.6))
+            th = rng.uniform(0, np.pi)
+            sup = dict(type="ring", cx=cx, cy=cy, rx=rx, ry=ry, th=th,
+                       inner=rng.uniform(0.55, 0.93))
+            ext = max(rx, ry)
+        elif kind == "thin":  # a pole / wire: a long rotated rectangle 0.6..3 px wide
+            th = rng.uniform(0, np.pi)
+            L = R0 * rng.uniform(0.15, 0.9)
+            T = 0.5 * rng.uniform(0.6, 3.0)  # half width
+            ang = th + np.array([np.arctan2(T, L), np.pi - np.arctan2(T, L),
+                                 np.pi + np.arctan2(T, L), -np.arctan2(T, L)])
+            rad = np.full(4, np.hypot(L, T))
+            sup = dict(type="polygon", px=cx + rad * np.cos(ang), py=cy + rad * np.sin(ang))
+            ext = float(rad.max())
+        elif kind == "ellipse":
             rx, ry = r, r * np.exp(rng.uniform(-0.8, 0.8))
             th = rng.uniform(0, np.pi)
             sup = dict(type="ellipse", cx=cx, cy=cy, rx=rx, ry=ry, th=th)
@@ -138,17 +224,37 @@ def sample_scene(seed, index=0, **cfg):
     photo = None
     if o["photometric"]:
         photo = []
+        pr = o["photo_ranges"]
         for _ in range(2):
-            photo.append(dict(
-                gain=rng.uniform(0.85, 1.15) * rng.uniform(0.96, 1.04, size=3),
-                bias=rng.uniform(-10, 10),
-                gamma=np.exp(rng.uniform(np.log(0.85), np.log(1.15))),
-                noise=rng.uniform(0.0, 3.0),
-                blur=rng.uniform(0.0, 0.8) if rng.random() < 0.5 else 0.0,
-                noise_seed=int(rng.integers(0, 2 ** 62)),
-            ))
+            if pr is None:  # v1
+                photo.append(dict(
+                    gain=rng.uniform(0.85, 1.15) * rng.uniform(0.96, 1.04, size=3),
+                    bias=rng.uniform(-10, 10),
+                    gamma=np.exp(rng.uniform(np.log(0.85), np.log(1.15))),
+                    noise=rng.uniform(0.0, 3.0),
+                    blur=rng.uniform(0.0, 0.8) if rng.random() < 0.5 else 0.0,
+                    noise_seed=int(rng.integers(0, 2 ** 62)),
+                ))
+            else:  # each view drawn on its own: the two views differ (asymmetric)
+                photo.append(dict(
+                    gain=rng.uniform(*pr["gain"]) * rng.uniform(1 - pr["chan"], 1 + pr["chan"],
+                                                                size=3),
+                    bias=rng.uniform(-pr["bias"], pr["bias"]),
+                    gamma=np.exp(rng.uniform(np.log(pr["gamma"][0]), np.log(pr["gamma"][1]))),
+                    noise=rng.uniform(*pr["noise"]),
+                    blur=rng.uniform(*pr["blur"]) if rng.random() < pr["p_blur"] else 0.0,
+                    noise_seed=int(rng.integers(0, 2 ** 62)),
+                ))
+            if o["vignette"] > 0:  # brightness ramp across the view: 1 + gx * x' + gy * y'
+                photo[-1]["ramp"] = rng.uniform(-o["vignette"], o["vignette"], size=2)
+    erasers = []
+    if o["eraser"] > 0 and rng.random() < o["eraser"]:
+        for _ in range(int(rng.integers(1, 3))):
+            w, h = rng.uniform(*o["eraser_size"], size=2)
+            x0, y0 = rng.uniform(0, W - w), rng.uniform(0, H - h)
+            erasers.append((int(x0), int(y0), int(x0 + w), int(y0 + h)))
     return dict(H=H, W=W, min_disp=dmin, max_disp=dmax, layers=layers, photo=photo,
-                texture_source=lib.source)
+                erasers=erasers, texture_source=lib.source, profile=o["profile"])
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -156,12 +262,15 @@ def support_mask(sup, x, y):
     """Boolean coverage of a support at points (x, y) (broadcastable arrays)."""
     if sup is None:
         return np.ones(np.broadcast(x, y).shape, dtype=bool)
-    if sup["type"] == "ellipse":
+    if sup["type"] in ("ellipse", "ring"):
         c, s = np.cos(sup["th"]), np.sin(sup["th"])
         dx, dy = x - sup["cx"], y - sup["cy"]
         u = (c * dx + s * dy) / sup["rx"]
         v = (-s * dx + c * dy) / sup["ry"]
-        return u * u + v * v <= 1.0
+        q = u * u + v * v
+        if sup["type"] == "ring":
+            return (q <= 1.0) & (q >= sup["inner"] ** 2)
+        return q <= 1.0
     px, py = sup["px"], sup["py"]
     inside = np.zeros(np.broadcast(x, y).shape, dtype=bool)
     n = len(px)
@@ -252,6 +361,11 @@ def _photometric(img, p):
     img = np.clip(img, 0, 255) / 255.0
     img = img ** p["gamma"]
     img = img * p["gain"][None, None, :] * 255.0 + p["bias"]
+    if "ramp" in p:  # x', y' in [-1, 1] across the view
+        H, W = img.shape[:2]
+        xs = np.linspace(-1, 1, W)[None, :]
+        ys = np.linspace(-1, 1, H)[:, None]
+        img = img * (1.0 + p["ramp"][0] * xs + p["ramp"][1] * ys)[:, :, None]
     img = _blur(img, p["blur"])
     if p["noise"] > 0:
         g = np.random.Generator(np.random.PCG64(p["noise_seed"]))
@@ -287,6 +401,18 @@ def render(scene):
         left = _photometric(left, scene["photo"][0])
         right = _photometric(right, scene["photo"][1])
     nocc = nonocc_mask(scene, zl, idl)
+    erasers = scene.get("erasers") or []
+    if erasers:
+        # RAFT-Stereo's eraser: patches of the right view replaced by its mean colour. The
+        # disparity stays the ground truth; a left pixel whose match lies in a patch is
+        # occluded (not visible in the right view).
+        mean = right.reshape(-1, 3).mean(axis=0)
+        H, W = zl.shape
+        xr = np.arange(W)[None, :] - zl
+        yy = np.arange(H)[:, None]
+        for x0, y0, x1, y1 in erasers:
+            right[y0:y1, x0:x1] = mean
+            nocc &= ~((xr >= x0 - 0.5) & (xr < x1 - 0.5) & (yy >= y0) & (yy < y1))
     return dict(left=np.clip(left, 0, 255).astype(np.float32),
                 right=np.clip(right, 0, 255).astype(np.float32),
                 disp=zl.astype(np.float32), nocc=nocc, ids=idl)

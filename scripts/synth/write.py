@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from .io import write_pfm, write_png
-from .scene import DEFAULTS, render, sample_scene
+from .scene import DEFAULTS, options, render, sample_scene
 
 SPLIT = "trainingF"
 
@@ -60,7 +60,7 @@ def write_dataset(out, count, seed, width=256, height=192, start=0, quiet=False,
             print("%d/%d scenes (%.1f s)" % (i - start + 1, count, time.time() - t0), flush=True)
     meta = dict(generator="scripts.synth", seed=seed, start=start, count=count,
                 params={k: (list(v) if isinstance(v, tuple) else v)
-                        for k, v in dict(DEFAULTS, **cfg).items()},
+                        for k, v in options(cfg).items()},
                 texture_source=source, layout="middlebury:" + SPLIT)
     with open(os.path.join(out, "synth.json"), "w") as f:
         json.dump(meta, f, indent=1, sort_keys=True)
@@ -84,12 +84,13 @@ def main(argv=None):
                     help="largest disparity (default 64 * width / 256)")
     ap.add_argument("--no-photometric", action="store_true")
     ap.add_argument("--procedural-only", action="store_true")
+    ap.add_argument("--profile", default="v1", help="scene profile (scene.PROFILES: v1, v2)")
     a = ap.parse_args(argv)
     W, H = parse_size(a.size)
     md = a.max_disp if a.max_disp is not None else 64.0 * W / 256.0
     root = write_dataset(a.out, a.count, a.seed, width=W, height=H, start=a.start,
                          max_disp=md, photometric=not a.no_photometric,
-                         use_photos=not a.procedural_only)
+                         use_photos=not a.procedural_only, profile=a.profile)
     print("wrote %d scenes to %s" % (a.count, root))
 
 

@@ -192,3 +192,110 @@ def test_stream_batches_deterministic_and_resumable():
 def test_procedural_only():
     r = generate(1, 0, use_photos=False, **SMALL)
     assert r["left"].std() > 5
+
+
+# ----------------------------------------------------------------------------- profile v2
+V2 = dict(SMALL, profile="v2")
+
+
+def test_v1_is_the_default_profile():
+    a = generate(3, 2, **SMALL)
+    b = generate(3, 2, profile="v1", **SMALL)
+    for k in ("left", "right", "disp", "nocc"):
+        assert np.array_equal(a[k], b[k]), k
+    with pytest.raises(ValueError):
+        sample_scene(3, 0, profile="nope", **SMALL)
+
+
+def test_v2_deterministic_and_richer():
+    a = generate(5, 3, **V2)
+    b = generate(5, 3, **V2)
+    for k in ("left", "right", "disp", "nocc"):
+        assert np.array_equal(a[k], b[k]), k
+    kinds = {}
+    n1 = n2 = 0
+    for i in range(40):
+        s1 = sample_scene(8, i, **SMALL)
+        s2 = sample_scene(8, i, **V2)
+        n1 += len(s1["layers"])
+        n2 += len(s2["layers"])
+        for L in s2["layers"]:
+            kinds[L["kind"]] = kinds.get(L["kind"], 0) + 1
+    assert n2 > 1.3 * n1  # more objects per scene
+    assert kinds.get("thin", 0) > 0 and kinds.get("ring", 0) > 0, kinds
+
+
+def test_ring_support():
+    x, y = np.meshgrid(np.arange(60.0), np.arange(60.0))
+    m = support_mask(dict(type="ring", cx=30, cy=30, rx=20, ry=20, th=0.0, inner=0.5), x, y)
+    assert not m[30, 30] and not m[30, 39] and m[30, 45] and m[30, 11] and not m[30, 51]
+
+
+def test_thin_objects_are_thin():
+    """A thin object covers a long, 0.6..3 px wide strip: at most ~3 px across its axis."""
+    for i in range(40):
+        sc = sample_scene(21, i, **V2)
+        thin = [L for L in sc["layers"] if L["kind"] == "thin"]
+        if thin:
+            break
+    sup = thin[0]["support"]
+    px, py = sup["px"], sup["py"]
+    sides = np.hypot(np.diff(np.r_[px, px[0]]), np.diff(np.r_[py, py[0]]))
+    assert sides.min() <= 3.0 + 1e-6 and sides.max() > 10 * sides.min()
+
+
+def test_v2_gt_warp_still_consistent():
+    """The v2 photometric changes are per view (asymmetric) but the geometry is exact: after a
+    per-image affine intensity fit, the GT warp matches on non-occluded pixels."""
+    for i in range(3):
+        r = generate(4, i, **V2)
+        nocc = r["nocc"]
+        w = warp_right_to_left(r["right"], r["disp"])[nocc].ravel()
+        l = r["left"][nocc].ravel()
+        A = np.stack([w, np.ones_like(w)], 1)
+        coef, *_ = np.linalg.lstsq(A, l, rcond=None)
+        assert np.corrcoef(w, l)[0, 1] > 0.75
+
+
+def test_eraser_right_view_only():
+    """Eraser patches change only the right view: flat mean-colour rectangles; the left view,
+    the disparity and the non-occluded pixels outside the patches' matches are untouched."""
+    for i in range(30):
+        sc = sample_scene(6, i, **V2)
+        if sc["erasers"]:
+            break
+    assert sc["erasers"]
+    r = render(sc)
+    r0 = render(dict(sc, erasers=[]))
+    assert np.array_equal(r["left"], r0["left"]) and np.array_equal(r["disp"], r0["disp"])
+    x0, y0, x1, y1 = sc["erasers"][0]
+    patch = r["right"][y0:y1, x0:x1]
+    assert (patch == patch[0, 0]).all()
+    assert not np.array_equal(r["right"], r0["right"])
+    # the erased matches are occluded, nothing else changed
+    assert (r["nocc"] <= r0["nocc"]).all()
+    xr = np.arange(r["disp"].shape[1])[None, :] - r["disp"]
+    lost = r0["nocc"] & ~r["nocc"]
+    if lost.any():
+        ys, xs = np.nonzero(lost)
+        assert all(any(a - 0.5 <= xr[y, x] < b - 0.5 and c <= y < d for a, c, b, d in
+                       sc["erasers"]) for y, x in zip(ys, xs))
+
+
+def test_heldout_seed_differs_from_training_stream():
+    from scripts.synth.dataset import SynthStream
+    train = SynthStream(seed=0, batch=2, **V2).batch_at(0)[0]
+    held = generate(2000001, 0, **V2)["left"]
+    assert not np.array_equal(train[0].numpy().transpose(1, 2, 0), np.round(held))
+
+
+def test_writer_profile(tmp_path):
+    import json
+    out = tmp_path / "v2"
+    write_main(["--out", str(out), "--count", "1", "--seed", "9", "--size", "96x64",
+                "--profile", "v2"])
+    meta = json.loads((out / "synth.json").read_text())
+    assert meta["params"]["profile"] == "v2" and meta["params"]["eraser"] > 0
+    ref = generate(9, 0, width=96, height=64, max_disp=24.0, profile="v2")
+    l = sio.read_png(str(out / SPLIT / scene_name(0) / "im1.png"))
+    assert np.array_equal(l, np.round(ref["right"]).astype(np.uint8))

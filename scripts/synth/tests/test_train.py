@@ -136,3 +136,53 @@ def test_disparity_input_boost_scales_only_the_d_weights():
     assert torch.allclose(d[:, 1:], torch.full_like(d[:, 1:], -0.01))
     assert torch.allclose(delta("dit1.dec_head.weight"), torch.full_like(
         before["dit1.dec_head.weight"], -0.01))
+
+
+def test_curve_csv_and_small_checkpoint_resume(tmp_path):
+    """--curve-every writes curve.csv rows (losses, held-out and Motorcycle metrics); every
+    checkpoint also writes a small one (f16 weights, bf16 second moments) that --resume-from
+    continues from on a fresh folder, dropping curve rows past its step."""
+    import csv
+    out = str(tmp_path / "run")
+    args = TINY[:-2] + ["--final-eval", "0", "--eval-iters", "1,1", "--curve-every", "2",
+                        "--curve-heldout", "2000001:1", "--data-profile", "v2",
+                        "--stage1-fraction", "1.0", "--budget-minutes", "5"]
+    train.main(["--out", out, "--max-steps", "4", "--ckpt-minutes", "100"] + args)
+    with open(os.path.join(out, "curve.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [2, 4]
+    assert list(rows[0]) == train.CURVE_COLUMNS
+    for r in rows:
+        assert float(r["loss_total"]) > 0 and r["loss_tfm1"] == ""  # phase 1: no TFM loss
+        assert float(r["heldout_final_epe"]) > 0 and float(r["moto_final_epe"]) > 0
+        assert 0 <= float(r["moto_s2prior_bad2"]) <= 100 and float(r["peak_rss_gb"]) > 0
+    small = os.path.join(out, "ckpt-small.pt")
+    full = os.path.join(out, "ckpt.pt")
+    assert os.path.getsize(small) < 0.6 * os.path.getsize(full)
+    ck = torch.load(small, weights_only=False)
+    assert ck["format"] == train.SMALL_FORMAT and ck["state"]["step"] == 4
+    assert all(v.dtype == torch.float16 for v in ck["ema"]["state"].values()
+               if v.dtype.is_floating_point)
+    assert all("exp_avg" not in s and s["exp_avg_sq"].dtype == torch.bfloat16
+               for s in ck["optimizer"]["state"].values())
+    # a fresh folder holding only the curve, with a row past the checkpoint (lost work)
+    out2 = str(tmp_path / "fresh")
+    os.makedirs(out2)
+    with open(os.path.join(out, "curve.csv")) as f, \
+            open(os.path.join(out2, "curve.csv"), "w") as g:
+        text = f.read()
+        g.write(text + text.splitlines()[-1].replace("4,", "6,", 1) + "\n")
+    train.main(["--out", out2, "--resume-from", small, "--max-steps", "6",
+                "--ckpt-minutes", "100"] + args)
+    log = read_log(out2)
+    assert log[0]["event"] == "resume" and log[0]["step"] == 4 and log[0]["small"]
+    with open(os.path.join(out2, "curve.csv")) as f:
+        steps = [int(r["step"]) for r in csv.DictReader(f)]
+    assert steps == [2, 4, 6]
+    # the resumed run's loss at step 5 is close to the uninterrupted one's (f16 weights,
+    # zeroed first moments)
+    ref = str(tmp_path / "ref")
+    train.main(["--out", ref, "--max-steps", "6", "--ckpt-minutes", "100"] + args)
+    a = {e["step"]: e["loss"]["total"] for e in read_log(ref) if "loss" in e}
+    b = {e["step"]: e["loss"]["total"] for e in log if "loss" in e}
+    assert b[5] == pytest.approx(a[5], rel=0.02)
