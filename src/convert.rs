@@ -79,6 +79,8 @@ pub fn read_checkpoint(path: &Path) -> Result<Vec<(String, Tensor)>> {
     }
     let is_safetensors = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("safetensors"));
     if is_safetensors {
+        // Our header check names the tensor that is wrong; candle's loader only says that one is.
+        crate::manifest::read_safetensors_header(path)?;
         let map = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
             .with_context(|| format!("{}: not a readable safetensors file", path.display()))?;
         return Ok(map.into_iter().collect());
@@ -89,15 +91,7 @@ pub fn read_checkpoint(path: &Path) -> Result<Vec<(String, Tensor)>> {
     if &magic != b"PK\x03\x04" {
         bail!("{}: not a PyTorch checkpoint (expected the zip format written by torch.save)", path.display());
     }
-    // Nested dicts are tried first: asking for an absent key fails quietly.
-    for key in [Some("state_dict"), Some("model"), None] {
-        if let Ok(tensors) = candle_core::pickle::read_all_with_key(path, key) {
-            if !tensors.is_empty() {
-                return Ok(tensors);
-            }
-        }
-    }
-    bail!("{}: no tensors found (looked at the top level and under \"state_dict\" and \"model\")", path.display())
+    crate::pth::read_pth(path)
 }
 
 /// What `convert` produced or found.

@@ -1,7 +1,7 @@
 //! `stereoflow info`: what a file or a dataset folder holds.
 
 use crate::datasets::{self, DatasetKind, DatasetSpec};
-use crate::io::{self, image_file::image_size};
+use crate::io;
 use anyhow::{bail, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -10,7 +10,8 @@ use std::path::Path;
 fn describe_safetensors(path: &Path) -> Result<String> {
     let h = crate::manifest::read_safetensors_header(path)?;
     let mut out = String::new();
-    let params: usize = h.tensors.values().map(|(_, s)| s.iter().product::<usize>()).sum();
+    // The header check bounds every tensor by the file's size, so these sums cannot overflow.
+    let params: u64 = h.tensors.values().map(|(_, s)| crate::io::limits::checked_product(s).unwrap_or(u64::MAX)).fold(0, u64::saturating_add);
     let mut dtypes: BTreeMap<&str, usize> = BTreeMap::new();
     for (d, _) in h.tensors.values() {
         *dtypes.entry(d.as_str()).or_default() += 1;
@@ -81,6 +82,12 @@ fn describe_dataset(path: &Path, kind: Option<DatasetKind>, spec: &DatasetSpec) 
     }
 }
 
+/// Decodes the whole image, so a truncated or corrupt file is reported, not only its header.
+fn describe_image(path: &Path) -> Result<String> {
+    let img = io::image_file::decode_image(path)?;
+    Ok(format!("{}: image {}x{}, {:?}\n", path.display(), img.width(), img.height(), img.color()))
+}
+
 pub fn describe(path: &Path, dataset: &Option<String>, spec: &DatasetSpec) -> Result<String> {
     if path.is_dir() {
         let kind = dataset.as_deref().map(DatasetKind::parse).transpose()?;
@@ -95,14 +102,8 @@ pub fn describe(path: &Path, dataset: &Option<String>, spec: &DatasetSpec) -> Re
         "pfm" | "exr" | "npy" => describe_disparity(path),
         "png" => match io::read_disparity(path) {
             Ok(_) => describe_disparity(path),
-            Err(_) => {
-                let (w, h) = image_size(path)?;
-                Ok(format!("{}: image {w}x{h}\n", path.display()))
-            }
+            Err(_) => describe_image(path),
         },
-        _ => {
-            let (w, h) = image_size(path)?;
-            Ok(format!("{}: image {w}x{h}\n", path.display()))
-        }
+        _ => describe_image(path),
     }
 }

@@ -8,13 +8,12 @@ use std::io::Read;
 use std::path::Path;
 
 /// (name, config JSON, manifest JSON) of every shipped config.
-const SHIPPED: [(&str, &str, &str); 6] = [
+const SHIPPED: [(&str, &str, &str); 5] = [
     ("stereoflow-l", include_str!("../weights-spec/configs/stereoflow-l.json"), include_str!("../weights-spec/manifests/stereoflow-l.json")),
     ("stereoflow-b", include_str!("../weights-spec/configs/stereoflow-b.json"), include_str!("../weights-spec/manifests/stereoflow-b.json")),
     ("stereoflow-s", include_str!("../weights-spec/configs/stereoflow-s.json"), include_str!("../weights-spec/manifests/stereoflow-s.json")),
     ("stereoflow-tiny", include_str!("../weights-spec/configs/stereoflow-tiny.json"), include_str!("../weights-spec/manifests/stereoflow-tiny.json")),
     ("stereoflow-tiny-vit", include_str!("../weights-spec/configs/stereoflow-tiny-vit.json"), include_str!("../weights-spec/manifests/stereoflow-tiny-vit.json")),
-    ("stereoflow-cpu", include_str!("../weights-spec/configs/stereoflow-cpu.json"), include_str!("../weights-spec/manifests/stereoflow-cpu.json")),
 ];
 
 pub fn config_names() -> Vec<&'static str> {
@@ -198,7 +197,20 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
             .collect::<Option<_>>()
             .with_context(bad)?;
         let offsets = v.get("data_offsets").and_then(|o| o.as_array()).with_context(bad)?;
-        let end = offsets.get(1).and_then(|e| e.as_u64()).with_context(bad)?;
+        let (start, end) = match offsets.as_slice() {
+            [s, e] => (s.as_u64().with_context(bad)?, e.as_u64().with_context(bad)?),
+            _ => bail!("{}: tensor {name:?} has a malformed entry (data_offsets is not [start, end])", file),
+        };
+        if start > end {
+            bail!("{}: tensor {name:?} has data_offsets [{start}, {end}] (start after end)", file);
+        }
+        // The stored bytes must be exactly what the dtype and shape need.
+        let elem = dtype_bytes(&dtype).with_context(|| format!("{}: tensor {name:?} has an unknown dtype {dtype:?}", file))?;
+        let needed = crate::io::limits::checked_product(&shape).and_then(|n| n.checked_mul(elem));
+        if needed != Some(end - start) {
+            let needed = needed.map(|n| n.to_string()).unwrap_or_else(|| "more than 2^64".into());
+            bail!("{}: tensor {name:?} is {dtype} of shape {shape:?} ({needed} bytes) but its data_offsets span {} bytes", file, end - start);
+        }
         end_max = end_max.max(end);
         tensors.insert(name.clone(), (dtype, shape));
     }
@@ -210,6 +222,17 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
         );
     }
     Ok(SafetensorsHeader { tensors, metadata, data_bytes: end_max })
+}
+
+/// Bytes per element of a safetensors dtype name.
+fn dtype_bytes(dtype: &str) -> Option<u64> {
+    Some(match dtype {
+        "BOOL" | "U8" | "I8" | "F8_E4M3" | "F8_E5M2" | "F8_E8M0" => 1,
+        "U16" | "I16" | "F16" | "BF16" => 2,
+        "U32" | "I32" | "F32" => 4,
+        "U64" | "I64" | "F64" => 8,
+        _ => return None,
+    })
 }
 
 /// Reads the config stored in a converted safetensors file and checks its

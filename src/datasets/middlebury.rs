@@ -103,7 +103,12 @@ impl Calib {
     }
 
     /// The disparity range bound (ndisp), required for the SDK's clamping.
+    /// It must be a positive finite number: the SDK clamps predictions to [0, ndisp].
     pub fn ndisp(&self) -> Result<f64> {
-        self.number("ndisp")?.context("no ndisp entry")
+        let n = self.number("ndisp")?.context("no ndisp entry")?;
+        if !(n.is_finite() && n > 0.0) {
+            bail!("ndisp = {n} is not a positive number of disparities");
+        }
+        Ok(n)
     }
 }

@@ -2,6 +2,7 @@
 
 use super::atomic::write_atomic;
 use super::disparity::DisparityMap;
+use super::limits::check_pixels;
 use anyhow::{bail, Context, Result};
 use exr::prelude::*;
 use std::path::Path;
@@ -25,7 +26,44 @@ pub fn write_exr(path: &Path, map: &DisparityMap) -> Result<()> {
     })
 }
 
+/// Largest decoded size of all channels of a file (the reader decodes every
+/// channel before picking one).
+const MAX_DECODED_BYTES: u64 = 4 << 30;
+
+/// Most bytes a compressed chunk can expand to per byte stored: deflate's
+/// bound is about 1032, the other codecs' lower; the margin covers headers.
+const MAX_EXPANSION: u64 = 2048;
+
+/// Checks the sizes the headers claim before any pixel is decoded, so a
+/// small file that claims a huge image is refused instead of allocated.
+fn check_claimed_size(path: &Path) -> Result<()> {
+    let file_len = std::fs::metadata(path).with_context(|| format!("{}: cannot read", path.display()))?.len();
+    let meta = exr::meta::MetaData::read_from_file(path, false)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("{}: not a readable OpenEXR file", path.display()))?;
+    let what = path.display().to_string();
+    let mut decoded = 0u64;
+    for header in meta.headers.iter() {
+        let (w, h) = (header.layer_size.width() as u64, header.layer_size.height() as u64);
+        check_pixels(w, h, &what)?;
+        let bytes = (w * h).saturating_mul(header.channels.bytes_per_pixel as u64);
+        let holds = match header.compression {
+            exr::compression::Compression::Uncompressed => file_len,
+            _ => file_len.saturating_mul(MAX_EXPANSION),
+        };
+        if bytes > holds {
+            bail!("{what}: claims {w}x{h} pixels ({bytes} bytes of samples), more than a {file_len}-byte file can hold");
+        }
+        decoded = decoded.saturating_add(bytes);
+    }
+    if decoded > MAX_DECODED_BYTES {
+        bail!("{what}: its channels would decode to {decoded} bytes, more than this tool accepts ({MAX_DECODED_BYTES})");
+    }
+    Ok(())
+}
+
 pub fn read_exr(path: &Path) -> Result<DisparityMap> {
+    check_claimed_size(path)?;
     let image = read()
         .no_deep_data()
         .largest_resolution_level()

@@ -1,6 +1,7 @@
 //! Input images: PNG or JPEG, 8 or 16 bit, gray or RGB(A), as RGB f32 in 0..255.
 
 use anyhow::{bail, Context, Result};
+use super::limits::{check_pixels, MAX_SIDE};
 use std::path::Path;
 
 /// Interleaved RGB, rows top to bottom, values 0..255 (16-bit input is scaled by 1/257).
@@ -11,21 +12,42 @@ pub struct RgbImage {
     pub data: Vec<f32>,
 }
 
-/// Reads an image; gray is replicated to three channels and alpha dropped.
-pub fn read_rgb(path: &Path) -> Result<RgbImage> {
+/// Opens an image file with the tool's size limits set, the format guessed from its bytes.
+fn open_limited(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
     if !path.exists() {
         bail!("{}: file not found", path.display());
     }
-    let reader = image::ImageReader::open(path)
+    let mut reader = image::ImageReader::open(path)
         .with_context(|| format!("{}: cannot open", path.display()))?
         .with_guessed_format()
         .with_context(|| format!("{}: cannot read", path.display()))?;
     if reader.format().is_none() {
         bail!("{}: unreadable image format (expected PNG or JPEG)", path.display());
     }
-    let img = reader
-        .decode()
-        .with_context(|| format!("{}: corrupt or unsupported image", path.display()))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_SIDE as u32);
+    limits.max_image_height = Some(MAX_SIDE as u32);
+    limits.max_alloc = Some(MAX_DECODED_BYTES);
+    reader.limits(limits);
+    Ok(reader)
+}
+
+/// Largest decoded image buffer (a 16-bit RGBA image of 2^27 pixels).
+const MAX_DECODED_BYTES: u64 = 1 << 30;
+
+/// Decodes an image after checking the size its header claims: PNG, JPEG,
+/// any bit depth; a truncated or corrupt file is an error naming it.
+pub fn decode_image(path: &Path) -> Result<image::DynamicImage> {
+    let (w, h) = open_limited(path)?
+        .into_dimensions()
+        .with_context(|| format!("{}: unreadable image header", path.display()))?;
+    check_pixels(w as u64, h as u64, &path.display().to_string())?;
+    open_limited(path)?.decode().with_context(|| format!("{}: corrupt or unsupported image", path.display()))
+}
+
+/// Reads an image; gray is replicated to three channels and alpha dropped.
+pub fn read_rgb(path: &Path) -> Result<RgbImage> {
+    let img = decode_image(path)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     // Exact integer conversions: 8-bit values as they are, deeper ones / 257.
     let data = if img.color().bytes_per_pixel() / img.color().channel_count() == 1 {
@@ -38,15 +60,10 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
 
 /// Image size from the file header only (cheap: no pixel decoding).
 pub fn image_size(path: &Path) -> Result<(usize, usize)> {
-    if !path.exists() {
-        bail!("{}: file not found", path.display());
-    }
-    let (w, h) = image::ImageReader::open(path)
-        .with_context(|| format!("{}: cannot open", path.display()))?
-        .with_guessed_format()
-        .with_context(|| format!("{}: cannot read", path.display()))?
+    let (w, h) = open_limited(path)?
         .into_dimensions()
         .with_context(|| format!("{}: unreadable image header", path.display()))?;
+    check_pixels(w as u64, h as u64, &path.display().to_string())?;
     Ok((w as usize, h as usize))
 }
 

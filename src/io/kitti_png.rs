@@ -2,18 +2,13 @@
 
 use super::atomic::write_atomic;
 use super::disparity::DisparityMap;
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use image::{DynamicImage, ImageEncoder};
 use std::path::Path;
 
 /// Reads a KITTI-style 16-bit disparity PNG; invalid pixels become +inf.
 pub fn read_kitti_png(path: &Path) -> Result<DisparityMap> {
-    let img = image::ImageReader::open(path)
-        .with_context(|| format!("{}: cannot open", path.display()))?
-        .with_guessed_format()
-        .with_context(|| format!("{}: cannot read", path.display()))?
-        .decode()
-        .with_context(|| format!("{}: not a readable PNG", path.display()))?;
+    let img = super::image_file::decode_image(path)?;
     let gray = match img {
         DynamicImage::ImageLuma16(g) => g,
         other => bail!(

@@ -3,7 +3,6 @@
 use super::atomic::write_atomic;
 use super::disparity::DisparityMap;
 use anyhow::{bail, Context, Result};
-use std::io::Write;
 use std::path::Path;
 
 const MAGIC: &[u8] = b"\x93NUMPY";
@@ -93,6 +92,7 @@ pub fn parse_npy(bytes: &[u8]) -> Result<DisparityMap> {
     };
     let data = &bytes[start + header_len..];
     let needed = h.checked_mul(w).and_then(|n| n.checked_mul(size)).context("shape overflows")?;
+    super::limits::check_pixels(w as u64, h as u64, "shape")?;
     if data.len() < needed {
         bail!("truncated: shape ({h}, {w}) needs {needed} bytes of data, found {}", data.len());
     }

@@ -4,7 +4,6 @@
 use super::atomic::write_atomic;
 use super::disparity::DisparityMap;
 use anyhow::{bail, Context, Result};
-use std::io::Write;
 use std::path::Path;
 
 /// Reads a PFM file. For a three-channel `PF` file the first channel is kept.
@@ -53,9 +52,7 @@ pub fn parse_pfm(bytes: &[u8]) -> Result<DisparityMap> {
     let width: usize = tokens[1].parse().with_context(|| format!("bad width {:?}", tokens[1]))?;
     let height: usize = tokens[2].parse().with_context(|| format!("bad height {:?}", tokens[2]))?;
     let scale: f64 = tokens[3].parse().with_context(|| format!("bad scale {:?}", tokens[3]))?;
-    if width == 0 || height == 0 {
-        bail!("empty image ({width}x{height})");
-    }
+    super::limits::check_pixels(width as u64, height as u64, "header")?;
     if scale == 0.0 || !scale.is_finite() {
         bail!("scale must be non-zero, found {scale}");
     }
