@@ -2,7 +2,6 @@
 
 use crate::datasets::{DatasetKind, DatasetSpec};
 use crate::eval::{self, EvalJob};
-use crate::io::atomic::write_bytes_atomic;
 use crate::{info, report};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -117,6 +116,10 @@ pub struct EngineArgs {
     /// Skip StereoDiT_1/4 only: the stage-2 prior of the full cascade (ablation).
     #[arg(long)]
     pub no_final_dit: bool,
+    /// Memory a pair may use (e.g. 8G, 512M); a pair whose estimated peak is larger is
+    /// refused before model work (default: the memory available when the run starts).
+    #[arg(long, value_name = "SIZE")]
+    pub max_memory: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -146,6 +149,10 @@ pub struct InferArgs {
     /// Run only part K of N of the pairs.
     #[arg(long, value_name = "K/N")]
     pub shard: Option<String>,
+    /// Run the model on the pair resized by S (0 < S <= 1), for large images; the disparity
+    /// is scaled by 1/S and resized back, so every output still aligns with the input.
+    #[arg(long, default_value_t = 1.0, value_name = "S")]
+    pub scale: f64,
     /// Colour map range (default: 2nd-98th percentile of each map).
     #[arg(long, value_name = "D")]
     pub vmin: Option<f32>,
@@ -178,122 +185,68 @@ fn parse_iters(s: &str) -> Result<[usize; 2]> {
 }
 
 
-fn build_engine(args: &EngineArgs) -> Result<crate::infer::Engine> {
-    use crate::infer::{Ablation, Engine, NoiseSource};
-    let device = parse_device(&args.device)?;
-    // Without --weights, the shipped default model built into the binary.
-    let weights = match &args.weights {
-        Some(p) => crate::infer::WeightsSource::File(p.clone()),
-        None => crate::infer::WeightsSource::BuiltIn,
-    };
-    let noise = match &args.noise {
-        Some(p) => NoiseSource::File(p.clone()),
-        None => NoiseSource::Seed(args.seed),
-    };
-    let mut engine = Engine::load(&weights, device, noise, args.max_disp)?;
-    if let Some(s) = &args.iters {
-        engine.opts.iters = parse_iters(s)?;
+fn engine_spec(args: &EngineArgs) -> Result<crate::infer::EngineSpec> {
+    use crate::infer::{Ablation, EngineSpec, NoiseSource, WeightsSource};
+    if args.steps == Some(0) {
+        bail!("--steps must be at least 1");
     }
-    if let Some(n) = args.steps {
-        if n == 0 {
-            bail!("--steps must be at least 1");
-        }
-        engine.opts.steps = n;
-    }
-    engine.ablation = Ablation { no_dit: args.no_dit, stage1_only: args.stage1_only, no_final_dit: args.no_final_dit };
-    Ok(engine)
+    Ok(EngineSpec {
+        // Without --weights, the shipped default model built into the binary.
+        weights: args.weights.clone().map_or(WeightsSource::BuiltIn, WeightsSource::File),
+        device: parse_device(&args.device)?,
+        noise: args.noise.clone().map_or(NoiseSource::Seed(args.seed), NoiseSource::File),
+        max_disp: args.max_disp,
+        iters: args.iters.as_deref().map(parse_iters).transpose()?,
+        steps: args.steps,
+        ablation: Ablation { no_dit: args.no_dit, stage1_only: args.stage1_only, no_final_dit: args.no_final_dit },
+    })
 }
 
 fn run_infer(args: &InferArgs, quiet: bool) -> Result<()> {
-    use crate::infer::{self, Pair, StageTimes};
-    use crate::io::{disparity::ColorRange, DispFormat};
+    use crate::infer::{InferJob, PairSource};
     let batch = args.list.is_some() || args.data.dataset.is_some() || args.data.left.is_some();
-    let mut pairs: Vec<Pair> = match (args.pair.as_slice(), batch) {
-        ([l, r], false) => {
-            let id = l.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "disparity".into());
-            vec![Pair { id, left: l.clone(), right: r.clone() }]
-        }
+    let source = match (args.pair.as_slice(), batch) {
+        ([l, r], false) => PairSource::One { left: l.clone(), right: r.clone() },
         ([], true) => {
             if let Some(list) = &args.list {
-                infer::pairs_from_list(list)?
-            } else if args.data.dataset.is_some() {
-                let kind = DatasetKind::parse(args.data.dataset.as_deref().unwrap())?;
-                infer::pairs_from_dataset(kind, &args.data.spec())?
+                PairSource::List(list.clone())
+            } else if let Some(name) = &args.data.dataset {
+                PairSource::Dataset(DatasetKind::parse(name)?, args.data.spec())
             } else {
                 if args.data.right.is_none() {
                     bail!("--left needs --right");
                 }
-                infer::pairs_from_dataset(DatasetKind::Folder, &args.data.spec())?
+                PairSource::Dataset(DatasetKind::Folder, args.data.spec())
             }
         }
         ([_], _) => bail!("give both a left and a right image"),
         (_, true) => bail!("give either one pair (LEFT RIGHT) or a batch (--left/--right, --list, --dataset), not both"),
         _ => bail!("nothing to do: give LEFT RIGHT, or --left/--right globs, --list FILE or --dataset NAME --root DIR"),
     };
-    if let Some(s) = &args.shard {
-        let (k, n) = parse_shard(s)?;
-        pairs = pairs.into_iter().enumerate().filter(|(i, _)| i % n == k).map(|(_, p)| p).collect();
-    }
-    // Output targets: an exact file for one pair with an extension, else a folder.
-    let mut formats = args.format.as_deref().map(crate::io::disparity::parse_format_list).transpose()?;
-    let exact_file = match &args.output {
-        Some(o) if !batch && !o.is_dir() && o.extension().is_some() => {
-            let ext = o.extension().unwrap().to_string_lossy().to_ascii_lowercase();
-            let f = match ext.as_str() {
-                "pfm" => DispFormat::Pfm,
-                "exr" => DispFormat::Exr,
-                "npy" => DispFormat::Npy,
-                "png" => DispFormat::Png16,
-                other => bail!("-o {}: unknown extension .{other} (pfm, exr, npy, png)", o.display()),
-            };
-            match &formats {
-                Some(fs) if fs.as_slice() != [f] => bail!("-o {} names one {} file but --format asks for {}", o.display(), f.name(), fs.iter().map(|f| f.name()).collect::<Vec<_>>().join(",")),
-                _ => formats = Some(vec![f]),
-            }
-            Some(o.clone())
-        }
-        _ => None,
+    let job = InferJob {
+        source,
+        output: args.output.clone(),
+        formats: args.format.as_deref().map(crate::io::disparity::parse_format_list).transpose()?,
+        engine: engine_spec(&args.engine)?,
+        skip_existing: args.skip_existing,
+        shard: args.shard.as_deref().map(parse_shard).transpose()?,
+        color: crate::io::disparity::ColorRange { vmin: args.vmin, vmax: args.vmax },
+        scale: parse_scale(args.scale)?,
+        max_memory: args.engine.max_memory.as_deref().map(crate::memory::parse_size).transpose()?,
+        progress: !quiet,
     };
-    let formats = formats.unwrap_or_else(|| vec![DispFormat::Pfm, DispFormat::Exr]);
-    let out_dir = match (&exact_file, &args.output) {
-        (Some(f), _) => f.parent().filter(|p| !p.as_os_str().is_empty()).map(PathBuf::from).unwrap_or_else(|| PathBuf::from(".")),
-        (None, Some(d)) => d.clone(),
-        (None, None) if batch => bail!("a batch run needs -o DIR"),
-        (None, None) => PathBuf::from("."),
-    };
-    infer::check_writable(&out_dir)?;
-    let targets = |p: &Pair| -> Vec<(DispFormat, PathBuf)> {
-        match &exact_file {
-            Some(f) => vec![(formats[0], f.clone())],
-            None => formats.iter().map(|&f| (f, infer::output_path(&out_dir, &p.id, f))).collect(),
-        }
-    };
-    if args.skip_existing {
-        pairs.retain(|p| !targets(p).iter().all(|(_, path)| path.is_file()));
-    }
-    let t_load = std::time::Instant::now();
-    let engine = build_engine(&args.engine)?;
-    let load_s = t_load.elapsed().as_secs_f64();
-    let range = ColorRange { vmin: args.vmin, vmax: args.vmax };
-    let bar = crate::progress::bar(pairs.len() as u64, "pairs", !quiet && pairs.len() > 1);
-    let mut times = StageTimes::default();
-    for p in &pairs {
-        let t = std::time::Instant::now();
-        let (l, r) = crate::io::read_pair(&p.left, &p.right)?;
-        times.read += t.elapsed().as_secs_f64();
-        let map = engine.predict(&l, &r, &mut times)?;
-        let t = std::time::Instant::now();
-        infer::write_outputs(&targets(p), &map, range)?;
-        times.write += t.elapsed().as_secs_f64();
-        times.pairs += 1;
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
+    let done = crate::infer::run(&job)?;
     if !quiet {
-        eprintln!("{} pair(s) written to {}", times.pairs, out_dir.display());
+        if done.stale_removed > 0 {
+            eprintln!("removed {} temporary file(s) left by an interrupted run", done.stale_removed);
+        }
+        eprintln!("{} pair(s) written to {}", done.times.pairs, done.out_dir.display());
     }
     if args.timings {
-        eprint!("weights load {load_s:.3} s\n{}", times.summary());
+        eprint!("weights load {:.3} s\n{}", done.load_s, done.times.summary());
+        if let Some(peak) = crate::memory::peak_rss() {
+            eprintln!("peak memory {:.1} MB (estimate for the largest pair {:.1} MB)", peak as f64 / 1e6, done.largest_estimate as f64 / 1e6);
+        }
     }
     Ok(())
 }
@@ -433,6 +386,13 @@ fn parse_thresholds(s: &str) -> Result<Vec<f32>> {
     Ok(v)
 }
 
+fn parse_scale(s: f64) -> Result<f64> {
+    if !(s > 0.0 && s <= 1.0) {
+        bail!("--scale {s}: expected a factor with 0 < S <= 1");
+    }
+    Ok(s)
+}
+
 fn parse_shard(s: &str) -> Result<(usize, usize)> {
     let (k, n) = s.split_once('/').with_context(|| format!("--shard {s:?}: expected K/N, e.g. 0/4"))?;
     let k: usize = k.trim().parse().with_context(|| format!("--shard {s:?}: K is not a number"))?;
@@ -451,15 +411,20 @@ fn run_eval(args: &EvalArgs, quiet: bool) -> Result<()> {
     if args.pred_dir.is_some() && args.engine.weights.is_some() {
         bail!("give either --pred-dir (stored predictions) or --weights (run the model), not both");
     }
+    if args.save_dir.is_some() && args.pred_dir.is_some() {
+        bail!("--save-dir keeps the model's predictions: it needs a model run, not --pred-dir");
+    }
     let engine = match &args.pred_dir {
-        None => Some(build_engine(&args.engine)?),
+        None => Some(engine_spec(&args.engine)?.load()?),
         Some(_) => None,
     };
+    let budget = crate::memory::Budget::new(args.engine.max_memory.as_deref().map(crate::memory::parse_size).transpose()?)?;
     if let Some(dir) = &args.save_dir {
-        crate::infer::check_writable(dir)?;
+        crate::infer::prepare_output_dir(dir)?;
     }
     let predict = |s: &crate::datasets::Sample| -> Result<crate::io::DisparityMap> {
-        let engine = engine.as_ref().expect("predictor only with an engine");
+        let engine = engine.as_ref().context("no model loaded")?;
+        budget.check(engine, crate::io::image_file::image_size(&s.left)?, &s.left)?;
         let (l, r) = crate::io::read_pair(&s.left, &s.right)?;
         engine.predict(&l, &r, &mut crate::infer::StageTimes::default())
     };
@@ -473,6 +438,7 @@ fn run_eval(args: &EvalArgs, quiet: bool) -> Result<()> {
         save_dir: args.save_dir.clone(),
         skip_missing: args.skip_missing,
         shard: args.shard.as_deref().map(parse_shard).transpose()?,
+        result_files: args.json.iter().chain(args.csv.iter()).cloned().collect(),
         progress: !quiet,
     };
     let result = eval::run(&job)?;
@@ -481,15 +447,8 @@ fn run_eval(args: &EvalArgs, quiet: bool) -> Result<()> {
             eprintln!("warning: skipped {id}: {why}");
         }
     }
-    if let Some(path) = &args.json {
-        let text = serde_json::to_string_pretty(&report::to_json(&result))? + "\n";
-        write_bytes_atomic(path, text.as_bytes())?;
-    }
-    if let Some(path) = &args.csv {
-        write_bytes_atomic(path, report::to_csv(&result).as_bytes())?;
-    }
-    print!("{}", report::to_table(&result));
-    Ok(())
+    eval::write_results(&result, args.json.as_deref(), args.csv.as_deref())?;
+    stdout(&report::to_table(&result))
 }
 
 fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {
@@ -502,18 +461,19 @@ fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {
     };
     let done = crate::convert::convert(&args.checkpoint, &args.output, &spec, &mapping, dtype)?;
     if !quiet {
-        println!(
-            "{}: {} tensors stored as {} ({:.2} MB), config {}",
+        let mut text = format!(
+            "{}: {} tensors stored as {} ({:.2} MB), config {}\n{}",
             args.output.display(),
             done.stored,
             args.dtype,
             done.bytes as f64 / 1e6,
-            spec.name
+            spec.name,
+            done.check.report(20)
         );
-        print!("{}", done.check.report(20));
         if done.dropped_by_map > 0 {
-            println!("{} tensors dropped by the mapping", done.dropped_by_map);
+            text += &format!("{} tensors dropped by the mapping\n", done.dropped_by_map);
         }
+        stdout(&text)?;
     }
     Ok(())
 }
@@ -531,16 +491,30 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => run_eval(a, cli.quiet),
         Command::Infer(a) => run_infer(a, cli.quiet),
         Command::Convert(a) => run_convert(a, cli.quiet),
-        Command::Info(a) => {
-            print!("{}", info::describe(&a.path, &a.data.dataset, &a.data.spec())?);
-            Ok(())
+        Command::Info(a) => stdout(&info::describe(&a.path, &a.data.dataset, &a.data.spec())?),
+    }
+}
+
+/// Prints to standard output. A closed pipe (`stereoflow eval ... | head`) ends the
+/// process as it ends other Unix tools, by SIGPIPE, quietly; any other failure
+/// (a full disk) is an error.
+fn stdout(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {
+            let _ = signal_hook::low_level::emulate_default_handler(signal_hook::consts::SIGPIPE);
+            std::process::exit(141)
         }
+        Err(e) => Err(anyhow::anyhow!("standard output: {e}")),
     }
 }
 
 /// Entry point of the binary: one-line errors and a non-zero exit.
 pub fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    crate::interrupt::install();
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

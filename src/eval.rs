@@ -4,6 +4,7 @@ use crate::datasets::{self, middlebury::Calib, DatasetKind, DatasetSpec, Sample}
 use crate::io::{self, image_file::image_size, DisparityMap};
 use crate::metrics::{self, kitti, middlebury as mb, Accum, InvalidPolicy, MetricSet, PixelRule, Pooling, Prepared, Protocol, Region};
 use crate::metrics::protocol::Validity;
+use crate::outputs::{self, OutputPlan};
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
@@ -66,13 +67,7 @@ pub fn find_prediction(pred_dir: &Path, sample: &Sample) -> Result<PathBuf> {
 }
 
 fn read_mask(path: &Path, size: (usize, usize)) -> Result<Vec<u8>> {
-    let img = image::ImageReader::open(path)
-        .with_context(|| format!("{}: cannot open", path.display()))?
-        .with_guessed_format()
-        .with_context(|| format!("{}: cannot read", path.display()))?
-        .decode()
-        .with_context(|| format!("{}: not a readable mask image", path.display()))?
-        .to_luma8();
+    let img = io::image_file::decode_image(path)?.to_luma8();
     let (w, h) = img.dimensions();
     if (w as usize, h as usize) != size {
         bail!("{}: mask is {w}x{h}, the ground truth is {}x{}", path.display(), size.0, size.1);
@@ -234,7 +229,23 @@ pub struct EvalJob<'a> {
     pub skip_missing: bool,
     /// (index, count): score only samples with position % count == index.
     pub shard: Option<(usize, usize)>,
+    /// Where the results will be written (JSON, CSV): checked before scoring starts.
+    pub result_files: Vec<PathBuf>,
     pub progress: bool,
+}
+
+/// Writes the JSON and CSV results together: both are in place, or neither is touched.
+pub fn write_results(report: &Report, json: Option<&Path>, csv: Option<&Path>) -> Result<()> {
+    let json_text = json.map(|_| serde_json::to_string_pretty(&crate::report::to_json(report)).map(|t| t + "\n")).transpose()?;
+    let csv_text = csv.map(|_| crate::report::to_csv(report));
+    let mut files: Vec<(&Path, &[u8])> = Vec::new();
+    if let (Some(p), Some(t)) = (json, &json_text) {
+        files.push((p, t.as_bytes()));
+    }
+    if let (Some(p), Some(t)) = (csv, &csv_text) {
+        files.push((p, t.as_bytes()));
+    }
+    io::atomic::write_all_atomic(&files)
 }
 
 /// Lists the dataset, scores every prediction in parallel and summarises.
@@ -249,10 +260,7 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     if job.predictor.is_none() && !job.pred_dir.is_dir() {
         bail!("{}: prediction folder not found", job.pred_dir.display());
     }
-    let mut samples = listing.samples;
-    if let Some((index, count)) = job.shard {
-        samples = samples.into_iter().enumerate().filter(|(i, _)| i % count == index).map(|(_, s)| s).collect();
-    }
+    let samples = datasets::take_shard(listing.samples, job.shard);
     let mut skipped = Vec::new();
     // Missing files are found up front, so a run does not fail at image 190 of 200.
     let mut present = Vec::with_capacity(samples.len());
@@ -264,6 +272,21 @@ pub fn run(job: &EvalJob) -> Result<Report> {
             None => present.push(s),
         }
     }
+    // Result files and saved predictions: distinct, and never over a file the run reads.
+    let mut plan = OutputPlan::new();
+    for s in &present {
+        s.files().for_each(|f| plan.input(f));
+    }
+    for p in &job.result_files {
+        plan.output(p)?;
+    }
+    if let (Some(_), Some(dir)) = (job.predictor, &job.save_dir) {
+        for s in &present {
+            plan.output(&outputs::output_path(dir, &s.id, ".pfm")?)?;
+        }
+    }
+    plan.check()?;
+    crate::interrupt::counting(if job.predictor.is_some() { "prediction(s)" } else { "result file(s)" });
     let bar = crate::progress::bar(present.len() as u64, if job.predictor.is_some() { "inferring" } else { "scoring" }, job.progress);
     let one = |s: &Sample| -> Result<ImageScore> {
         let (map, path) = match job.predictor {
@@ -271,8 +294,9 @@ pub fn run(job: &EvalJob) -> Result<Report> {
                 let map = predict(s)?;
                 let path = match &job.save_dir {
                     Some(dir) => {
-                        let p = dir.join(format!("{}.pfm", s.id));
+                        let p = outputs::output_path(dir, &s.id, ".pfm")?;
                         io::pfm::write_pfm(&p, &map)?;
+                        crate::interrupt::done_one();
                         p
                     }
                     None => PathBuf::from(format!("<prediction of {}>", s.id)),

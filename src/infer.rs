@@ -2,6 +2,7 @@
 //! benchmark, writing each disparity in the requested formats.
 
 use crate::datasets::{self, folder, DatasetKind, DatasetSpec};
+use crate::outputs::{self, OutputPlan};
 use crate::io::{self, disparity::ColorRange, DispFormat, DisparityMap, RgbImage};
 use crate::model::{ops, Noise, RunOptions, StereoFlow, Taps};
 use anyhow::{bail, Context, Result};
@@ -19,7 +20,8 @@ pub struct Pair {
 
 /// Pairs from a list file: one pair per line, `LEFT RIGHT [ID]`, paths
 /// relative to the list's folder; blank lines and `#` comments are skipped.
-/// Without an id, the left path (relative, without extension) is the id.
+/// Without an id, the left path (relative, without extension) is the id; ids
+/// are confined to the output folder as `outputs` describes.
 pub fn pairs_from_list(list: &Path) -> Result<Vec<Pair>> {
     let text = std::fs::read_to_string(list).with_context(|| format!("{}: cannot read the pair list", list.display()))?;
     let base = list.parent().unwrap_or(Path::new("."));
@@ -35,7 +37,10 @@ pub fn pairs_from_list(list: &Path) -> Result<Vec<Pair>> {
             [l, r, id] => (*l, *r, Some(id.to_string())),
             _ => bail!("{}: line {}: expected `LEFT RIGHT [ID]`, found {line:?}", list.display(), n + 1),
         };
-        let id = id.unwrap_or_else(|| datasets::sample_id(Path::new(""), &Path::new(l).with_extension("")));
+        let id = match id {
+            Some(id) => outputs::explicit_id(&id).with_context(|| format!("{}: line {}", list.display(), n + 1))?,
+            None => outputs::derived_id(Path::new(""), Path::new(l)),
+        };
         pairs.push(Pair { id, left: base.join(l), right: base.join(r) });
     }
     if pairs.is_empty() {
@@ -132,6 +137,44 @@ pub enum WeightsSource {
     BuiltIn,
 }
 
+/// How to build the engine: parsed options, loaded only once every output has been checked.
+#[derive(Clone, Debug)]
+pub struct EngineSpec {
+    pub weights: WeightsSource,
+    pub device: Device,
+    pub noise: NoiseSource,
+    pub max_disp: Option<usize>,
+    /// GRU iterations of stage 1 and 2 (None: the config's).
+    pub iters: Option<[usize; 2]>,
+    /// Euler steps of each StereoDiT (None: the config's).
+    pub steps: Option<usize>,
+    pub ablation: Ablation,
+}
+
+impl EngineSpec {
+    pub fn load(&self) -> Result<Engine> {
+        let mut engine = Engine::load(&self.weights, self.device.clone(), self.noise.clone(), self.max_disp)?;
+        if let Some(iters) = self.iters {
+            engine.opts.iters = iters;
+        }
+        if let Some(n) = self.steps {
+            engine.opts.steps = n;
+        }
+        engine.ablation = self.ablation;
+        Ok(engine)
+    }
+
+    /// The files the engine reads, so no output may replace them.
+    pub fn inputs(&self, plan: &mut OutputPlan) {
+        if let WeightsSource::File(p) = &self.weights {
+            plan.input(p);
+        }
+        if let NoiseSource::File(p) = &self.noise {
+            plan.input(p);
+        }
+    }
+}
+
 /// The model, loaded once, with the options of a run.
 pub struct Engine {
     pub model: StereoFlow,
@@ -139,6 +182,8 @@ pub struct Engine {
     pub opts: RunOptions,
     pub ablation: Ablation,
     noise: LoadedNoise,
+    /// Bytes of the weights as the engine holds them (f32), for the memory estimate.
+    weight_bytes: u64,
 }
 
 /// The noise as the engine holds it: a noise file is read once at load, not per pair.
@@ -161,21 +206,27 @@ impl Engine {
     /// Loads weights after checking them against their config's manifest,
     /// so a wrong or truncated file is refused with a list of what is wrong.
     pub fn load(weights: &WeightsSource, device: Device, noise: NoiseSource, max_disp: Option<usize>) -> Result<Engine> {
-        let model = match weights {
+        let (model, header) = match weights {
             WeightsSource::File(path) => {
                 if !path.is_file() {
                     bail!("{}: weights file not found", path.display());
                 }
-                crate::manifest::check_weights_file(path)?;
-                StereoFlow::load_with(path, &device, max_disp)
-                    .map_err(|e| anyhow::anyhow!("{}: cannot load weights: {e}", path.display()))?
+                let header = crate::manifest::read_safetensors_header(path)?;
+                crate::manifest::check_weights_header(header.clone(), &path.display().to_string())?;
+                let model = StereoFlow::load_with(path, &device, max_disp)
+                    .map_err(|e| anyhow::anyhow!("{}: cannot load weights: {e}", path.display()))?;
+                (model, header)
             }
             WeightsSource::BuiltIn => {
                 let header = crate::manifest::safetensors_header_of_buffer(BUILT_IN_WEIGHTS, BUILT_IN_NAME)?;
-                crate::manifest::check_weights_header(header, BUILT_IN_NAME)?;
-                StereoFlow::load_buffer(BUILT_IN_WEIGHTS, &device, max_disp).map_err(|e| anyhow::anyhow!("{BUILT_IN_NAME}: {e}"))?
+                crate::manifest::check_weights_header(header.clone(), BUILT_IN_NAME)?;
+                let model =
+                    StereoFlow::load_buffer(BUILT_IN_WEIGHTS, &device, max_disp).map_err(|e| anyhow::anyhow!("{BUILT_IN_NAME}: {e}"))?;
+                (model, header)
             }
         };
+        // The engine holds every tensor in f32, whatever the file stores.
+        let weight_bytes = header.tensors.values().filter_map(|(_, shape)| crate::io::limits::checked_product(shape)).sum::<u64>() * 4;
         let noise = match noise {
             NoiseSource::Seed(s) => LoadedNoise::Seed(s),
             NoiseSource::File(path) => {
@@ -184,7 +235,13 @@ impl Engine {
             }
         };
         let opts = model.default_options();
-        Ok(Engine { model, device, opts, ablation: Ablation::default(), noise })
+        Ok(Engine { model, device, opts, ablation: Ablation::default(), noise, weight_bytes })
+    }
+
+    /// Estimated peak memory in bytes of a pair of `size` (width, height): see `memory`.
+    pub fn memory_estimate(&self, size: (usize, usize)) -> u64 {
+        let padded = self.model.padded_size(size.1, size.0);
+        crate::memory::estimate(self.model.config(), self.weight_bytes, padded)
     }
 
     /// Runs one pair; `times` accumulates the stage times.
@@ -218,19 +275,242 @@ impl Engine {
     }
 }
 
-/// Output file of `id` in `format` under `out_dir`.
-pub fn output_path(out_dir: &Path, id: &str, format: DispFormat) -> PathBuf {
-    out_dir.join(format!("{id}{}", format.suffix()))
+/// Where the pairs of an `infer` run come from.
+#[derive(Clone, Debug)]
+pub enum PairSource {
+    /// One pair; its outputs are named after the left image's stem.
+    One { left: PathBuf, right: PathBuf },
+    /// A list file (`LEFT RIGHT [ID]` per line).
+    List(PathBuf),
+    /// A benchmark layout, or `--left/--right` globs (DatasetKind::Folder).
+    Dataset(DatasetKind, DatasetSpec),
 }
 
-/// Fails early (before any model work) if `dir` cannot take files.
-pub fn check_writable(dir: &Path) -> Result<()> {
+impl PairSource {
+    fn is_batch(&self) -> bool {
+        !matches!(self, PairSource::One { .. })
+    }
+
+    fn pairs(&self) -> Result<Vec<Pair>> {
+        match self {
+            PairSource::One { left, right } => {
+                let id = left.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "disparity".into());
+                Ok(vec![Pair { id: outputs::explicit_id(&id).unwrap_or_else(|_| "disparity".into()), left: left.clone(), right: right.clone() }])
+            }
+            PairSource::List(list) => pairs_from_list(list),
+            PairSource::Dataset(kind, spec) => pairs_from_dataset(*kind, spec),
+        }
+    }
+}
+
+/// Everything `infer` needs: what to run, where to write, how to run it.
+#[derive(Clone, Debug)]
+pub struct InferJob {
+    pub source: PairSource,
+    /// Output folder; for one pair also an exact file whose extension names the format.
+    pub output: Option<PathBuf>,
+    /// None: pfm and exr (or the exact file's format).
+    pub formats: Option<Vec<DispFormat>>,
+    pub engine: EngineSpec,
+    pub skip_existing: bool,
+    pub shard: Option<(usize, usize)>,
+    pub color: ColorRange,
+    /// Run the model on the pair resized by this factor (0 < S <= 1); the disparity is
+    /// divided by S and resized back, so outputs still align with the input.
+    pub scale: f64,
+    /// Memory the run may use, in bytes (None: what the machine has available).
+    pub max_memory: Option<u64>,
+    pub progress: bool,
+}
+
+/// What a finished `infer` run did.
+pub struct InferSummary {
+    pub out_dir: PathBuf,
+    pub times: StageTimes,
+    pub load_s: f64,
+    /// Stale temporary files of an interrupted run removed by --skip-existing.
+    pub stale_removed: usize,
+    /// The memory guard's estimate for the largest pair run, in bytes.
+    pub largest_estimate: u64,
+}
+
+/// Runs the engine over the job's pairs. Every output path is checked before
+/// the model is loaded (inside the output folder, distinct, never an input);
+/// an output folder this run created is removed again if the run fails before
+/// writing anything into it.
+pub fn run(job: &InferJob) -> Result<InferSummary> {
+    let batch = job.source.is_batch();
+    let mut pairs = datasets::take_shard(job.source.pairs()?, job.shard);
+    let (out_dir, exact_file, formats) = output_layout(job, batch)?;
+    let targets = |p: &Pair| -> Result<Vec<(DispFormat, PathBuf)>> {
+        match &exact_file {
+            Some(f) => Ok(vec![(formats[0], f.clone())]),
+            None => formats.iter().map(|&f| Ok((f, outputs::output_path(&out_dir, &p.id, f.suffix())?))).collect(),
+        }
+    };
+    let mut plan = OutputPlan::new();
+    for p in &pairs {
+        plan.input(&p.left);
+        plan.input(&p.right);
+        for (_, t) in targets(p)? {
+            plan.output(&t)?;
+        }
+    }
+    job.engine.inputs(&mut plan);
+    if let PairSource::List(list) = &job.source {
+        plan.input(list);
+    }
+    plan.check()?;
+    let created = prepare_output_dir(&out_dir)?;
+    let result = run_pairs(job, &mut pairs, &targets, out_dir.clone());
+    if result.is_err() {
+        if let Some(top) = created {
+            remove_empty_tree(&top);
+        }
+    }
+    result
+}
+
+/// The output folder, the exact output file (one pair, `-o disp.pfm`) and the formats.
+fn output_layout(job: &InferJob, batch: bool) -> Result<(PathBuf, Option<PathBuf>, Vec<DispFormat>)> {
+    let mut formats = job.formats.clone();
+    let exact_file = match &job.output {
+        Some(o) if !batch && !o.is_dir() && o.extension().is_some() => {
+            let ext = o.extension().unwrap_or_default().to_string_lossy().to_ascii_lowercase();
+            let f = match ext.as_str() {
+                "pfm" => DispFormat::Pfm,
+                "exr" => DispFormat::Exr,
+                "npy" => DispFormat::Npy,
+                "png" => DispFormat::Png16,
+                other => bail!("-o {}: unknown extension .{other} (pfm, exr, npy, png)", o.display()),
+            };
+            match &formats {
+                Some(fs) if fs.as_slice() != [f] => bail!(
+                    "-o {} names one {} file but --format asks for {}",
+                    o.display(),
+                    f.name(),
+                    fs.iter().map(|f| f.name()).collect::<Vec<_>>().join(",")
+                ),
+                _ => formats = Some(vec![f]),
+            }
+            Some(o.clone())
+        }
+        _ => None,
+    };
+    let formats = formats.unwrap_or_else(|| vec![DispFormat::Pfm, DispFormat::Exr]);
+    let out_dir = match (&exact_file, &job.output) {
+        (Some(f), _) => f.parent().filter(|p| !p.as_os_str().is_empty()).map(PathBuf::from).unwrap_or_else(|| PathBuf::from(".")),
+        (None, Some(d)) => d.clone(),
+        (None, None) if batch => bail!("a batch run needs -o DIR"),
+        (None, None) => PathBuf::from("."),
+    };
+    Ok((out_dir, exact_file, formats))
+}
+
+type Targets<'a> = dyn Fn(&Pair) -> Result<Vec<(DispFormat, PathBuf)>> + 'a;
+
+fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, out_dir: PathBuf) -> Result<InferSummary> {
+    let mut stale_removed = 0;
+    if job.skip_existing {
+        // Clear what an interrupted run left, then leave the pairs that are complete.
+        let mut by_dir: std::collections::HashMap<PathBuf, std::collections::HashSet<String>> = Default::default();
+        for p in pairs.iter() {
+            for (_, t) in targets(p)? {
+                let dir = t.parent().map(Path::to_path_buf).unwrap_or_default();
+                by_dir.entry(dir).or_default().insert(t.file_name().unwrap_or_default().to_string_lossy().into_owned());
+            }
+        }
+        stale_removed = by_dir.iter().map(|(d, names)| io::atomic::remove_stale_temps(d, names)).sum();
+        let mut keep = Vec::with_capacity(pairs.len());
+        for p in pairs.drain(..) {
+            if !targets(&p)?.iter().all(|(_, path)| path.is_file()) {
+                keep.push(p);
+            }
+        }
+        *pairs = keep;
+    }
+    let t_load = Instant::now();
+    let engine = job.engine.load()?;
+    let load_s = t_load.elapsed().as_secs_f64();
+    let budget = crate::memory::Budget::new(job.max_memory)?;
+    let bar = crate::progress::bar(pairs.len() as u64, "pairs", job.progress && pairs.len() > 1);
+    let mut times = StageTimes::default();
+    crate::interrupt::counting("pair(s)");
+    let mut largest_estimate = 0;
+    for p in pairs.iter() {
+        let size = io::image_file::image_size(&p.left)?;
+        let run_size = scaled_size(size, job.scale);
+        budget.check(&engine, run_size, &p.left)?;
+        largest_estimate = largest_estimate.max(engine.memory_estimate(run_size));
+        let t = Instant::now();
+        let (l, r) = io::read_pair(&p.left, &p.right)?;
+        times.read += t.elapsed().as_secs_f64();
+        let map = predict_scaled(&engine, &l, &r, job.scale, &mut times)?;
+        let t = Instant::now();
+        write_outputs(&targets(p)?, &map, job.color)?;
+        times.write += t.elapsed().as_secs_f64();
+        times.pairs += 1;
+        crate::interrupt::done_one();
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(InferSummary { out_dir, times, load_s, stale_removed, largest_estimate })
+}
+
+/// Size of a `(width, height)` pair after `--scale`: at least one pixel each way.
+pub fn scaled_size(size: (usize, usize), scale: f64) -> (usize, usize) {
+    let f = |n: usize| ((n as f64 * scale).round() as usize).max(1);
+    (f(size.0), f(size.1))
+}
+
+/// Runs the engine on the pair resized by `scale`, returning the disparity at
+/// the input's size in the input's pixels.
+pub fn predict_scaled(engine: &Engine, left: &RgbImage, right: &RgbImage, scale: f64, times: &mut StageTimes) -> Result<DisparityMap> {
+    if scale == 1.0 {
+        return engine.predict(left, right, times);
+    }
+    let (w, h) = (left.width, left.height);
+    let (sw, sh) = scaled_size((w, h), scale);
+    let small = |img: &RgbImage| RgbImage { width: sw, height: sh, data: io::resize::bilinear(&img.data, w, h, 3, sw, sh) };
+    let map = engine.predict(&small(left), &small(right), times)?;
+    // Disparities are in pixels of the width they were measured at.
+    let gain = w as f32 / sw as f32;
+    let data = io::resize::bilinear(&map.data, sw, sh, 1, w, h).into_iter().map(|d| d * gain).collect();
+    Ok(DisparityMap::new(w, h, data))
+}
+
+/// Creates `dir` if needed and checks it takes files, before any model work.
+/// Returns the topmost folder it created, if any.
+pub fn prepare_output_dir(dir: &Path) -> Result<Option<PathBuf>> {
+    let mut top = None;
+    let mut probe = dir.to_path_buf();
+    while !probe.as_os_str().is_empty() && !probe.exists() {
+        top = Some(probe.clone());
+        if !probe.pop() {
+            break;
+        }
+    }
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create the output folder", dir.display()))?;
-    tempfile::Builder::new()
-        .prefix(".stereoflow-write-test")
-        .tempfile_in(dir)
-        .with_context(|| format!("{}: output folder is not writable", dir.display()))?;
-    Ok(())
+    let writable = tempfile::Builder::new().prefix(".stereoflow-write-test").tempfile_in(dir);
+    if let Err(e) = writable {
+        if let Some(t) = &top {
+            remove_empty_tree(t);
+        }
+        return Err(anyhow::anyhow!("{}: output folder is not writable: {e}", dir.display()));
+    }
+    Ok(top)
+}
+
+/// Removes `dir` and the folders below it, as far as they are empty.
+pub fn remove_empty_tree(dir: &Path) {
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            if e.file_type().is_ok_and(|t| t.is_dir()) {
+                remove_empty_tree(&e.path());
+            }
+        }
+    }
+    let _ = std::fs::remove_dir(dir);
 }
 
 /// Writes one disparity in every format (each atomically).

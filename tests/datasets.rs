@@ -21,6 +21,7 @@ fn job(kind: DatasetKind, root: &Path, pred: &Path, protocol: &str) -> EvalJob<'
         save_dir: None,
         skip_missing: false,
         shard: None,
+        result_files: Vec::new(),
         progress: false,
     }
 }

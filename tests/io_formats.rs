@@ -171,7 +171,6 @@ fn failed_write_leaves_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("x.pfm");
     let r = io::atomic::write_atomic(&p, |w| {
-        use std::io::Write;
         w.write_all(b"partial")?;
         anyhow::bail!("disk full (simulated)")
     });

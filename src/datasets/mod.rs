@@ -130,15 +130,19 @@ pub fn list(kind: DatasetKind, spec: &DatasetSpec, protocol: &str) -> Result<Lis
     Ok(listing)
 }
 
-/// `path` relative to `root` without its extension, with '/' separators.
+/// `path` relative to `root` without its extension, with '/' separators;
+/// parts outside `root` are dropped so the id stays inside an output folder
+/// (see [`crate::outputs::derived_id`]).
 pub fn sample_id(root: &Path, path: &Path) -> String {
-    let rel = path.strip_prefix(root).unwrap_or(path);
-    let no_ext = rel.with_extension("");
-    no_ext
-        .components()
-        .map(|c| c.as_os_str().to_string_lossy().into_owned())
-        .collect::<Vec<_>>()
-        .join("/")
+    crate::outputs::derived_id(root, path)
+}
+
+/// Part `index` of `count` of `items` (positions index, index + count, ...), as `--shard K/N` takes it.
+pub fn take_shard<T>(items: Vec<T>, shard: Option<(usize, usize)>) -> Vec<T> {
+    match shard {
+        None => items,
+        Some((index, count)) => items.into_iter().enumerate().filter(|(i, _)| i % count == index).map(|(_, x)| x).collect(),
+    }
 }
 
 /// Sorted files of `dir` whose names satisfy `keep`.

@@ -1,57 +1,172 @@
 //! Write-to-temporary-then-rename, so readers never see a partial file.
+//!
+//! What a target that already exists gets:
+//! - a regular file is replaced atomically (temporary file in the same
+//!   folder, renamed over it);
+//! - a symbolic link keeps being a link: the file it points to is replaced;
+//! - anything else (a FIFO, `/dev/stdout`, a device) is written through, never
+//!   replaced by a regular file; its write errors (`/dev/full`) are errors.
+//!
+//! Temporary files are registered with [`crate::interrupt`] while they exist,
+//! so SIGINT or SIGTERM removes them.
 
 use anyhow::{Context, Result};
-use std::io::{BufWriter, Write};
-use std::path::Path;
+use std::io::{BufWriter, Cursor, Seek, Write};
+use std::path::{Path, PathBuf};
 
-/// Writes `path` by calling `fill` on a buffered temporary file in the same
-/// folder, then renaming it over `path`. On any error the temporary file is
-/// removed and `path` is left untouched. Missing parent folders are created.
-pub fn write_atomic<F>(path: &Path, fill: F) -> Result<()>
-where
-    F: FnOnce(&mut BufWriter<std::fs::File>) -> Result<()>,
-{
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => std::path::PathBuf::from("."),
+/// What a writer fills: a buffered file or a memory buffer, both seekable (EXR needs it).
+pub trait Sink: Write + Seek {}
+impl<T: Write + Seek> Sink for T {}
+
+/// Name prefix and suffix of this tool's temporary files (`.NAME.XXXXXX.tmp`).
+const TMP_SUFFIX: &str = ".tmp";
+
+/// A file written but not yet in place: [`Staged::commit`] puts it there; dropping it
+/// removes the temporary file.
+pub struct Staged(Option<Pending>);
+
+enum Pending {
+    Temp { tmp: tempfile::TempPath, target: PathBuf, shown: PathBuf },
+    Through { target: PathBuf, bytes: Vec<u8> },
+}
+
+impl Staged {
+    /// Moves the file into place (or writes it through to a non-regular target).
+    pub fn commit(mut self) -> Result<()> {
+        match self.0.take() {
+            Some(Pending::Temp { tmp, target, shown }) => crate::interrupt::with_registry(|reg| {
+                let tmp_path = tmp.to_path_buf();
+                let done = tmp.persist(&target);
+                reg.retain(|p| p != &tmp_path);
+                done.map(|_| ()).map_err(|e| anyhow::anyhow!("{}: cannot rename into place: {}", shown.display(), e.error))
+            }),
+            Some(Pending::Through { target, bytes }) => {
+                let mut f = std::fs::OpenOptions::new().write(true).open(&target).with_context(|| format!("{}: cannot open for writing", target.display()))?;
+                f.write_all(&bytes).and_then(|_| f.flush()).with_context(|| format!("{}: write failed", target.display()))
+            }
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        if let Some(Pending::Temp { tmp, .. }) = self.0.take() {
+            crate::interrupt::with_registry(|reg| {
+                let path = tmp.to_path_buf();
+                drop(tmp); // removes the file
+                reg.retain(|p| p != &path);
+            });
+        }
+    }
+}
+
+/// Where bytes for `path` really go.
+enum Target {
+    /// A regular file (or none yet) at this path, to be replaced atomically.
+    Replace(PathBuf),
+    /// A FIFO, device or other special file: written through.
+    Through(PathBuf),
+}
+
+fn target_of(path: &Path) -> Result<Target> {
+    let meta = match std::fs::symlink_metadata(path) {
+        Ok(m) => m,
+        Err(_) => return Ok(Target::Replace(path.to_path_buf())),
     };
-    std::fs::create_dir_all(&dir)
-        .with_context(|| format!("{}: cannot create output folder", dir.display()))?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
+    let (real, meta) = if meta.file_type().is_symlink() {
+        let real = path.canonicalize().with_context(|| format!("{}: symbolic link to a missing file", path.display()))?;
+        let meta = std::fs::metadata(&real).with_context(|| format!("{}: cannot read", real.display()))?;
+        (real, meta)
+    } else {
+        (path.to_path_buf(), meta)
+    };
+    Ok(if meta.is_file() {
+        Target::Replace(real)
+    } else if meta.is_dir() {
+        anyhow::bail!("{}: is a folder, not a file", path.display())
+    } else {
+        Target::Through(real)
+    })
+}
+
+/// Writes `fill`'s output for `path` to a temporary file beside it (or to memory for a
+/// special file) without touching `path` yet. Missing parent folders are created.
+pub fn stage<F>(path: &Path, fill: F) -> Result<Staged>
+where
+    F: FnOnce(&mut dyn Sink) -> Result<()>,
+{
+    let target = match target_of(path)? {
+        Target::Through(target) => {
+            let mut buf = Cursor::new(Vec::new());
+            fill(&mut buf).with_context(|| format!("{}: write failed", path.display()))?;
+            return Ok(Staged(Some(Pending::Through { target, bytes: buf.into_inner() })));
+        }
+        Target::Replace(target) => target,
+    };
+    let dir = match target.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create output folder", dir.display()))?;
+    let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
     let prefix = format!(".{name}.");
     let mut builder = tempfile::Builder::new();
-    builder.prefix(&prefix).suffix(".tmp");
+    builder.prefix(&prefix).suffix(TMP_SUFFIX);
     // Temporary files are private (0600) by default; outputs are ordinary files.
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
         builder.permissions(std::fs::Permissions::from_mode(0o644));
     }
-    let tmp = builder
-        .tempfile_in(&dir)
-        .with_context(|| format!("{}: cannot create a file in this folder", dir.display()))?;
-    let (file, tmp_path) = tmp.into_parts();
+    // Created and registered in one step, so an interrupt never misses it.
+    let (file, tmp) = crate::interrupt::with_registry(|reg| -> Result<_> {
+        let tmp = builder.tempfile_in(&dir).with_context(|| format!("{}: cannot create a file in this folder", dir.display()))?;
+        let (file, tmp) = tmp.into_parts();
+        reg.push(tmp.to_path_buf());
+        Ok((file, tmp))
+    })?;
+    let staged = Staged(Some(Pending::Temp { tmp, target, shown: path.to_path_buf() }));
     let mut writer = BufWriter::new(file);
-    let written = fill(&mut writer).and_then(|_| {
-        writer.flush()?;
-        Ok(())
-    });
-    // `tmp_path` deletes the temporary file when dropped unless persisted.
-    written.with_context(|| format!("{}: write failed", path.display()))?;
-    drop(writer);
-    tmp_path
-        .persist(path)
-        .map_err(|e| anyhow::anyhow!("{}: cannot rename into place: {}", path.display(), e.error))?;
-    Ok(())
+    fill(&mut writer)
+        .and_then(|_| Ok(writer.flush()?))
+        .with_context(|| format!("{}: write failed", path.display()))?;
+    Ok(staged)
+}
+
+/// Writes `path` atomically: see the module notes. On any error `path` is left as it was.
+pub fn write_atomic<F>(path: &Path, fill: F) -> Result<()>
+where
+    F: FnOnce(&mut dyn Sink) -> Result<()>,
+{
+    stage(path, fill)?.commit()
 }
 
 /// Atomically writes a byte buffer.
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    write_atomic(path, |w| {
-        w.write_all(bytes)?;
-        Ok(())
-    })
+    write_atomic(path, |w| Ok(w.write_all(bytes)?))
+}
+
+/// Writes several files so that either all are in place or none is touched
+/// (up to a rename failing midway, which leaves the earlier ones in place).
+pub fn write_all_atomic(files: &[(&Path, &[u8])]) -> Result<()> {
+    let staged: Vec<Staged> = files.iter().map(|(p, b)| stage(p, |w| Ok(w.write_all(b)?))).collect::<Result<_>>()?;
+    staged.into_iter().try_for_each(Staged::commit)
+}
+
+/// Removes this tool's temporary files for the targets in `names` left in `dir` by an
+/// interrupted run (`.NAME.XXXXXX.tmp`). Returns how many were removed.
+pub fn remove_stale_temps(dir: &Path, names: &std::collections::HashSet<String>) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let file_name = entry.file_name().to_string_lossy().into_owned();
+        let stem = file_name.strip_prefix('.').and_then(|s| s.strip_suffix(TMP_SUFFIX));
+        // `.NAME.XXXXXX`: the random part is after the last dot.
+        let Some(name) = stem.and_then(|s| s.rsplit_once('.')).map(|(n, _)| n) else { continue };
+        if names.contains(name) && entry.file_type().is_ok_and(|t| t.is_file()) && std::fs::remove_file(entry.path()).is_ok() {
+            removed += 1;
+        }
+    }
+    removed
 }

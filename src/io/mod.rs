@@ -9,8 +9,10 @@ pub mod disparity;
 pub mod exr_file;
 pub mod image_file;
 pub mod kitti_png;
+pub mod limits;
 pub mod npy;
 pub mod pfm;
+pub mod resize;
 
 pub use disparity::{read_disparity, write_disparity, DispFormat, DisparityMap};
 pub use image_file::{read_pair, read_rgb, RgbImage};

@@ -1,0 +1,176 @@
+//! The memory guard: estimate a pair's peak memory before running it, and
+//! refuse (with the figures and what to do) rather than be killed for it.
+//!
+//! The estimate adds the terms that dominate the engine's peak at padded size
+//! Hp x Wp (P pixels), each from the loaded config:
+//! - the process and the weights (a constant plus the stored bytes in f32);
+//! - activations linear in P (feature maps, volumes, GRU states), with a
+//!   per-pixel cost proportional to the config's widths;
+//! - the larger of: the attention scores of the StereoDiTs or the ViT
+//!   (heads * N^2 floats for N tokens, P / patch^2, times the copies the
+//!   softmax holds at once), and the stage-2 all-pairs correlation
+//!   ((Hp/4) (Wp/4)^2 floats over its pooled levels, which grows with P * Wp).
+//!
+//! Coefficients were fitted to peak RSS measured with `infer --timings`
+//! (which prints both figures) on the built-in model and stereoflow-s;
+//! tests/memory_guard.rs checks the estimate within 25% at three sizes. The
+//! engine-speed work (chunked attention, on-the-fly correlation) changes the
+//! terms: refit them when it lands.
+
+use crate::infer::Engine;
+use crate::model::config::Config;
+use anyhow::{bail, Result};
+use std::path::Path;
+
+/// Fixed cost of the process: binary, thread stacks, allocator arenas.
+const BASE_BYTES: f64 = 31e6;
+/// Measured bytes per byte of [`width_per_pixel`]'s count (freed and reused maps make it < 1).
+const LINEAR_COEF: f64 = 0.81;
+/// Live copies of a correlation volume at its peak (the matmul result and its scaled copy).
+const CORR_COPIES: f64 = 2.0;
+/// Live copies of an attention score matrix (scores, shifted, exponentials, output).
+const ATTENTION_COPIES: f64 = 3.9;
+
+/// Peak memory in bytes the engine needs for one pair at `padded` = (Hp, Wp);
+/// `weight_bytes` is the parameters in f32, as the engine holds them.
+///
+/// Fitted on 7 runs (built-in model at 320x240, 741x500, 1024x704, 1482x1000,
+/// 2000x1350; stereoflow-s at 512x256, 960x540; 2 threads): every estimate
+/// within 0.90-1.07 of the measured peak. The peak is either the attention
+/// of a StereoDiT or the ViT, or the stage-2 correlation, not both at once:
+/// a separate correlation term fitted to a coefficient near zero.
+pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 {
+    let (hp, wp) = (padded.0 as f64, padded.1 as f64);
+    let p = hp * wp;
+    let f32b = 4.0;
+    let linear = LINEAR_COEF * width_per_pixel(cfg) * p;
+    // Stage 2: (Hp/4) x (Wp/4) x (Wp/4) at level 0, halved along x' per further level.
+    let levels: f64 = (0..cfg.stage2.corr_levels.max(1)).map(|l| 0.5f64.powi(l as i32)).sum();
+    let corr = CORR_COPIES * (hp / 4.0) * (wp / 4.0) * (wp / 4.0) * levels * f32b;
+    let dit_tokens = p / (cfg.dit.patch_size * cfg.dit.patch_size) as f64;
+    let dit_attention = cfg.dit.num_heads as f64 * dit_tokens * dit_tokens * f32b;
+    let vit_attention = cfg.depth_model.as_ref().map_or(0.0, |d| {
+        let tokens = p / 256.0 + 1.0; // the token grid is (Hp/16) x (Wp/16), plus the class token
+        d.num_heads as f64 * tokens * tokens * f32b
+    });
+    let attention = ATTENTION_COPIES * dit_attention.max(vit_attention);
+    (BASE_BYTES + weight_bytes as f64 + linear + attention.max(corr)) as u64
+}
+
+/// Bytes per padded pixel of the activations that scale with the image: the
+/// widest maps at full, 1/2, 1/4 and 1/8 scale and the stage-1 volume.
+fn width_per_pixel(cfg: &Config) -> f64 {
+    let f32b = 4.0;
+    let e = &cfg.encoder;
+    let full = (e.stem_dim * 3 + 16 + cfg.dit.dec_hidden * 3) as f64; // stems, full-size disparity maps, pixel decoder
+    let half = (e.layer_dims[0] + e.layer_dims[1]) as f64 * 3.0 / 4.0;
+    let quarter = (e.layer_dims[2] + e.fnet_dim * 2 + cfg.hidden_dims.iter().sum::<usize>() * 3) as f64 / 16.0;
+    let s1 = &cfg.stage1;
+    let candidates = (cfg.max_disp / s1.scale) as f64;
+    let volume = (s1.groups + s1.concat_dim + s1.hourglass_dims[0] * 3) as f64 * candidates / 64.0;
+    // The ViT's tokens and the DPT's maps (fitted: 8 live copies).
+    let dpt = cfg.depth_model.as_ref().map_or(0.0, |d| 8.0 * ((d.dpt_features * 4) as f64 / 16.0 + d.embed_dim as f64 * 8.0 / 256.0));
+    (full + half + quarter + volume + dpt) * f32b
+}
+
+/// Memory available to this process: MemAvailable, bounded by a cgroup limit if there is one.
+pub fn available() -> Option<u64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let mut avail = meminfo
+        .lines()
+        .find_map(|l| l.strip_prefix("MemAvailable:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map(|kb| kb * 1024)?;
+    let cgroup = |name: &str| std::fs::read_to_string(name).ok().and_then(|t| t.trim().parse::<u64>().ok());
+    if let (Some(max), current) = (cgroup("/sys/fs/cgroup/memory.max"), cgroup("/sys/fs/cgroup/memory.current")) {
+        avail = avail.min(max.saturating_sub(current.unwrap_or(0)));
+    }
+    Some(avail)
+}
+
+/// Peak resident memory of this process so far (VmHWM), in bytes.
+pub fn peak_rss() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map(|kb| kb * 1024)
+}
+
+/// Parses `--max-memory`: bytes with an optional K, M, G or T suffix (powers of 1024), e.g. 8G.
+pub fn parse_size(s: &str) -> Result<u64> {
+    let t = s.trim();
+    let (num, mult) = match t.char_indices().last() {
+        Some((i, c)) if c.is_ascii_alphabetic() => {
+            let m = match c.to_ascii_uppercase() {
+                'K' => 1u64 << 10,
+                'M' => 1 << 20,
+                'G' => 1 << 30,
+                'T' => 1 << 40,
+                'B' => 1,
+                _ => bail!("--max-memory {s:?}: expected a size such as 8G, 512M or 1000000"),
+            };
+            (&t[..i], m)
+        }
+        _ => (t, 1),
+    };
+    let v: f64 = num.trim().parse().map_err(|_| anyhow::anyhow!("--max-memory {s:?}: expected a size such as 8G, 512M or 1000000"))?;
+    if !(v.is_finite() && v > 0.0) {
+        bail!("--max-memory {s:?}: must be positive");
+    }
+    Ok((v * mult as f64) as u64)
+}
+
+/// What a run may use, checked per pair before its model work.
+pub struct Budget {
+    limit: Option<u64>,
+    given: bool,
+}
+
+impl Budget {
+    /// `max_memory` given by the user, else what the machine has available now.
+    pub fn new(max_memory: Option<u64>) -> Result<Budget> {
+        Ok(match max_memory {
+            Some(m) => Budget { limit: Some(m), given: true },
+            None => Budget { limit: available(), given: false },
+        })
+    }
+
+    /// Refuses the pair of `left` (of `size` = width x height) if its estimate exceeds the limit.
+    pub fn check(&self, engine: &Engine, size: (usize, usize), left: &Path) -> Result<()> {
+        let Some(limit) = self.limit else { return Ok(()) };
+        let need = engine.memory_estimate(size);
+        if need > limit {
+            let gb = |b: u64| b as f64 / (1u64 << 30) as f64;
+            let source = if self.given { "--max-memory" } else { "memory available now" };
+            bail!(
+                "{}: a {}x{} pair needs about {:.2} GiB with {}, more than the {:.2} GiB limit ({source}); \
+                 run it smaller (--scale S, or resize the pair), or raise the limit with --max-memory if more is free",
+                left.display(),
+                size.0,
+                size.1,
+                gb(need),
+                engine.model.config().name,
+                gb(limit)
+            );
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_parse() {
+        assert_eq!(parse_size("8G").unwrap(), 8 << 30);
+        assert_eq!(parse_size("512m").unwrap(), 512 << 20);
+        assert_eq!(parse_size("1000").unwrap(), 1000);
+        assert_eq!(parse_size("1.5K").unwrap(), 1536);
+        for bad in ["", "G", "-1G", "8X", "nan"] {
+            assert!(parse_size(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+}
