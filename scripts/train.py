@@ -458,6 +458,7 @@ def train(a):
         if a.max_steps and st["step"] >= a.max_steps:
             break
         t0 = time.time()
+        c0 = time.process_time()
         left, right, gt, valid, _ = data.batch_at(st["step"])
         tg = time.time()
         if phase == "matching":
@@ -475,7 +476,7 @@ def train(a):
         if sched is not None and sched.last_epoch < st["total_steps"] - 1:
             sched.step()
         ema.update(model)
-        dt = time.time() - t0
+        dt = time.time() - t0 if a.budget_clock == "wall" else time.process_time() - c0
         st["step"] += 1
         st["phase_step"] += 1
         st["elapsed"] += dt
@@ -682,7 +683,10 @@ def main(argv=None):
     ap.add_argument("--out", help="run folder (runs/NAME)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--budget-minutes", type=float, default=110.0,
-                    help="training wall-clock budget (summed over resumes)")
+                    help="training budget (summed over resumes; see --budget-clock)")
+    ap.add_argument("--budget-clock", choices=["wall", "cpu"], default="wall",
+                    help="what the budget and the step times count: wall-clock time, or the "
+                         "process's CPU time (a run that shares its core with other work)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--resume-from", metavar="CKPT",
                     help="resume from this checkpoint (full or ckpt-small.pt format) instead "

@@ -146,7 +146,8 @@ def test_curve_csv_and_small_checkpoint_resume(tmp_path):
     out = str(tmp_path / "run")
     args = TINY[:-2] + ["--final-eval", "0", "--eval-iters", "1,1", "--curve-every", "2",
                         "--curve-heldout", "2000001:1", "--data-profile", "v2",
-                        "--stage1-fraction", "1.0", "--budget-minutes", "5"]
+                        "--stage1-fraction", "1.0", "--budget-minutes", "5",
+                        "--budget-clock", "cpu"]
     train.main(["--out", out, "--max-steps", "4", "--ckpt-minutes", "100"] + args)
     with open(os.path.join(out, "curve.csv")) as f:
         rows = list(csv.DictReader(f))
