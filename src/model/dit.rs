@@ -5,7 +5,7 @@ use candle_core::{Device, Result, Tensor, D};
 
 use super::config::Config;
 use super::layers::{Conv2d, LayerNorm, Linear, RmsNorm};
-use super::ops::{nearest_up, softmax};
+use super::ops::{attention, nearest_up};
 use super::taps::Taps;
 use super::weights::Weights;
 
@@ -68,9 +68,8 @@ impl Attention {
         let q = apply_rope(&qkv.get(0)?.contiguous()?, cos, sin)?;
         let k = apply_rope(&qkv.get(1)?.contiguous()?, cos, sin)?;
         let v = qkv.get(2)?.contiguous()?;
-        let att = (q * (hd as f64).powf(-0.5))?.matmul(&k.t()?.contiguous()?)?;
-        let att = softmax(&att, 3)?;
-        let out = att.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((b, l, c))?;
+        let out = attention(&(q * (hd as f64).powf(-0.5))?, &k, &v)?;
+        let out = out.transpose(1, 2)?.contiguous()?.reshape((b, l, c))?;
         self.proj.forward(&out)
     }
 }
@@ -185,7 +184,7 @@ impl PixelEmbed {
         if cost.dim(2)? * factor != h || cost.dim(3)? * factor != w {
             candle_core::bail!("StereoDiT: cost {:?} does not tile the {h}x{w} disparity", cost.dims());
         }
-        let cost = nearest_up(&cost.conv2d(&self.w_cost, 0, 1, 1, 1)?, factor)?;
+        let cost = nearest_up(&super::kernels::conv2d(&cost, &self.w_cost, None, 0, 1)?, factor)?;
         let full = (xs.broadcast_mul(&self.w_disp)? + unc.broadcast_mul(&self.w_unc)?)?.add(&cost)?;
         let hx = full.dim(1)?;
         let (gh, gw) = (h / patch, w / patch);

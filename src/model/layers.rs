@@ -87,8 +87,7 @@ impl Conv2d {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
-        add_channel_bias(&y, &self.bias, 4)
+        super::kernels::conv2d(x, &self.weight, self.bias.as_ref(), self.padding, self.stride)
     }
 }
 
@@ -181,7 +180,7 @@ impl Conv3d {
             if src.is_empty() {
                 continue;
             }
-            let y = folded.conv2d(kernel, p, s, 1, 1)?;
+            let y = super::kernels::conv2d(&folded, kernel, None, p, s)?;
             let (_, o, ho, wo) = y.dims4()?;
             let y = y.reshape((b, d, o, ho, wo))?;
             // Gather the used input slices into output order, zeros elsewhere.

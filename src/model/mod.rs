@@ -17,6 +17,7 @@ pub mod config;
 pub mod dit;
 pub mod dpt;
 pub mod encoders;
+pub mod kernels;
 pub mod layers;
 pub mod lookup;
 pub mod ops;

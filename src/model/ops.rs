@@ -45,6 +45,33 @@ pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     candle_nn::ops::softmax(x, dim)
 }
 
+/// Most bytes one block of attention scores may hold; larger score matrices
+/// are computed a block of query rows at a time.
+const ATTENTION_BLOCK_BYTES: usize = 32 << 20;
+
+/// softmax(q k^T) v for (B, H, L, D) inputs, `q` already scaled. Each query
+/// row's softmax needs only its own scores, so the rows are taken in blocks:
+/// the same values as the whole matrix at once, with memory linear in L
+/// instead of quadratic (a 2964x1988 pair has 24k StereoDiT tokens: 2.3 GB of
+/// scores per head in one piece).
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let (b, h, l, _) = q.dims4()?;
+    let keys = k.dim(2)?;
+    let kt = k.t()?.contiguous()?;
+    let rows = (ATTENTION_BLOCK_BYTES / (b * h * keys * 4).max(1)).max(1);
+    if rows >= l {
+        return softmax(&q.matmul(&kt)?, 3)?.matmul(v);
+    }
+    let blocks = (0..l)
+        .step_by(rows)
+        .map(|start| {
+            let qb = q.narrow(2, start, rows.min(l - start))?.contiguous()?;
+            softmax(&qb.matmul(&kt)?, 3)?.matmul(v)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&blocks, 2)
+}
+
 /// 1D linear sampling of v (M, C, L) at x (M, K) in index units -> (M, C, K).
 /// Taps floor(x) and floor(x)+1 with weights (1-a, a); taps outside [0, L-1] read zero
 /// (grid_sample, align_corners=True, zero padding, along x only).

@@ -5,7 +5,7 @@ use candle_core::{Device, Result, Tensor};
 
 use super::config::DepthModelConfig;
 use super::layers::{Conv2d, LayerNorm, Linear};
-use super::ops::softmax;
+use super::ops::attention;
 use super::taps::Taps;
 use super::weights::Weights;
 
@@ -53,8 +53,7 @@ impl Block {
         let q = (qkv.get(0)? * (hd as f64).powf(-0.5))?.contiguous()?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
-        let att = softmax(&q.matmul(&k.t()?.contiguous()?)?, 3)?;
-        let out = att.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((b, n, c))?;
+        let out = attention(&q, &k, &v)?.transpose(1, 2)?.contiguous()?.reshape((b, n, c))?;
         self.proj.forward(&out)
     }
 
