@@ -3,7 +3,7 @@
 random weights and the same input, with equal thread counts, in one command.
 
   .venv-ref/bin/python scripts/bench_engine.py [--config stereoflow-s] \
-      [--sizes 512x256,960x540] [--threads 2] [--repeats 1]
+      [--sizes 512x256,960x540] [--threads 1,2] [--repeats 3]
 
 Per size it prints the time of each stage (encoders = padding, normalisation, ViT/DPT,
 cnet, fnet; stage 1 = volume, hourglass, GRU, upsampling and StereoDiT_1/8 sampling;
@@ -89,7 +89,7 @@ def run():
 for _ in range(WARMUP):
     run()
 runs = [run() for _ in range(REPEATS)]
-best = {k: min(x[k] for x in runs) for k in runs[0]}
+best = {k: sorted(x[k] for x in runs)[len(runs) // 2] for k in runs[0]}  # median
 best["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps(best))
 """
@@ -104,21 +104,16 @@ def bench_torch(weights, left, right, threads, repeats, warmup):
 
 
 def bench_rust(binary, weights, left, right, threads, repeats, warmup):
-    """`warmup` + `repeats` pairs in one process (a list file); the warm-up pairs' times are
-    measured alone and subtracted; peak RSS of the whole process."""
-    lst = os.path.join(OUT, "pairs.txt")
-    with open(lst, "w") as f:
-        for i in range(repeats + warmup):
-            f.write(f"{left} {right} p{i}\n")
-    cmd = ["/usr/bin/time", "-v", binary, "--threads", str(threads), "--quiet", "infer", "--list", lst,
-           "-o", os.path.join(OUT, "rust-out"), "--format", "pfm", "--weights", weights, "--seed", "0", "--timings"]
-    # Time the warm-up alone too, so it can be subtracted.
-    with open(lst.replace(".txt", "_warm.txt"), "w") as f:
-        for i in range(warmup):
-            f.write(f"{left} {right} warm{i}\n")
-    def run(list_file):
-        c = list(cmd)
-        c[c.index("--list") + 1] = list_file
+    """`repeats` timed runs, each a fresh process running `warmup` + 1 pairs (a list file);
+    the warm-up pairs' times are measured alone and subtracted. Medians per stage; peak RSS
+    the largest of the runs' (/usr/bin/time -v)."""
+    def run(pairs):
+        lst = os.path.join(OUT, f"pairs_{pairs}.txt")
+        with open(lst, "w") as f:
+            for i in range(pairs):
+                f.write(f"{left} {right} p{i}\n")
+        c = ["/usr/bin/time", "-v", binary, "--threads", str(threads), "--quiet", "infer", "--list", lst,
+             "-o", os.path.join(OUT, "rust-out"), "--format", "pfm", "--weights", weights, "--seed", "0", "--timings"]
         p = subprocess.run(c, capture_output=True, text=True)
         if p.returncode != 0:
             raise SystemExit(p.stderr)
@@ -126,13 +121,17 @@ def bench_rust(binary, weights, left, right, threads, repeats, warmup):
         rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", p.stderr).group(1))
         return t, rss
     zero = {"encoders": 0.0, "stage 1": 0.0, "stage 2": 0.0}
-    warm = run(lst.replace(".txt", "_warm.txt"))[0] if warmup else zero
-    both, rss = run(lst)
-    n = repeats
-    res = {"encoders": (both["encoders"] - warm["encoders"]) / n, "stage1": (both["stage 1"] - warm["stage 1"]) / n,
-           "stage2": (both["stage 2"] - warm["stage 2"]) / n}
-    res["total"] = res["encoders"] + res["stage1"] + res["stage2"]
-    res["peak_mb"] = rss / 1024
+    warm = run(warmup)[0] if warmup else zero
+    runs, peak = [], 0
+    for _ in range(repeats):
+        both, rss = run(warmup + 1)
+        peak = max(peak, rss)
+        r = {"encoders": both["encoders"] - warm["encoders"], "stage1": both["stage 1"] - warm["stage 1"],
+             "stage2": both["stage 2"] - warm["stage 2"]}
+        r["total"] = r["encoders"] + r["stage1"] + r["stage2"]
+        runs.append(r)
+    res = {k: sorted(x[k] for x in runs)[len(runs) // 2] for k in runs[0]}  # median
+    res["peak_mb"] = peak / 1024
     return res
 
 
@@ -140,8 +139,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="stereoflow-s")
     ap.add_argument("--sizes", default="512x256,960x540")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--threads", default="2", help="thread counts to compare, e.g. 1,2")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per side; medians are reported")
     ap.add_argument("--warmup", type=int, default=0)
     a = ap.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in a.sizes.split(",")]
@@ -151,19 +150,21 @@ def main():
     import platform
     cpu = next((l.split(":")[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
     import torch
-    print(f"{a.config}, random weights, iters and steps of the config; {a.threads} threads each, "
-          f"{a.warmup} warm-up and {a.repeats} timed run(s); "
+    print(f"{a.config}, random weights, iters and steps of the config; "
+          f"{a.warmup} warm-up and {a.repeats} timed run(s) per side, medians; "
           f"{os.cpu_count()} cores ({cpu}); torch {torch.__version__}")
-    print(f"{'size':>9} {'stage':>9} {'torch s':>9} {'rust s':>9} {'rust/torch':>10}")
+    print(f"{'threads':>7} {'size':>9} {'stage':>9} {'torch s':>9} {'rust s':>9} {'rust/torch':>10}", flush=True)
     results = {}
-    for size in sizes:
-        l, r = pairs[size]
-        t = bench_torch(weights, l, r, a.threads, a.repeats, a.warmup)
-        rs = bench_rust(binary, weights, l, r, a.threads, a.repeats, a.warmup)
-        results[f"{size[0]}x{size[1]}"] = {"torch": t, "rust": rs}
-        for k in ("encoders", "stage1", "stage2", "total"):
-            print(f"{size[0]}x{size[1]:<5} {k:>9} {t[k]:9.2f} {rs[k]:9.2f} {rs[k] / t[k]:10.2f}")
-        print(f"{size[0]}x{size[1]:<5} {'peak MB':>9} {t['peak_mb']:9.0f} {rs['peak_mb']:9.0f} {rs['peak_mb'] / t['peak_mb']:10.2f}")
+    for threads in [int(t) for t in str(a.threads).split(",")]:
+        for size in sizes:
+            l, r = pairs[size]
+            t = bench_torch(weights, l, r, threads, a.repeats, a.warmup)
+            rs = bench_rust(binary, weights, l, r, threads, a.repeats, a.warmup)
+            results[f"{threads}t-{size[0]}x{size[1]}"] = {"torch": t, "rust": rs}
+            for k in ("encoders", "stage1", "stage2", "total"):
+                print(f"{threads:>7} {size[0]}x{size[1]:<5} {k:>9} {t[k]:9.2f} {rs[k]:9.2f} {rs[k] / t[k]:10.2f}")
+            print(f"{threads:>7} {size[0]}x{size[1]:<5} {'peak MB':>9} {t['peak_mb']:9.0f} {rs['peak_mb']:9.0f} "
+                  f"{rs['peak_mb'] / t['peak_mb']:10.2f}", flush=True)
     with open(os.path.join(OUT, "results.json"), "w") as f:
         json.dump(results, f, indent=1)
 

@@ -6,16 +6,16 @@
 //! - the process and the weights (a constant plus the stored bytes in f32);
 //! - activations linear in P (feature maps, volumes, GRU states), with a
 //!   per-pixel cost proportional to the config's widths;
-//! - the larger of: the attention scores of the StereoDiTs or the ViT
-//!   (heads * N^2 floats for N tokens, P / patch^2, times the copies the
-//!   softmax holds at once), and the stage-2 all-pairs correlation
-//!   ((Hp/4) (Wp/4)^2 floats over its pooled levels, which grows with P * Wp).
+//! - the stage-2 all-pairs correlation, (Hp/4) (Wp/4)^2 floats over its
+//!   pooled levels, which grows with P * Wp (the one term that is not linear);
+//! - one block of attention scores of a StereoDiT or the ViT (heads * N^2
+//!   floats for N tokens, bounded by the block size the engine computes them in).
 //!
 //! Coefficients were fitted to peak RSS measured with `infer --timings`
 //! (which prints both figures) on the built-in model and stereoflow-s;
-//! tests/memory_guard.rs checks the estimate within 25% at three sizes. The
-//! engine-speed work (chunked attention, on-the-fly correlation) changes the
-//! terms: refit them when it lands.
+//! tests/memory_guard.rs checks the estimate within 25% at three sizes.
+//! Refit the coefficients when the engine's memory changes (an on-the-fly
+//! correlation for wide images would remove the one non-linear term).
 
 use crate::infer::Engine;
 use crate::model::config::Config;
@@ -23,22 +23,21 @@ use anyhow::{bail, Result};
 use std::path::Path;
 
 /// Fixed cost of the process: binary, thread stacks, allocator arenas.
-const BASE_BYTES: f64 = 31e6;
-/// Measured bytes per byte of [`width_per_pixel`]'s count (freed and reused maps make it < 1).
-const LINEAR_COEF: f64 = 0.81;
-/// Live copies of a correlation volume at its peak (the matmul result and its scaled copy).
-const CORR_COPIES: f64 = 2.0;
-/// Live copies of an attention score matrix (scores, shifted, exponentials, output).
-const ATTENTION_COPIES: f64 = 3.9;
+const BASE_BYTES: f64 = 19e6;
+/// Measured bytes per byte of [`width_per_pixel`]'s count.
+const LINEAR_COEF: f64 = 1.05;
+/// Bytes held per byte of the stage-2 correlation pyramid (fitted: its levels are
+/// alive through the stage-2 GRU and StereoDiT, with no second full copy).
+const CORR_COPIES: f64 = 0.92;
+/// Bytes held per byte of one block of attention scores (model::ops::attention).
+const ATTENTION_COPIES: f64 = 1.0;
 
 /// Peak memory in bytes the engine needs for one pair at `padded` = (Hp, Wp);
 /// `weight_bytes` is the parameters in f32, as the engine holds them.
 ///
-/// Fitted on 7 runs (built-in model at 320x240, 741x500, 1024x704, 1482x1000,
-/// 2000x1350; stereoflow-s at 512x256, 960x540; 2 threads): every estimate
-/// within 0.90-1.07 of the measured peak. The peak is either the attention
-/// of a StereoDiT or the ViT, or the stage-2 correlation, not both at once:
-/// a separate correlation term fitted to a coefficient near zero.
+/// Fitted on 8 runs of `infer --timings` at 2 threads (built-in model at
+/// 320x240, 741x500, 1024x704, 1482x1000, 2000x1350, 2964x1988; stereoflow-s
+/// at 512x256 and 960x540): every estimate within 0.98-1.05 of the measured peak.
 pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 {
     let (hp, wp) = (padded.0 as f64, padded.1 as f64);
     let p = hp * wp;
@@ -53,8 +52,10 @@ pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 
         let tokens = p / 256.0 + 1.0; // the token grid is (Hp/16) x (Wp/16), plus the class token
         d.num_heads as f64 * tokens * tokens * f32b
     });
-    let attention = ATTENTION_COPIES * dit_attention.max(vit_attention);
-    (BASE_BYTES + weight_bytes as f64 + linear + attention.max(corr)) as u64
+    // Scores are computed a block of query rows at a time (model::ops::attention).
+    let block = crate::model::ops::ATTENTION_BLOCK_BYTES as f64;
+    let attention = ATTENTION_COPIES * dit_attention.max(vit_attention).min(block);
+    (BASE_BYTES + weight_bytes as f64 + linear + corr + attention) as u64
 }
 
 /// Bytes per padded pixel of the activations that scale with the image: the

@@ -47,7 +47,7 @@ pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
 
 /// Most bytes one block of attention scores may hold; larger score matrices
 /// are computed a block of query rows at a time.
-const ATTENTION_BLOCK_BYTES: usize = 32 << 20;
+pub const ATTENTION_BLOCK_BYTES: usize = 32 << 20;
 
 /// softmax(q k^T) v for (B, H, L, D) inputs, `q` already scaled. Each query
 /// row's softmax needs only its own scores, so the rows are taken in blocks:
