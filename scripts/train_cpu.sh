@@ -15,7 +15,9 @@ KEEP=training/stereoflow-cpu
 if [ "$1" = "--sync" ]; then
     mkdir -p "$KEEP"
     cp "$OUT/ckpt-small.pt" "$KEEP/ckpt.pt.tmp" && mv "$KEEP/ckpt.pt.tmp" "$KEEP/ckpt.pt"
-    cp "$OUT/curve.csv" "$KEEP/curve.csv.tmp" && mv "$KEEP/curve.csv.tmp" "$KEEP/curve.csv"
+    if [ -e "$OUT/curve.csv" ]; then  # none before the first --curve-every steps
+        cp "$OUT/curve.csv" "$KEEP/curve.csv.tmp" && mv "$KEEP/curve.csv.tmp" "$KEEP/curve.csv"
+    fi
     exit 0
 fi
 mkdir -p "$OUT"
