@@ -15,8 +15,17 @@
 //!   GEMM reads it in place;
 //! - dst (Cout x Hout*Wq) starts as the bias and each tap adds W[:, :, ky, kx] x
 //!   that matrix; the Wq - Wout extra columns per row are dropped at the end.
+//!
+//! conv_transpose2d: candle's is a direct loop, one dot product per output.
+//! Here it is one GEMM, W^T (Cout*kh*kw x Cin) x X (Cin x H*W), then each
+//! column's kh x kw block is added into the output at its stride (col2im),
+//! in parallel over output channels.
+//!
+//! sample1d: the 1D linear sampling behind every lookup and the warp, in one
+//! pass (candle's composition makes a dozen temporaries and two gathers).
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 
 /// conv2d of x (N, Cin, H, W) with w (Cout, Cin, kh, kw), square padding and
 /// stride, dilation 1, one group; `bias` (Cout) is added.
@@ -37,6 +46,25 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, str
     };
     let packed = Tensor::cat(&[w.flatten_all()?, bias], 0)?;
     x.contiguous()?.apply_op2_no_bwd(&packed, &TapGemmConv { padding, stride, weight_shape: w.dims4()? })
+}
+
+/// Fewest output columns one task computes (all taps, all output channels).
+const MIN_COLUMN_BLOCK: usize = 256;
+/// Input floats (Cin x columns) a block aims at: its taps' reads stay in L2.
+const BLOCK_FLOATS: usize = 96 * 1024;
+/// Below this many input channels the taps are gathered into one GEMM per block.
+const GATHER_BELOW_CIN: usize = 16;
+
+/// dst's address, shared by tasks that write disjoint column blocks.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
 }
 
 struct TapGemmConv {
@@ -74,58 +102,112 @@ impl CustomOp2 for TapGemmConv {
         let (hq, wq) = (hp.div_ceil(s) + 1, wp.div_ceil(s));
         let plane = hq * wq;
         let (weights, bias) = wb.split_at(cout * cin * kh * kw);
+        // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a copy.
+        let taps = kh * kw;
+        let mut tap_major = vec![0f32; weights.len()];
+        for (i, v) in weights.iter().enumerate() {
+            let (oc, t) = (i / taps, i % taps);
+            tap_major[t * cout * cin + oc] = *v;
+        }
+        let (raw_weights, weights) = (weights, &tap_major);
         let wide = hout * wq;
         let mut out = vec![0f32; n * cout * hout * wout];
         let mut planes = vec![0f32; s * s * cin * plane];
         let mut dst = vec![0f32; cout * wide];
-        let threads = rayon::current_num_threads();
         for b in 0..n {
             let xb = &x[b * cin * h * wd..(b + 1) * cin * h * wd];
             fill_planes(&mut planes, xb, cin, h, wd, p, s, hq, wq);
-            for (o, row) in dst.chunks_exact_mut(wide).enumerate() {
-                row.fill(bias[o]);
-            }
-            for ky in 0..kh {
-                for kx in 0..kw {
-                    let phase = (ky % s) * s + kx % s;
-                    let offset = phase * cin * plane + (ky / s) * wq + kx / s;
-                    let work = cout * wide * cin;
-                    let par = if work > 1 << 18 && threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-                    // SAFETY: dst is cout x wide (row stride wide); lhs reads weights[o, c, ky, kx]
-                    // for o < cout, c < cin; rhs reads planes[offset + c * plane + q] for q < wide,
-                    // which stays inside the phase's planes (see the extra row above).
+            dst.par_chunks_mut(wide).enumerate().for_each(|(o, row)| row.fill(bias[o]));
+            // Column blocks of dst in parallel, each running every tap on its block with a
+            // single-threaded GEMM: the block's input stays in cache across the taps, and the
+            // threads never wait on each other inside a GEMM.
+            let block = (BLOCK_FLOATS / cin.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(wide);
+            let dst_at = SendPtr(dst.as_mut_ptr());
+            let gather = cin < GATHER_BELOW_CIN;
+            (0..wide.div_ceil(block)).into_par_iter().for_each(|blk| {
+                let c0 = blk * block;
+                let cols = block.min(wide - c0);
+                let tap_offset = |ky: usize, kx: usize| ((ky % s) * s + kx % s) * cin * plane + (ky / s) * wq + kx / s + c0;
+                if gather {
+                    // Few input channels: one GEMM with K = cin x taps over this block's gathered
+                    // columns, instead of taps GEMMs with a tiny K each.
+                    let mut im2col = vec![0f32; cin * kh * kw * cols];
+                    for c in 0..cin {
+                        for ky in 0..kh {
+                            for kx in 0..kw {
+                                let src = tap_offset(ky, kx) + c * plane;
+                                let row = (c * kh + ky) * kw + kx;
+                                im2col[row * cols..(row + 1) * cols].copy_from_slice(&planes[src..src + cols]);
+                            }
+                        }
+                    }
+                    // SAFETY: this task writes only columns c0..c0+cols of dst (cout x wide, row
+                    // stride wide); lhs is the (cout, cin*kh*kw) weights as stored, rhs the block.
                     unsafe {
                         gemm::gemm(
                             cout,
-                            wide,
-                            cin,
-                            dst.as_mut_ptr(),
+                            cols,
+                            cin * kh * kw,
+                            dst_at.get().add(c0),
                             1,
                             wide as isize,
                             true,
-                            weights.as_ptr().add(ky * kw + kx),
-                            (kh * kw) as isize,
-                            (cin * kh * kw) as isize,
-                            planes.as_ptr().add(offset),
+                            raw_weights.as_ptr(),
                             1,
-                            plane as isize,
+                            (cin * kh * kw) as isize,
+                            im2col.as_ptr(),
+                            1,
+                            cols as isize,
                             1.0,
                             1.0,
                             false,
                             false,
                             false,
-                            par,
+                            gemm::Parallelism::None,
                         );
                     }
+                    return;
                 }
-            }
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let offset = tap_offset(ky, kx);
+                        // SAFETY: this task writes only columns c0..c0+cols of dst (cout x wide,
+                        // row stride wide), disjoint from every other task's; lhs reads
+                        // tap (ky, kx)'s cout x cin matrix; rhs reads
+                        // planes[offset + c * plane + q] for q < cols, inside the phase's planes
+                        // (see the extra row above).
+                        unsafe {
+                            gemm::gemm(
+                                cout,
+                                cols,
+                                cin,
+                                dst_at.get().add(c0),
+                                1,
+                                wide as isize,
+                                true,
+                                weights.as_ptr().add((ky * kw + kx) * cout * cin),
+                                1,
+                                cin as isize,
+                                planes.as_ptr().add(offset),
+                                1,
+                                plane as isize,
+                                1.0,
+                                1.0,
+                                false,
+                                false,
+                                false,
+                                gemm::Parallelism::None,
+                            );
+                        }
+                    }
+                }
+            });
             let ob = &mut out[b * cout * hout * wout..(b + 1) * cout * hout * wout];
-            for (o, orow) in ob.chunks_exact_mut(hout * wout).enumerate() {
-                for y in 0..hout {
-                    let src = &dst[o * wide + y * wq..o * wide + y * wq + wout];
-                    orow[y * wout..(y + 1) * wout].copy_from_slice(src);
+            ob.par_chunks_mut(hout * wout).zip(dst.par_chunks(wide)).for_each(|(orow, wide_row)| {
+                for (out_row, src) in orow.chunks_exact_mut(wout).zip(wide_row.chunks(wq)) {
+                    out_row.copy_from_slice(&src[..wout]);
                 }
-            }
+            });
         }
         Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))))
     }
@@ -135,23 +217,198 @@ impl CustomOp2 for TapGemmConv {
 /// (each cin x hq x wq): padded pixel (y, x) goes to plane (y % s, x % s) at (y / s, x / s).
 #[allow(clippy::too_many_arguments)]
 fn fill_planes(planes: &mut [f32], x: &[f32], cin: usize, h: usize, w: usize, p: usize, s: usize, hq: usize, wq: usize) {
-    planes.fill(0.0);
     let plane = hq * wq;
-    for c in 0..cin {
-        for iy in 0..h {
+    // Phase (py, px) of channel c is planes[((py * s + px) * cin + c) * plane ..]: split by phase
+    // and channel so channels fill in parallel.
+    planes.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
+        let (phase, c) = (i / cin, i % cin);
+        let (py, px) = (phase / s, phase % s);
+        dst.fill(0.0);
+        // Input columns ix with (ix + p) % s == px land at column (ix + p) / s.
+        let first = (px + s - p % s) % s;
+        if first >= w {
+            return;
+        }
+        let col = (first + p) / s;
+        let src_rows = x[c * h * w..(c + 1) * h * w].chunks_exact(w);
+        for (iy, row) in src_rows.enumerate() {
             let y = iy + p;
-            let row = &x[(c * h + iy) * w..(c * h + iy + 1) * w];
-            for px in 0..s {
-                let base = ((y % s) * s + px) * cin * plane + c * plane + (y / s) * wq;
-                // Input columns ix with (ix + p) % s == px land at (ix + p) / s.
-                let first = (px + s - p % s) % s;
-                let mut ix = first;
-                while ix < w {
-                    planes[base + (ix + p) / s] = row[ix];
-                    ix += s;
+            if y % s != py {
+                continue;
+            }
+            let out = &mut dst[(y / s) * wq + col..];
+            if s == 1 {
+                out[..w].copy_from_slice(row);
+            } else {
+                for (d, &v) in out.iter_mut().zip(row[first..].iter().step_by(s)) {
+                    *d = v;
                 }
             }
         }
+    });
+}
+
+/// Transposed conv2d of x (N, Cin, H, W) with w (Cin, Cout, kh, kw), square
+/// padding and stride, no output padding, dilation 1, one group; `bias` (Cout) added.
+pub fn conv_transpose2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, stride: usize) -> Result<Tensor> {
+    let fast = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 && stride > 0;
+    if !fast {
+        let y = x.conv_transpose2d(w, padding, 0, stride, 1)?;
+        return match bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
+            None => Ok(y),
+        };
+    }
+    let cout = w.dim(1)?;
+    let bias = match bias {
+        Some(b) => b.to_dtype(DType::F32)?.reshape(cout)?,
+        None => Tensor::zeros(cout, DType::F32, w.device())?,
+    };
+    let packed = Tensor::cat(&[w.flatten_all()?, bias], 0)?;
+    x.contiguous()?.apply_op2_no_bwd(&packed, &GemmCol2im { padding, stride, weight_shape: w.dims4()? })
+}
+
+struct GemmCol2im {
+    padding: usize,
+    stride: usize,
+    /// (Cin, Cout, kh, kw), packed with the bias after it in the second input.
+    weight_shape: (usize, usize, usize, usize),
+}
+
+impl CustomOp2 for GemmCol2im {
+    fn name(&self) -> &'static str {
+        "stereoflow-conv-transpose2d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(wb)) = (s1, s2) else {
+            candle_core::bail!("stereoflow-conv-transpose2d: f32 only");
+        };
+        let (Some((x0, x1)), Some((w0, w1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("stereoflow-conv-transpose2d: inputs must be contiguous");
+        };
+        let (x, wb) = (&x[x0..x1], &wb[w0..w1]);
+        let (n, cin, h, wd) = l1.shape().dims4()?;
+        let (cin_w, cout, kh, kw) = self.weight_shape;
+        if cin_w != cin || wb.len() != cin * cout * kh * kw + cout {
+            candle_core::bail!("stereoflow-conv-transpose2d: weights {:?} do not fit {cin} input channels", self.weight_shape);
+        }
+        let (s, p) = (self.stride, self.padding);
+        let (hfull, wfull) = ((h - 1) * s + kh, (wd - 1) * s + kw);
+        if hfull <= 2 * p || wfull <= 2 * p {
+            candle_core::bail!("stereoflow-conv-transpose2d: padding {p} leaves no output");
+        }
+        let (hout, wout) = (hfull - 2 * p, wfull - 2 * p);
+        let (weights, bias) = wb.split_at(cin * cout * kh * kw);
+        let rows = cout * kh * kw;
+        let pixels = h * wd;
+        let mut cols = vec![0f32; rows * pixels];
+        let mut out = vec![0f32; n * cout * hout * wout];
+        let threads = rayon::current_num_threads();
+        for b in 0..n {
+            let xb = &x[b * cin * pixels..(b + 1) * cin * pixels];
+            let par = if rows * pixels * cin > 1 << 18 && threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+            // SAFETY: cols is rows x pixels (row stride pixels); lhs element (r, c) is
+            // weights[c * rows + r] (the transpose of the (Cin, Cout*kh*kw) weights); rhs is
+            // the image, cin x pixels.
+            unsafe {
+                gemm::gemm(
+                    rows,
+                    pixels,
+                    cin,
+                    cols.as_mut_ptr(),
+                    1,
+                    pixels as isize,
+                    false,
+                    weights.as_ptr(),
+                    rows as isize,
+                    1,
+                    xb.as_ptr(),
+                    1,
+                    pixels as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    par,
+                );
+            }
+            let ob = &mut out[b * cout * hout * wout..(b + 1) * cout * hout * wout];
+            ob.par_chunks_mut(hout * wout).enumerate().for_each(|(o, plane)| {
+                plane.fill(bias[o]);
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let col = &cols[((o * kh + ky) * kw + kx) * pixels..][..pixels];
+                        for iy in 0..h {
+                            let oy = (iy * s + ky) as isize - p as isize;
+                            if oy < 0 || oy as usize >= hout {
+                                continue;
+                            }
+                            let dst = &mut plane[oy as usize * wout..(oy as usize + 1) * wout];
+                            for (ix, &v) in col[iy * wd..(iy + 1) * wd].iter().enumerate() {
+                                let ox = (ix * s + kx) as isize - p as isize;
+                                if ox >= 0 && (ox as usize) < wout {
+                                    dst[ox as usize] += v;
+                                }
+                            }
+                        }
+                    }
+                }
+            });
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))))
+    }
+}
+
+/// 1D linear sampling of v (M, C, L) at x (M, K) -> (M, C, K), exactly as
+/// [`super::ops::sample1d`] (taps floor(x) and floor(x) + 1, weights 1 - a and a,
+/// taps outside [0, L-1] read zero; NaN positions give NaN).
+pub fn sample1d(v: &Tensor, x: &Tensor) -> Result<Tensor> {
+    if !(v.device().is_cpu() && v.dtype() == DType::F32 && x.dtype() == DType::F32) {
+        return super::ops::sample1d(v, x);
+    }
+    v.contiguous()?.apply_op2_no_bwd(&x.contiguous()?, &Sample1d)
+}
+
+struct Sample1d;
+
+impl CustomOp2 for Sample1d {
+    fn name(&self) -> &'static str {
+        "stereoflow-sample1d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(v), CpuStorage::F32(x)) = (s1, s2) else {
+            candle_core::bail!("stereoflow-sample1d: f32 only");
+        };
+        let (Some((v0, v1)), Some((x0, x1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("stereoflow-sample1d: inputs must be contiguous");
+        };
+        let (v, x) = (&v[v0..v1], &x[x0..x1]);
+        let (m, c, l) = l1.shape().dims3()?;
+        let (mx, k) = l2.shape().dims2()?;
+        if mx != m || l == 0 {
+            candle_core::bail!("stereoflow-sample1d: {m} signals of length {l} but {mx} rows of positions");
+        }
+        let last = (l - 1) as f32;
+        let mut out = vec![0f32; m * c * k];
+        out.par_chunks_mut((c * k).max(1)).enumerate().for_each(|(row, dst)| {
+            let signals = &v[row * c * l..(row + 1) * c * l];
+            for (j, &xj) in x[row * k..(row + 1) * k].iter().enumerate() {
+                let f = xj.floor();
+                let a = xj - f;
+                let (in0, in1) = (f >= 0.0 && f <= last, f + 1.0 >= 0.0 && f + 1.0 <= last);
+                let (i0, i1) = (f.clamp(0.0, last) as usize, (f + 1.0).clamp(0.0, last) as usize);
+                for ch in 0..c {
+                    let sig = &signals[ch * l..(ch + 1) * l];
+                    let t0 = if in0 { sig[i0] } else { 0.0 };
+                    let t1 = if in1 { sig[i1] } else { 0.0 };
+                    dst[ch * k + j] = t0 * (1.0 - a) + t1 * a;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((m, c, k))))
     }
 }
 
@@ -172,6 +429,43 @@ mod tests {
     }
 
     #[test]
+    fn sample1d_matches_the_candle_composition() {
+        let dev = Device::Cpu;
+        for (seed, &(m, c, l, k)) in [(7, 3, 10, 9), (1, 1, 1, 4), (20, 2, 33, 18), (5, 4, 2, 3)].iter().enumerate() {
+            let v = Tensor::from_vec(values(m * c * l, seed as u64 + 1), (m, c, l), &dev).unwrap();
+            // Positions from well outside on both sides through the signal, plus NaN.
+            let mut xs: Vec<f32> = values(m * k, seed as u64 + 50).iter().map(|u| u * (l as f32 + 3.0) + l as f32 / 2.0).collect();
+            xs[0] = f32::NAN;
+            let n = xs.len();
+            xs[1 % n] = (l - 1) as f32; // exactly the last tap
+            let x = Tensor::from_vec(xs, (m, k), &dev).unwrap();
+            let want = crate::model::ops::sample1d(&v, &x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let got = sample1d(&v, &x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for (g, w) in got.iter().zip(&want) {
+                assert!(g == w || (g.is_nan() && w.is_nan()), "{g} vs {w} (case {:?})", (m, c, l, k));
+            }
+        }
+    }
+
+    #[test]
+    fn conv_transpose2d_matches_candle_over_random_shapes() {
+        let dev = Device::Cpu;
+        // (n, cin, cout, h, w, k, padding, stride): DPT's k4 s4 and k2 s2, the hourglass' k4 s2 p1, odd ones.
+        let cases = [(1, 6, 4, 5, 7, 4, 0, 4), (2, 5, 3, 6, 4, 2, 0, 2), (1, 8, 6, 7, 9, 4, 1, 2), (1, 3, 2, 4, 4, 3, 1, 1), (1, 4, 5, 3, 8, 3, 0, 3)];
+        for (i, &(n, cin, cout, h, w, k, p, s)) in cases.iter().enumerate() {
+            let seed = 300 + i as u64;
+            let x = Tensor::from_vec(values(n * cin * h * w, seed), (n, cin, h, w), &dev).unwrap();
+            let wt = Tensor::from_vec(values(cin * cout * k * k, seed + 1), (cin, cout, k, k), &dev).unwrap();
+            let b = Tensor::from_vec(values(cout, seed + 2), cout, &dev).unwrap();
+            let want = x.conv_transpose2d(&wt, p, 0, s, 1).unwrap().broadcast_add(&b.reshape((1, cout, 1, 1)).unwrap()).unwrap();
+            let got = conv_transpose2d(&x, &wt, Some(&b), p, s).unwrap();
+            assert_eq!(got.dims(), want.dims(), "case {i}");
+            let diff = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-5, "case {i}: max diff {diff}");
+        }
+    }
+
+    #[test]
     fn matches_candle_conv2d_over_random_shapes() {
         let dev = Device::Cpu;
         let mut seed = 1;
@@ -187,6 +481,9 @@ mod tests {
             (1, 7, 5, 8, 8, 4, 4, 1, 2),
             (1, 3, 2, 9, 14, 3, 3, 2, 3),
             (1, 130, 70, 20, 30, 3, 3, 1, 1),
+            // Several column blocks, on the gathered (few channels) and the per-tap path.
+            (1, 4, 8, 70, 90, 3, 3, 1, 1),
+            (2, 32, 16, 60, 80, 3, 3, 1, 2),
         ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in &cases {
             seed += 1;

@@ -110,8 +110,7 @@ impl ConvTranspose2d {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.conv_transpose2d(&self.weight, self.padding, 0, self.stride, 1)?;
-        add_channel_bias(&y, &self.bias, 4)
+        super::kernels::conv_transpose2d(x, &self.weight, self.bias.as_ref(), self.padding, self.stride)
     }
 }
 
@@ -223,7 +222,7 @@ impl ConvTranspose3d {
         let d_out = (d - 1) * s + k - 2 * p;
         let mut per_depth: Vec<Option<Tensor>> = vec![None; d_out];
         for (kz, kernel) in taps.iter().enumerate() {
-            let y = folded.conv_transpose2d(kernel, p, 0, s, 1)?;
+            let y = super::kernels::conv_transpose2d(&folded, kernel, None, p, s)?;
             let (_, o, ho, wo) = y.dims4()?;
             let y = y.reshape((b, d, o, ho, wo))?;
             // Input depth id scatters into output depth id*s + kz - p.

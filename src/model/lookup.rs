@@ -2,7 +2,8 @@
 
 use candle_core::{Result, Tensor};
 
-use super::ops::{allpairs_corr, pool_last, sample1d};
+use super::kernels::sample1d;
+use super::ops::{allpairs_corr, pool_last};
 
 /// A pyramid of 1D signals per pixel, (B*H*W, C, L) per level, each level pooled by 2.
 struct Pyramid {

@@ -100,7 +100,7 @@ pub fn warp_right_to_left(img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
     let xs = Tensor::arange(0f32, w as f32, img_r.device())?.reshape((1, 1, w))?;
     let pos = xs.broadcast_sub(&disp.squeeze(1)?)?.reshape((b * h, w))?;
     let rows = img_r.permute((0, 2, 1, 3))?.contiguous()?.reshape((b * h, c, w))?;
-    let out = sample1d(&rows, &pos)?;
+    let out = super::kernels::sample1d(&rows, &pos)?;
     out.reshape((b, h, c, w))?.permute((0, 2, 1, 3))?.contiguous()
 }
 
