@@ -93,6 +93,9 @@ impl CustomOp2 for TapGemmConv {
             candle_core::bail!("stereoflow-conv2d: weights {:?} do not fit {cin} input channels", self.weight_shape);
         }
         let (s, p) = (self.stride, self.padding);
+        if (kh, kw, s, p) == (1, 1, 1, 0) {
+            return Ok(conv1x1(x, wb, n, cin, cout, h * wd, Shape::from((n, cout, h, wd))));
+        }
         let (hp, wp) = (h + 2 * p, wd + 2 * p);
         if hp < kh || wp < kw {
             candle_core::bail!("stereoflow-conv2d: kernel {kh}x{kw} larger than the padded input {hp}x{wp}");
@@ -211,6 +214,50 @@ impl CustomOp2 for TapGemmConv {
         }
         Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))))
     }
+}
+
+/// A 1x1 convolution is one GEMM per image straight from the input into the
+/// output: no planes, no crop. `wb` holds the (cout, cin) weights then the bias.
+fn conv1x1(x: &[f32], wb: &[f32], n: usize, cin: usize, cout: usize, pixels: usize, shape: Shape) -> (CpuStorage, Shape) {
+    let (weights, bias) = wb.split_at(cout * cin);
+    let mut out = vec![0f32; n * cout * pixels];
+    let block = (BLOCK_FLOATS / cin.max(1)).clamp(MIN_COLUMN_BLOCK, pixels.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(pixels);
+    for b in 0..n {
+        let xb = &x[b * cin * pixels..(b + 1) * cin * pixels];
+        let ob = &mut out[b * cout * pixels..(b + 1) * cout * pixels];
+        ob.par_chunks_mut(pixels).enumerate().for_each(|(o, row)| row.fill(bias[o]));
+        let dst_at = SendPtr(ob.as_mut_ptr());
+        (0..pixels.div_ceil(block)).into_par_iter().for_each(|blk| {
+            let c0 = blk * block;
+            let cols = block.min(pixels - c0);
+            // SAFETY: this task writes only columns c0..c0+cols of the image's output (cout x
+            // pixels); lhs is the cout x cin weights, rhs columns c0.. of the cin x pixels input.
+            unsafe {
+                gemm::gemm(
+                    cout,
+                    cols,
+                    cin,
+                    dst_at.get().add(c0),
+                    1,
+                    pixels as isize,
+                    true,
+                    weights.as_ptr(),
+                    1,
+                    cin as isize,
+                    xb.as_ptr().add(c0),
+                    1,
+                    pixels as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+        });
+    }
+    (CpuStorage::F32(out), shape)
 }
 
 /// Copies one image (cin, h, w) into the s x s zero-padded phase planes
@@ -393,18 +440,24 @@ impl CustomOp2 for Sample1d {
         }
         let last = (l - 1) as f32;
         let mut out = vec![0f32; m * c * k];
-        out.par_chunks_mut((c * k).max(1)).enumerate().for_each(|(row, dst)| {
-            let signals = &v[row * c * l..(row + 1) * c * l];
-            for (j, &xj) in x[row * k..(row + 1) * k].iter().enumerate() {
-                let f = xj.floor();
-                let a = xj - f;
-                let (in0, in1) = (f >= 0.0 && f <= last, f + 1.0 >= 0.0 && f + 1.0 <= last);
-                let (i0, i1) = (f.clamp(0.0, last) as usize, (f + 1.0).clamp(0.0, last) as usize);
-                for ch in 0..c {
-                    let sig = &signals[ch * l..(ch + 1) * l];
-                    let t0 = if in0 { sig[i0] } else { 0.0 };
-                    let t1 = if in1 { sig[i1] } else { 0.0 };
-                    dst[ch * k + j] = t0 * (1.0 - a) + t1 * a;
+        // Rows in groups, so that a task is worth its scheduling.
+        const ROWS: usize = 256;
+        let row_len = (c * k).max(1);
+        out.par_chunks_mut(row_len * ROWS).enumerate().for_each(|(group, dsts)| {
+            for (r, dst) in dsts.chunks_mut(row_len).enumerate() {
+                let row = group * ROWS + r;
+                let signals = &v[row * c * l..(row + 1) * c * l];
+                for (j, &xj) in x[row * k..(row + 1) * k].iter().enumerate() {
+                    let f = xj.floor();
+                    let a = xj - f;
+                    let (in0, in1) = (f >= 0.0 && f <= last, f + 1.0 >= 0.0 && f + 1.0 <= last);
+                    let (i0, i1) = (f.clamp(0.0, last) as usize, (f + 1.0).clamp(0.0, last) as usize);
+                    for ch in 0..c {
+                        let sig = &signals[ch * l..(ch + 1) * l];
+                        let t0 = if in0 { sig[i0] } else { 0.0 };
+                        let t1 = if in1 { sig[i1] } else { 0.0 };
+                        dst[ch * k + j] = t0 * (1.0 - a) + t1 * a;
+                    }
                 }
             }
         });
@@ -475,6 +528,7 @@ mod tests {
             (2, 5, 4, 9, 11, 3, 3, 1, 1),
             (1, 8, 16, 13, 6, 3, 3, 1, 2),
             (1, 4, 6, 7, 9, 1, 1, 0, 1),
+            (2, 40, 24, 33, 41, 1, 1, 0, 1),
             (1, 6, 3, 10, 12, 1, 5, 2, 1),
             (1, 6, 3, 12, 10, 5, 1, 2, 1),
             (3, 2, 2, 5, 5, 3, 3, 0, 1),
