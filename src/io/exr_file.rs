@@ -64,13 +64,11 @@ fn check_claimed_size(path: &Path) -> Result<()> {
 
 pub fn read_exr(path: &Path) -> Result<DisparityMap> {
     check_claimed_size(path)?;
-    let image = read()
-        .no_deep_data()
-        .largest_resolution_level()
-        .all_channels()
-        .first_valid_layer()
-        .all_attributes()
-        .from_file(path)
+    let decoded = super::decoder_guard::catch(|| {
+        read().no_deep_data().largest_resolution_level().all_channels().first_valid_layer().all_attributes().from_file(path)
+    });
+    let image = decoded
+        .with_context(|| format!("{}: corrupt OpenEXR file (the decoder failed on it)", path.display()))?
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("{}: not a readable OpenEXR file", path.display()))?;
     let layer = &image.layer_data;

@@ -38,12 +38,18 @@ const MAX_DECODED_BYTES: u64 = 1 << 30;
 /// Decodes an image after checking the size its header claims: PNG, JPEG,
 /// any bit depth; a truncated or corrupt file is an error naming it.
 pub fn decode_image(path: &Path) -> Result<image::DynamicImage> {
-    let (w, h) = open_limited(path)?
-        .into_dimensions()
-        .with_context(|| format!("{}: unreadable image header", path.display()))?;
-    check_pixels(w as u64, h as u64, &path.display().to_string())?;
-    open_limited(path)?.decode().with_context(|| format!("{}: corrupt or unsupported image", path.display()))
+    image_size(path)?;
+    let reader = open_limited(path)?;
+    super::decoder_guard::catch(|| reader.decode())
+        .with_context(|| format!("{}: corrupt image (the decoder failed on it)", path.display()))?
+        .with_context(|| format!("{}: corrupt or unsupported image", path.display()))
 }
+
+/// Most pixels one stored byte can stand for. Deflate expands at most about
+/// 1032x (8 pixels a byte for 1-bit PNGs); a JPEG block needs a few bits. A
+/// larger claim is a decompression bomb (fuzzing found a 369-byte JPEG that
+/// claims 14649 x 14649 and made the decoder take 3 GB).
+const MAX_PIXELS_PER_BYTE: u64 = 16384;
 
 /// Reads an image; gray is replicated to three channels and alpha dropped.
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
@@ -60,10 +66,16 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
 
 /// Image size from the file header only (cheap: no pixel decoding).
 pub fn image_size(path: &Path) -> Result<(usize, usize)> {
-    let (w, h) = open_limited(path)?
-        .into_dimensions()
+    let reader = open_limited(path)?;
+    let (w, h) = super::decoder_guard::catch(|| reader.into_dimensions())
+        .with_context(|| format!("{}: corrupt image header (the decoder failed on it)", path.display()))?
         .with_context(|| format!("{}: unreadable image header", path.display()))?;
-    check_pixels(w as u64, h as u64, &path.display().to_string())?;
+    let shown = path.display().to_string();
+    check_pixels(w as u64, h as u64, &shown)?;
+    let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    if (w as u64) * (h as u64) > bytes.saturating_mul(MAX_PIXELS_PER_BYTE) {
+        bail!("{shown}: claims {w}x{h} pixels, more than a {bytes}-byte image file can hold");
+    }
     Ok((w as usize, h as usize))
 }
 

@@ -5,6 +5,7 @@
 
 pub mod atomic;
 pub mod colormap;
+pub mod decoder_guard;
 pub mod disparity;
 pub mod exr_file;
 pub mod image_file;

@@ -158,7 +158,7 @@ pub struct StageSettings {
 impl StageSettings {
     /// The update clip, +-2^(levels-1)*radius, when the stage clips.
     pub fn clip(&self) -> Option<f64> {
-        self.clip_update.then(|| (1usize << (self.corr_levels - 1)) as f64 * self.corr_radius as f64)
+        self.clip_update.then(|| 2f64.powi(self.corr_levels.saturating_sub(1).min(64) as i32) * self.corr_radius as f64)
     }
 }
 
@@ -211,6 +211,10 @@ impl Config {
         }
         if self.stage1.corr_levels == 0 || self.stage2.corr_levels == 0 {
             return Err("corr_levels must be at least 1".into());
+        }
+        // Each level halves the cost signal; past 8 levels nothing is left of it.
+        if self.stage1.corr_levels > 8 || self.stage2.corr_levels > 8 || self.stage1.corr_radius > 64 || self.stage2.corr_radius > 64 {
+            return Err("corr_levels must be at most 8 and corr_radius at most 64".into());
         }
         if self.stage1.groups == 0 || !self.stage1.match_dim.is_multiple_of(self.stage1.groups) {
             return Err(format!(
