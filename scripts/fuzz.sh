@@ -14,8 +14,10 @@
 # other core stays free for builds. Output: fuzz/out/<target>/ (gitignored); an
 # earlier run's folder is kept as fuzz/out/<target>.<time>.
 # Not run in CI (too long): CI runs the corpus in tests/fuzz_regressions.rs.
-# Environment: FUZZ_NO_BUILD=1 (fuzz the binaries already built), FUZZ_EXECS (default 1000000), FUZZ_MEM_MB (default 2048: a bigger
-# allocation fails, i.e. counts as a crash), FUZZ_TIMEOUT_MS (default 2000: slower = hang).
+# Environment: FUZZ_NO_BUILD=1 (fuzz the binaries already built); FUZZ_RESUME=1 (continue
+# the last run of a target: its executions and run time add up, -E counts them all);
+# FUZZ_EXECS (default 1000000); FUZZ_MEM_MB (default 2048: a bigger allocation fails,
+# i.e. counts as a crash); FUZZ_TIMEOUT_MS (default 2000: slower = hang).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -72,7 +74,9 @@ stats() {
         fi
         local execs secs
         execs=$(stat_of "$f" execs_done)
-        secs=$(( $(stat_of "$f" last_update) - $(stat_of "$f" start_time) ))
+        # run_time: fuzzing seconds, summed over resumed sessions (AFL++ restores it)
+        secs=$(stat_of "$f" run_time)
+        [[ -n $secs ]] || secs=$(( $(stat_of "$f" last_update) - $(stat_of "$f" start_time) ))
         printf '%-12s %12s %8s %9s %8s %6s %7s %7s\n' "$t" "$execs" "$secs" \
             "$(awk -v e="$execs" -v s="$secs" 'BEGIN { printf "%.0f", (s > 0 ? e / s : 0) }')" \
             "$(stat_of "$f" corpus_count)" "$(stat_of "$f" saved_crashes)" "$(stat_of "$f" saved_hangs)" \
@@ -85,14 +89,19 @@ fuzz_one() {
     [[ -x $BIN/$t ]] || { echo "error: $BIN/$t not built (scripts/fuzz.sh build)" >&2; exit 1; }
     [[ -d $FUZZ/seeds/$t ]] || { echo "error: no seeds in fuzz/seeds/$t" >&2; exit 1; }
     mkdir -p "$FUZZ/out"
-    [[ -e $out ]] && mv "$out" "$out.$(date -u +%Y%m%dT%H%M%S)"
+    local input=$FUZZ/seeds/$t
+    if [[ -n ${FUZZ_RESUME:-} && -d $out/default ]]; then
+        input=-   # go on from the last run's queue; execs and run_time add up
+    elif [[ -e $out ]]; then
+        mv "$out" "$out.$(date -u +%Y%m%dT%H%M%S)"
+    fi
     local dicts=()
     mapfile -t dicts < <(dict_args "$t")
     echo "== $t: up to ${secs}s or $EXECS executions (log: fuzz/out/$t.log)"
     # AFL_NO_AFFINITY: one fuzzer, not pinned, next to builds on the other core.
     AFL_NO_AFFINITY=1 AFL_SKIP_CPUFREQ=1 AFL_NO_UI=1 AFL_I_DONT_CARE_ABOUT_MISSING_CRASHES=1 \
     AFL_IGNORE_SEED_PROBLEMS=1 \
-        nice -n 19 cargo afl fuzz -i "$FUZZ/seeds/$t" -o "$out" -m "$MEM" -t "$TMO" \
+        nice -n 19 cargo afl fuzz -i "$input" -o "$out" -m "$MEM" -t "$TMO" \
         -V "$secs" -E "$EXECS" "${dicts[@]}" -- "$BIN/$t" >"$FUZZ/out/$t.log" 2>&1 || {
         echo "afl-fuzz failed for $t; last lines of fuzz/out/$t.log:" >&2
         tail -n 30 "$FUZZ/out/$t.log" >&2
