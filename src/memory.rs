@@ -6,16 +6,16 @@
 //! - the process and the weights (a constant plus the stored bytes in f32);
 //! - activations linear in P (feature maps, volumes, GRU states), with a
 //!   per-pixel cost proportional to the config's widths;
-//! - the stage-2 all-pairs correlation, (Hp/4) (Wp/4)^2 floats over its
-//!   pooled levels, which grows with P * Wp (the one term that is not linear);
+//! - the correlation pyramids, (Hp/s) (Wp/s)^2 floats over their pooled
+//!   levels, which grow with P * Wp: stage 1's at 1/8, and stage 2's at 1/4
+//!   only while it is stored (wide images compute it on the fly);
 //! - one block of attention scores of a StereoDiT or the ViT (heads * N^2
 //!   floats for N tokens, bounded by the block size the engine computes them in).
 //!
 //! Coefficients were fitted to peak RSS measured with `infer --timings`
 //! (which prints both figures) on the built-in model and stereoflow-s;
 //! tests/memory_guard.rs checks the estimate within 25% at three sizes.
-//! Refit the coefficients when the engine's memory changes (an on-the-fly
-//! correlation for wide images would remove the one non-linear term).
+//! Refit the coefficients when the engine's memory changes.
 
 use crate::infer::Engine;
 use crate::model::config::Config;
@@ -23,12 +23,16 @@ use anyhow::{bail, Result};
 use std::path::Path;
 
 /// Fixed cost of the process: binary, thread stacks, allocator arenas.
-const BASE_BYTES: f64 = 19e6;
+const BASE_BYTES: f64 = 32.8e6;
 /// Measured bytes per byte of [`width_per_pixel`]'s count.
-const LINEAR_COEF: f64 = 1.05;
-/// Bytes held per byte of the stage-2 correlation pyramid (fitted: its levels are
-/// alive through the stage-2 GRU and StereoDiT, with no second full copy).
-const CORR_COPIES: f64 = 0.92;
+const LINEAR_COEF: f64 = 1.07;
+/// Bytes held per byte of a stored stage-2 correlation pyramid (wide images compute
+/// it on the fly instead: model::lookup::CORR_STORE_BYTES).
+const CORR2_COPIES: f64 = 0.26;
+/// Bytes held per byte of the stage-1 correlation pyramid (1/8 scale, always stored).
+/// Fitted: larger than one copy, it also stands for stage 1's other costs that grow
+/// with P * Wp.
+const CORR1_COPIES: f64 = 4.1;
 /// Bytes held per byte of one block of attention scores (model::ops::attention).
 const ATTENTION_COPIES: f64 = 1.0;
 
@@ -37,15 +41,20 @@ const ATTENTION_COPIES: f64 = 1.0;
 ///
 /// Fitted on 8 runs of `infer --timings` at 2 threads (built-in model at
 /// 320x240, 741x500, 1024x704, 1482x1000, 2000x1350, 2964x1988; stereoflow-s
-/// at 512x256 and 960x540): every estimate within 0.98-1.05 of the measured peak.
+/// at 512x256 and 960x540): every estimate within 0.94-1.04 of the measured peak.
 pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 {
     let (hp, wp) = (padded.0 as f64, padded.1 as f64);
     let p = hp * wp;
     let f32b = 4.0;
     let linear = LINEAR_COEF * width_per_pixel(cfg) * p;
-    // Stage 2: (Hp/4) x (Wp/4) x (Wp/4) at level 0, halved along x' per further level.
-    let levels: f64 = (0..cfg.stage2.corr_levels.max(1)).map(|l| 0.5f64.powi(l as i32)).sum();
-    let corr = CORR_COPIES * (hp / 4.0) * (wp / 4.0) * (wp / 4.0) * levels * f32b;
+    // A correlation pyramid at 1/s: (Hp/s) x (Wp/s) x (Wp/s) at level 0, halved along x' per level.
+    let pyramid = |scale: f64, levels: usize| -> f64 {
+        let sum: f64 = (0..levels.max(1)).map(|l| 0.5f64.powi(l as i32)).sum();
+        (hp / scale) * (wp / scale) * (wp / scale) * sum * f32b
+    };
+    let corr2 = pyramid(4.0, cfg.stage2.corr_levels);
+    let stored2 = (hp / 4.0) * (wp / 4.0) * (wp / 4.0) * f32b * 1.5 <= crate::model::lookup::CORR_STORE_BYTES as f64;
+    let corr = if stored2 { CORR2_COPIES * corr2 } else { 0.0 } + CORR1_COPIES * pyramid(8.0, cfg.stage1.corr_levels);
     let dit_tokens = p / (cfg.dit.patch_size * cfg.dit.patch_size) as f64;
     let dit_attention = cfg.dit.num_heads as f64 * dit_tokens * dit_tokens * f32b;
     let vit_attention = cfg.depth_model.as_ref().map_or(0.0, |d| {

@@ -21,6 +21,12 @@
 //! column's kh x kw block is added into the output at its stride (col2im),
 //! in parallel over output channels.
 //!
+//! corr_sample: the stage-2 correlation lookup computed at the looked-up
+//! positions (RAFT-Stereo's alternate correlation): dot products of a left
+//! feature with the two right features around each tap, so no (H, W, W')
+//! volume is stored. Its pyramid levels are the right features pooled along
+//! x, which equals pooling the volume (the correlation is linear in them).
+//!
 //! sample1d: the 1D linear sampling behind every lookup and the warp, in one
 //! pass (candle's composition makes a dozen temporaries and two gathers).
 
@@ -124,9 +130,11 @@ impl CustomOp2 for TapGemmConv {
             // Column blocks of dst in parallel, each running every tap on its block with a
             // single-threaded GEMM: the block's input stays in cache across the taps, and the
             // threads never wait on each other inside a GEMM.
-            let block = (BLOCK_FLOATS / cin.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(wide);
-            let dst_at = SendPtr(dst.as_mut_ptr());
             let gather = cin < GATHER_BELOW_CIN;
+            // Rows of input a block reads per GEMM: cin, or all taps' cin x kh x kw when gathered.
+            let k_rows = if gather { cin * kh * kw } else { cin };
+            let block = (BLOCK_FLOATS / k_rows.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(wide);
+            let dst_at = SendPtr(dst.as_mut_ptr());
             (0..wide.div_ceil(block)).into_par_iter().for_each(|blk| {
                 let c0 = blk * block;
                 let cols = block.min(wide - c0);
@@ -405,6 +413,59 @@ impl CustomOp2 for GemmCol2im {
             });
         }
         Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))))
+    }
+}
+
+/// Correlation lookup: `left` (M, C), already scaled by 1/sqrt(C), holds one row per
+/// pixel of `rows` image rows of `width` pixels each (M = rows * width); `right` (rows, L, C)
+/// the right features of those rows at this pyramid level; `x` (M, K) positions in level
+/// units. Returns (M, K): linear interpolation of dot(left, right[row, t]) between the taps
+/// t = floor(x) and floor(x) + 1, zero outside [0, L-1], as sample1d on the stored volume.
+pub fn corr_sample(left: &Tensor, right: &Tensor, x: &Tensor, width: usize) -> Result<Tensor> {
+    left.contiguous()?.apply_op3_no_bwd(&right.contiguous()?, &x.contiguous()?, &CorrSample { width })
+}
+
+struct CorrSample {
+    width: usize,
+}
+
+impl candle_core::CustomOp3 for CorrSample {
+    fn name(&self) -> &'static str {
+        "stereoflow-corr-sample"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(fl), CpuStorage::F32(fr), CpuStorage::F32(xs)) = (s1, s2, s3) else {
+            candle_core::bail!("stereoflow-corr-sample: f32 only");
+        };
+        let (Some((a0, a1)), Some((b0, b1)), Some((c0, c1))) = (l1.contiguous_offsets(), l2.contiguous_offsets(), l3.contiguous_offsets()) else {
+            candle_core::bail!("stereoflow-corr-sample: inputs must be contiguous");
+        };
+        let (fl, fr, xs) = (&fl[a0..a1], &fr[b0..b1], &xs[c0..c1]);
+        let (m, c) = l1.shape().dims2()?;
+        let (rows, l, c2) = l2.shape().dims3()?;
+        let (mx, k) = l3.shape().dims2()?;
+        if c2 != c || mx != m || rows * self.width != m || l == 0 {
+            candle_core::bail!("stereoflow-corr-sample: shapes {:?} {:?} {:?} do not fit width {}", l1.shape(), l2.shape(), l3.shape(), self.width);
+        }
+        let last = (l - 1) as f32;
+        let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(p, q)| p * q).sum::<f32>();
+        let mut out = vec![0f32; m * k];
+        const ROWS: usize = 64;
+        out.par_chunks_mut(k.max(1) * ROWS).enumerate().for_each(|(group, dsts)| {
+            for (r, dst) in dsts.chunks_mut(k.max(1)).enumerate() {
+                let px = group * ROWS + r;
+                let feat = &fl[px * c..(px + 1) * c];
+                let row = &fr[(px / self.width) * l * c..(px / self.width + 1) * l * c];
+                for (j, &xj) in xs[px * k..(px + 1) * k].iter().enumerate() {
+                    let f = xj.floor();
+                    let a = xj - f;
+                    let tap = |t: f32| if t >= 0.0 && t <= last { dot(feat, &row[t as usize * c..(t as usize + 1) * c]) } else { 0.0 };
+                    dst[j] = tap(f) * (1.0 - a) + tap(f + 1.0) * a;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((m, k))))
     }
 }
 
