@@ -12,14 +12,9 @@ fn stereoflow(args: &[&str]) -> Output {
 
 /// A valid 2-image KITTI 2015 folder with exact predictions.
 fn kitti(root: &Path, pred: &Path) {
-    let t = root.join("training");
     let gt = map_from_fn(6, 3, |x, _| 10.0 + x as f32);
     for name in ["000000_10.png", "000001_10.png"] {
-        write_rgb(&t.join("image_2").join(name), 6, 3);
-        write_rgb(&t.join("image_3").join(name), 6, 3);
-        write_kitti(&t.join("disp_occ_0").join(name), &gt);
-        write_kitti(&t.join("disp_noc_0").join(name), &gt);
-        write_gray8(&t.join("obj_map").join(name), 6, 3, |_, _| 0);
+        write_kitti_frame(root, name, &gt);
         write_pfm(&pred.join("training/image_2").join(name).with_extension("pfm"), &gt);
     }
 }

@@ -244,15 +244,9 @@ fn special_files_are_written_through_never_replaced() {
 
 /// A one-frame KITTI 2015 folder with an exact prediction.
 fn kitti_one(root: &Path, pred: &Path) {
-    let t = root.join("training");
     let gt = map_from_fn(6, 3, |x, _| 10.0 + x as f32);
-    let name = "000000_10.png";
-    write_rgb(&t.join("image_2").join(name), 6, 3);
-    write_rgb(&t.join("image_3").join(name), 6, 3);
-    write_kitti(&t.join("disp_occ_0").join(name), &gt);
-    write_kitti(&t.join("disp_noc_0").join(name), &gt);
-    write_gray8(&t.join("obj_map").join(name), 6, 3, |_, _| 0);
-    write_pfm(&pred.join("training/image_2").join(name).with_extension("pfm"), &gt);
+    write_kitti_frame(root, "000000_10.png", &gt);
+    write_pfm(&pred.join("training/image_2/000000_10.pfm"), &gt);
 }
 
 #[test]
@@ -327,15 +321,7 @@ fn exr_claiming_a_huge_size_is_refused_and_skippable() {
     // In a benchmark run under --skip-missing the bad prediction is skipped, not fatal.
     let (rootk, pred) = (d.path().join("k"), d.path().join("p"));
     kitti_one(&rootk, &pred);
-    let t = rootk.join("training");
-    let name = "000001_10.png";
-    for sub in ["image_2", "image_3"] {
-        write_rgb(&t.join(sub).join(name), 6, 3);
-    }
-    let gt = map_from_fn(6, 3, |x, _| 10.0 + x as f32);
-    write_kitti(&t.join("disp_occ_0").join(name), &gt);
-    write_kitti(&t.join("disp_noc_0").join(name), &gt);
-    write_gray8(&t.join("obj_map").join(name), 6, 3, |_, _| 0);
+    write_kitti_frame(&rootk, "000001_10.png", &map_from_fn(6, 3, |x, _| 10.0 + x as f32));
     exr_claiming(&pred.join("training/image_2/000001_10.exr"), 100_000, 100_000, 800_000);
     let o = stereoflow(&["eval", "--dataset", "kitti2015", "--root", s(&rootk), "--pred-dir", s(&pred), "--skip-missing"]);
     let stderr = String::from_utf8_lossy(&o.stderr);

@@ -38,20 +38,40 @@ use rayon::prelude::*;
 pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, stride: usize) -> Result<Tensor> {
     let fast = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 && stride > 0;
     if !fast {
-        let y = x.conv2d(w, padding, stride, 1, 1)?;
-        return match bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
-            None => Ok(y),
-        };
+        return plus_bias(x.conv2d(w, padding, stride, 1, 1)?, bias);
     }
-    let cout = w.dim(0)?;
-    // The bias rides along as the last row of the weight tensor's storage: one op, two inputs.
+    // The bias rides along after the weights: one op, two inputs.
+    let packed = weights_and_bias(w, bias, w.dim(0)?)?;
+    x.contiguous()?.apply_op2_no_bwd(&packed, &TapGemmConv { padding, stride, weight_shape: w.dims4()? })
+}
+
+/// The weights flattened with the bias (zeros if none, `cout` long) after them:
+/// the second input of the conv ops.
+fn weights_and_bias(w: &Tensor, bias: Option<&Tensor>, cout: usize) -> Result<Tensor> {
     let bias = match bias {
         Some(b) => b.to_dtype(DType::F32)?.reshape(cout)?,
         None => Tensor::zeros(cout, DType::F32, w.device())?,
     };
-    let packed = Tensor::cat(&[w.flatten_all()?, bias], 0)?;
-    x.contiguous()?.apply_op2_no_bwd(&packed, &TapGemmConv { padding, stride, weight_shape: w.dims4()? })
+    Tensor::cat(&[w.flatten_all()?, bias], 0)
+}
+
+/// The f32 slices of a CustomOp2's two contiguous inputs.
+fn two_f32<'a>(op: &str, s1: &'a CpuStorage, l1: &Layout, s2: &'a CpuStorage, l2: &Layout) -> Result<(&'a [f32], &'a [f32])> {
+    let (CpuStorage::F32(a), CpuStorage::F32(b)) = (s1, s2) else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    let (Some((a0, a1)), Some((b0, b1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+        candle_core::bail!("{op}: inputs must be contiguous");
+    };
+    Ok((&a[a0..a1], &b[b0..b1]))
+}
+
+/// Output (N, O, H', W') of x (N, C, H, W) plus `bias`, as the conv ops' fallback returns it.
+fn plus_bias(y: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    match bias {
+        Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
+        None => Ok(y),
+    }
 }
 
 /// Fewest output columns one task computes (all taps, all output channels).
@@ -86,13 +106,7 @@ impl CustomOp2 for TapGemmConv {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(wb)) = (s1, s2) else {
-            candle_core::bail!("stereoflow-conv2d: f32 only");
-        };
-        let (Some((x0, x1)), Some((w0, w1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            candle_core::bail!("stereoflow-conv2d: inputs must be contiguous");
-        };
-        let (x, wb) = (&x[x0..x1], &wb[w0..w1]);
+        let (x, wb) = two_f32("stereoflow-conv2d", s1, l1, s2, l2)?;
         let (n, cin, h, wd) = l1.shape().dims4()?;
         let (cout, cin_w, kh, kw) = self.weight_shape;
         if cin_w != cin || wb.len() != cout * cin * kh * kw + cout {
@@ -308,18 +322,9 @@ fn fill_planes(planes: &mut [f32], x: &[f32], cin: usize, h: usize, w: usize, p:
 pub fn conv_transpose2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, stride: usize) -> Result<Tensor> {
     let fast = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 && stride > 0;
     if !fast {
-        let y = x.conv_transpose2d(w, padding, 0, stride, 1)?;
-        return match bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
-            None => Ok(y),
-        };
+        return plus_bias(x.conv_transpose2d(w, padding, 0, stride, 1)?, bias);
     }
-    let cout = w.dim(1)?;
-    let bias = match bias {
-        Some(b) => b.to_dtype(DType::F32)?.reshape(cout)?,
-        None => Tensor::zeros(cout, DType::F32, w.device())?,
-    };
-    let packed = Tensor::cat(&[w.flatten_all()?, bias], 0)?;
+    let packed = weights_and_bias(w, bias, w.dim(1)?)?;
     x.contiguous()?.apply_op2_no_bwd(&packed, &GemmCol2im { padding, stride, weight_shape: w.dims4()? })
 }
 
@@ -336,13 +341,7 @@ impl CustomOp2 for GemmCol2im {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(wb)) = (s1, s2) else {
-            candle_core::bail!("stereoflow-conv-transpose2d: f32 only");
-        };
-        let (Some((x0, x1)), Some((w0, w1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            candle_core::bail!("stereoflow-conv-transpose2d: inputs must be contiguous");
-        };
-        let (x, wb) = (&x[x0..x1], &wb[w0..w1]);
+        let (x, wb) = two_f32("stereoflow-conv-transpose2d", s1, l1, s2, l2)?;
         let (n, cin, h, wd) = l1.shape().dims4()?;
         let (cin_w, cout, kh, kw) = self.weight_shape;
         if cin_w != cin || wb.len() != cin * cout * kh * kw + cout {
@@ -487,13 +486,7 @@ impl CustomOp2 for Sample1d {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(v), CpuStorage::F32(x)) = (s1, s2) else {
-            candle_core::bail!("stereoflow-sample1d: f32 only");
-        };
-        let (Some((v0, v1)), Some((x0, x1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            candle_core::bail!("stereoflow-sample1d: inputs must be contiguous");
-        };
-        let (v, x) = (&v[v0..v1], &x[x0..x1]);
+        let (v, x) = two_f32("stereoflow-sample1d", s1, l1, s2, l2)?;
         let (m, c, l) = l1.shape().dims3()?;
         let (mx, k) = l2.shape().dims2()?;
         if mx != m || l == 0 {

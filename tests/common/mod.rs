@@ -46,3 +46,15 @@ pub fn assert_close(a: f64, b: f64, tol: f64, what: &str) {
 pub fn metric(set: &[(String, f64)], key: &str) -> f64 {
     set.iter().find(|(k, _)| k == key).unwrap_or_else(|| panic!("no metric {key} in {set:?}")).1
 }
+
+/// One KITTI 2015 training frame `name` (e.g. 000000_10.png) under `root`: both views
+/// (6x3), `gt` as disp_occ_0 and disp_noc_0, and an all-background obj_map.
+pub fn write_kitti_frame(root: &Path, name: &str, gt: &DisparityMap) {
+    let t = root.join("training");
+    let (w, h) = (gt.width as u32, gt.height as u32);
+    write_rgb(&t.join("image_2").join(name), w, h);
+    write_rgb(&t.join("image_3").join(name), w, h);
+    write_kitti(&t.join("disp_occ_0").join(name), gt);
+    write_kitti(&t.join("disp_noc_0").join(name), gt);
+    write_gray8(&t.join("obj_map").join(name), w, h, |_, _| 0);
+}
