@@ -186,7 +186,7 @@ fn parse_iters(s: &str) -> Result<[usize; 2]> {
 
 
 fn engine_spec(args: &EngineArgs) -> Result<crate::infer::EngineSpec> {
-    use crate::infer::{Ablation, EngineSpec, NoiseSource, WeightsSource};
+    use crate::infer::{EngineSpec, NoiseSource, WeightsSource};
     if args.steps == Some(0) {
         bail!("--steps must be at least 1");
     }
@@ -198,7 +198,9 @@ fn engine_spec(args: &EngineArgs) -> Result<crate::infer::EngineSpec> {
         max_disp: args.max_disp,
         iters: args.iters.as_deref().map(parse_iters).transpose()?,
         steps: args.steps,
-        ablation: Ablation { no_dit: args.no_dit, stage1_only: args.stage1_only, no_final_dit: args.no_final_dit },
+        no_dit: args.no_dit,
+        no_final_dit: args.no_final_dit,
+        stage1_only: args.stage1_only,
     })
 }
 

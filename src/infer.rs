@@ -4,7 +4,7 @@
 use crate::datasets::{self, folder, DatasetKind, DatasetSpec};
 use crate::outputs::{self, OutputPlan};
 use crate::io::{self, disparity::ColorRange, DispFormat, DisparityMap, RgbImage};
-use crate::model::{ops, Noise, RunOptions, StereoFlow, Taps};
+use crate::model::{Noise, RunOptions, StereoFlow, Taps};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use std::path::{Path, PathBuf};
@@ -75,17 +75,6 @@ fn check_unique(pairs: &[Pair]) -> Result<()> {
     Ok(())
 }
 
-/// Which parts of the graph run (the paper's ablation rows).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct Ablation {
-    /// Skip both StereoDiTs: the matcher's priors only.
-    pub no_dit: bool,
-    /// Stop after stage 1 (its StereoDiT output, or its prior with `no_dit`).
-    pub stage1_only: bool,
-    /// Skip StereoDiT_1/4 only: the stage-2 prior of the full cascade.
-    pub no_final_dit: bool,
-}
-
 /// Wall time of each stage, summed over pairs.
 #[derive(Clone, Debug, Default)]
 pub struct StageTimes {
@@ -148,7 +137,10 @@ pub struct EngineSpec {
     pub iters: Option<[usize; 2]>,
     /// Euler steps of each StereoDiT (None: the config's).
     pub steps: Option<usize>,
-    pub ablation: Ablation,
+    /// The paper's ablation rows: skip both StereoDiTs, skip StereoDiT_1/4, stop after stage 1.
+    pub no_dit: bool,
+    pub no_final_dit: bool,
+    pub stage1_only: bool,
 }
 
 impl EngineSpec {
@@ -160,7 +152,9 @@ impl EngineSpec {
         if let Some(n) = self.steps {
             engine.opts.steps = n;
         }
-        engine.ablation = self.ablation;
+        engine.opts.refine = !self.no_dit;
+        engine.opts.final_dit = !self.no_final_dit;
+        engine.opts.stage1_only = self.stage1_only;
         Ok(engine)
     }
 
@@ -179,8 +173,8 @@ impl EngineSpec {
 pub struct Engine {
     pub model: StereoFlow,
     pub device: Device,
+    /// Iterations, steps and ablations of every pair.
     pub opts: RunOptions,
-    pub ablation: Ablation,
     noise: LoadedNoise,
     /// Bytes of the weights as the engine holds them (f32), for the memory estimate.
     weight_bytes: u64,
@@ -235,7 +229,7 @@ impl Engine {
             }
         };
         let opts = model.default_options();
-        Ok(Engine { model, device, opts, ablation: Ablation::default(), noise, weight_bytes })
+        Ok(Engine { model, device, opts, noise, weight_bytes })
     }
 
     /// Estimated peak memory in bytes of a pair of `size` (width, height): see `memory`.
@@ -257,19 +251,12 @@ impl Engine {
                 noise.clone()
             }
         };
-        let mut taps = Taps::disabled();
-        let t = Instant::now();
-        let f = self.model.features(&l, &r, &mut taps).map_err(candle_err)?;
-        times.encoders += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let opts1 = RunOptions { refine: !self.ablation.no_dit, ..self.opts };
-        let opts2 = RunOptions { refine: !self.ablation.no_dit && !self.ablation.no_final_dit, ..self.opts };
-        let x1 = self.model.stage1(&f, &noise.stage1, opts1, &mut taps).map_err(candle_err)?;
-        times.stage1 += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let x = if self.ablation.stage1_only { x1 } else { self.model.stage2(&f, &x1, &noise.stage2, opts2, &mut taps).map_err(candle_err)? };
-        let out = ops::crop(&x, f.pads).map_err(candle_err)?;
-        times.stage2 += t.elapsed().as_secs_f64();
+        // The one cascade, timed stage by stage through its taps.
+        let mut taps = Taps::timing();
+        let out = self.model.forward(&l, &r, &noise, self.opts, &mut taps).map_err(candle_err)?;
+        times.encoders += taps.seconds("encoders");
+        times.stage1 += taps.seconds("stage1");
+        times.stage2 += taps.seconds("stage2");
         let data = out.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(candle_err)?;
         Ok(DisparityMap::new(left.width, left.height, data))
     }

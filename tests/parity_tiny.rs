@@ -68,7 +68,7 @@ fn motorcycle_real_size() {
     let (hp, wp) = model.padded_size(500, 741);
     let noise = Noise::from_seed(2024, (1, 1, hp, wp), &dev).unwrap();
     let mut taps = Taps::recording();
-    let opts = RunOptions { iters: [8, 8], steps: 2, refine: true };
+    let opts = RunOptions { iters: [8, 8], steps: 2, refine: true, final_dit: true, stage1_only: false };
     let out = model.forward(&left, &right, &noise, opts, &mut taps).unwrap();
     let names: Vec<String> =
         ["stage1.init_disp", "stage1.iter7.disp", "stage2.init_disp", "stage2.iter7.disp"].iter().map(|s| s.to_string()).collect();

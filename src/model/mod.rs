@@ -55,6 +55,11 @@ pub struct RunOptions {
     /// Run the StereoDiT samplers; false returns each stage's convex-upsampled prior instead
     /// (the ablation without StereoDiT; stage 2 then starts from the stage-1 prior).
     pub refine: bool,
+    /// With `refine`: also run StereoDiT_1/4; false gives the stage-2 prior of the full
+    /// cascade (the ablation without the final StereoDiT).
+    pub final_dit: bool,
+    /// Stop after stage 1 (its StereoDiT output, or its prior without `refine`).
+    pub stage1_only: bool,
 }
 
 /// Everything the encoders produce for one padded pair.
@@ -146,7 +151,7 @@ impl StereoFlow {
 
     /// The config's iterations and sampler steps.
     pub fn default_options(&self) -> RunOptions {
-        RunOptions { iters: self.cfg.iters, steps: self.cfg.sampler.steps, refine: true }
+        RunOptions { iters: self.cfg.iters, steps: self.cfg.sampler.steps, refine: true, final_dit: true, stage1_only: false }
     }
 
     /// Size of an H x W input after padding (the noise shape is (B, 1, Hp, Wp)).
@@ -247,11 +252,19 @@ impl StereoFlow {
         taps: &mut Taps,
     ) -> Result<Tensor> {
         let f = self.features(left, right, taps)?;
+        taps.mark("encoders");
         taps.put("noise.stage1", &noise.stage1);
         taps.put("noise.stage2", &noise.stage2);
         let x1 = self.stage1(&f, &noise.stage1, opts, taps)?;
-        let x2 = self.stage2(&f, &x1, &noise.stage2, opts, taps)?;
-        let out = ops::crop(&x2, f.pads)?;
+        taps.mark("stage1");
+        let x = if opts.stage1_only {
+            x1
+        } else {
+            let opts2 = RunOptions { refine: opts.refine && opts.final_dit, ..opts };
+            self.stage2(&f, &x1, &noise.stage2, opts2, taps)?
+        };
+        let out = ops::crop(&x, f.pads)?;
+        taps.mark("stage2");
         taps.put("final", &out);
         Ok(out)
     }

@@ -11,7 +11,7 @@ pub const INTERMEDIATE_TOL: f32 = 1e-4;
 /// Final disparity: max |rust - ref| in pixels.
 pub const FINAL_TOL_PX: f32 = 1e-3;
 /// Iterations and steps the fixture cases were written with (their metadata says so too).
-pub const CASE_OPTS: RunOptions = RunOptions { iters: [2, 2], steps: 2, refine: true };
+pub const CASE_OPTS: RunOptions = RunOptions { iters: [2, 2], steps: 2, refine: true, final_dit: true, stage1_only: false };
 
 pub fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
