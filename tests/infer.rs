@@ -232,3 +232,32 @@ fn noise_from_file_reproduces_the_fixture_case() {
         "padded size",
     );
 }
+
+/// `--scale S`: the model runs on the pair resized by S, and the output is that
+/// disparity resized back to the input and multiplied by 1/S (checked against the
+/// same steps done by hand with the engine), aligned with the input.
+#[test]
+fn scale_runs_smaller_and_maps_back() {
+    use stereoflow::infer::{predict_scaled, Engine, NoiseSource, StageTimes, WeightsSource};
+    let d = tempfile::tempdir().unwrap();
+    let (l, r) = small_pair(d.path(), "p", 96, 64);
+    let engine = Engine::load(&WeightsSource::File(weights().into()), candle_core::Device::Cpu, NoiseSource::Seed(0), None).unwrap();
+    let (li, ri) = io::read_pair(&l, &r).unwrap();
+    let mut times = StageTimes::default();
+    let scaled = predict_scaled(&engine, &li, &ri, 0.5, &mut times).unwrap();
+    assert_eq!(scaled.size(), (96, 64));
+    let small = |img: &io::RgbImage| io::RgbImage { width: 48, height: 32, data: io::resize::bilinear(&img.data, 96, 64, 3, 48, 32) };
+    let direct = engine.predict(&small(&li), &small(&ri), &mut times).unwrap();
+    let want: Vec<f32> = io::resize::bilinear(&direct.data, 48, 32, 1, 96, 64).iter().map(|v| v * 2.0).collect();
+    assert_eq!(scaled.data, want);
+    // Through the command line: the output has the input's size; S = 1 is the plain run.
+    let out = d.path().join("out");
+    let o = stereoflow(&["--quiet", "infer", s(&l), s(&r), "-o", s(&out), "--weights", &weights(), "--scale", "0.5", "--format", "pfm"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(io::read_disparity(&out.join("left.pfm")).unwrap().size(), (96, 64));
+    for bad in ["0", "1.5", "-1", "nan"] {
+        let arg = format!("--scale={bad}");
+        let o = stereoflow(&["--quiet", "infer", s(&l), s(&r), "-o", s(&out), "--weights", &weights(), &arg]);
+        assert_eq!(o.status.code(), Some(1), "--scale {bad} accepted");
+    }
+}
