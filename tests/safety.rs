@@ -471,10 +471,11 @@ fn closed_pipe_ends_quietly_and_full_disk_is_an_error() {
     let d = tempfile::tempdir().unwrap();
     let pfm = d.path().join("m.pfm");
     write_pfm(&pfm, &map_from_fn(8, 4, |x, _| x as f32));
-    // A pipe whose reader is gone before anything is written.
-    let mut child = bin().args(["info", s(&pfm)]).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    drop(child.stdout.take());
-    let out = child.wait_with_output().unwrap();
+    // A pipe whose reader is closed before the child even starts (closing it after the
+    // spawn races with the child's write on a loaded machine).
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = bin().args(["info", s(&pfm)]).stdout(writer).stderr(Stdio::piped()).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(stderr.is_empty(), "quiet: {stderr}");
@@ -496,7 +497,7 @@ fn sigint_removes_the_temporary_file_and_skip_existing_clears_stale_ones() {
     let data = d.path().join("data");
     let list = data.join("pairs.txt");
     let mut text = String::new();
-    for i in 0..40 {
+    for i in 0..80 {
         pair(&data.join(format!("p{i}")));
         text += &format!("p{i}/left.png p{i}/right.png p{i}\n");
     }
@@ -530,11 +531,19 @@ fn sigint_removes_the_temporary_file_and_skip_existing_clears_stale_ones() {
     let temps: Vec<&String> = files.iter().filter(|f| f.ends_with(".tmp") && !f.contains("unrelated")).collect();
     assert!(temps.is_empty(), "temporary files left: {temps:?}");
     assert!(files.iter().filter(|f| f.ends_with(".pfm")).count() >= done, "{files:?} vs {done}");
-    assert!(done < 40, "interrupted before the end");
+    assert!(done < 80, "interrupted before the end");
     assert!(out.join(".unrelated.tmp").exists(), "only this tool's temporary files are removed");
-    // SIGTERM says 143.
-    let child = bin().args(&resume).stderr(Stdio::piped()).spawn().unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(300));
+    // SIGTERM says 143 (a fresh folder, signalled once its first pair is written).
+    let out2 = d.path().join("out2");
+    let child = bin()
+        .args(["infer", "--list", s(&list), "-o", s(&out2), "--weights", &w, "--format", "pfm,exr,npy,color", "--iters", "8,8"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while files_below(&out2).iter().filter(|f| f.ends_with(".pfm")).count() < 1 && t0.elapsed().as_secs() < 60 {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
     Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(143), "{}", String::from_utf8_lossy(&o.stderr));
