@@ -86,6 +86,27 @@ impl Conv2d {
         self.weight.dims()[0]
     }
 
+    /// One conv computing `parts`' outputs, stacked in order along channels: convs that
+    /// read the same input become one larger GEMM. All must share stride and padding.
+    pub fn stacked(parts: &[Conv2d]) -> Result<Self> {
+        let first = parts.first().ok_or_else(|| candle_core::Error::Msg("Conv2d::stacked: no convs".into()))?;
+        if parts.iter().any(|c| c.stride != first.stride || c.padding != first.padding || c.weight.dims()[1..] != first.weight.dims()[1..]) {
+            candle_core::bail!("Conv2d::stacked: the convs differ in stride, padding or kernel shape");
+        }
+        let weight = Tensor::cat(&parts.iter().map(|c| c.weight.clone()).collect::<Vec<_>>(), 0)?;
+        let bias = match parts.iter().any(|c| c.bias.is_some()) {
+            true => {
+                let b: Vec<Tensor> = parts
+                    .iter()
+                    .map(|c| c.bias.clone().map_or_else(|| Tensor::zeros(c.out_channels(), c.weight.dtype(), c.weight.device()), Ok))
+                    .collect::<Result<_>>()?;
+                Some(Tensor::cat(&b, 0)?)
+            }
+            false => None,
+        };
+        Ok(Self { weight, bias, stride: first.stride, padding: first.padding })
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         super::kernels::conv2d(x, &self.weight, self.bias.as_ref(), self.padding, self.stride)
     }

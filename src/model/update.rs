@@ -42,25 +42,24 @@ impl ZqrConvs {
 }
 
 struct ConvGru {
-    convz: Conv2d,
-    convr: Conv2d,
+    /// convz and convr stacked: both read cat(h, x).
+    convzr: Conv2d,
     convq: Conv2d,
 }
 
 impl ConvGru {
     fn load(w: &Weights, p: &str) -> Result<Self> {
-        Ok(Self {
-            convz: Conv2d::load(w, &format!("{p}.convz"), 1, 1)?,
-            convr: Conv2d::load(w, &format!("{p}.convr"), 1, 1)?,
-            convq: Conv2d::load(w, &format!("{p}.convq"), 1, 1)?,
-        })
+        let (convz, convr) = (Conv2d::load(w, &format!("{p}.convz"), 1, 1)?, Conv2d::load(w, &format!("{p}.convr"), 1, 1)?);
+        Ok(Self { convzr: Conv2d::stacked(&[convz, convr])?, convq: Conv2d::load(w, &format!("{p}.convq"), 1, 1)? })
     }
 
     fn forward(&self, h: &Tensor, c: &Zqr, inputs: &[Tensor]) -> Result<Tensor> {
         let x = Tensor::cat(inputs, 1)?;
         let hx = Tensor::cat(&[h, &x], 1)?;
-        let z = sigmoid(&(self.convz.forward(&hx)? + &c.z)?)?;
-        let r = sigmoid(&(self.convr.forward(&hx)? + &c.r)?)?;
+        let zr = self.convzr.forward(&hx)?;
+        let n = h.dim(1)?;
+        let z = sigmoid(&(zr.narrow(1, 0, n)? + &c.z)?)?;
+        let r = sigmoid(&(zr.narrow(1, n, n)? + &c.r)?)?;
         let rh = (r * h)?;
         let q = (self.convq.forward(&Tensor::cat(&[&rh, &x], 1)?)? + &c.q)?.tanh()?;
         (z.affine(-1.0, 1.0)? * h)? + (z * q)?
