@@ -331,6 +331,35 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     if images.is_empty() {
         bail!("no sample could be scored ({} skipped)", skipped.len());
     }
-    let summary = protocol.regions.iter().map(|&r| (r, summarize(&images, r, &protocol))).filter(|(_, m)| m.is_some()).collect();
-    Ok(Report { dataset: job.kind, protocol, notes: listing.notes, images, summary, skipped })
+    let summary: Vec<(Region, Option<MetricSet>)> =
+        protocol.regions.iter().map(|&r| (r, summarize(&images, r, &protocol))).filter(|(_, m)| m.is_some()).collect();
+    let mut notes = listing.notes;
+    notes.extend(hidden_invalid_warnings(&summary, &protocol));
+    Ok(Report { dataset: job.kind, protocol, notes, images, summary, skipped })
+}
+
+/// A warning for each summary whose epe/bad/d1 leave out pixels without a valid
+/// prediction (an all-NaN prediction would otherwise read as d1 = 0): the protocols
+/// that count them only in `invalid`, and ETH3D's, which reports `coverage`.
+fn hidden_invalid_warnings(summary: &[(Region, Option<MetricSet>)], protocol: &Protocol) -> Vec<String> {
+    let get = |m: &MetricSet, k: &str| m.iter().find(|(key, _)| key == k).map(|(_, v)| *v);
+    summary
+        .iter()
+        .filter_map(|(region, m)| {
+            let m = m.as_ref()?;
+            let missing = match protocol.invalid {
+                InvalidPolicy::CountAsBad => get(m, "invalid")?,
+                InvalidPolicy::Exclude => 100.0 - get(m, "coverage")?,
+                InvalidPolicy::FillBackground => return None,
+            };
+            (missing > 0.0).then(|| {
+                format!(
+                    "warning: {}: {missing:.2}% of the ground-truth pixels have no valid prediction; the {} protocol leaves them out of epe, bad and d1 (see {})",
+                    region.name(),
+                    protocol.name,
+                    if protocol.invalid == InvalidPolicy::Exclude { "coverage" } else { "invalid and totbad" }
+                )
+            })
+        })
+        .collect()
 }

@@ -206,3 +206,36 @@ fn info_on_files_and_folders() {
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && e.contains("truncated") && e.contains("w.safetensors"), "{e}");
 }
+
+/// Issue 12 item 5: a summary whose epe/bad/d1 leave out pixels without a valid
+/// prediction says so, in the table and in the JSON notes; a complete one does not.
+#[test]
+fn hidden_invalid_predictions_are_flagged() {
+    let d = tempfile::tempdir().unwrap();
+    let data = d.path().join("data");
+    write_rgb(&data.join("a/left.png"), 6, 4);
+    write_rgb(&data.join("a/right.png"), 6, 4);
+    write_pfm(&data.join("a/gt.pfm"), &map_from_fn(6, 4, |_, _| 5.0));
+    let pat = |n: &str| format!("{}/*/{n}", data.display());
+    let (l, r, g) = (pat("left.png"), pat("right.png"), pat("gt.pfm"));
+    let pred = d.path().join("pred");
+    let json = d.path().join("r.json");
+    let run = |value: f32| -> (String, serde_json::Value) {
+        write_pfm(&pred.join("a/left.pfm"), &map_from_fn(6, 4, |x, _| if x < 3 { value } else { 5.0 }));
+        let out = stereoflow(&[
+            "--quiet", "eval", "--dataset", "folder", "--root", data.to_str().unwrap(), "--left", &l, "--right", &r, "--gt", &g,
+            "--pred-dir", pred.to_str().unwrap(), "--json", json.to_str().unwrap(),
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        (String::from_utf8_lossy(&out.stdout).into_owned(), serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap())
+    };
+    // Half the pixels NaN: they are out of epe and d1, which read as perfect.
+    let (table, v) = run(f32::NAN);
+    assert!(table.contains("warning: all: 50.00% of the ground-truth pixels have no valid prediction"), "{table}");
+    assert!(v["notes"].as_array().unwrap().iter().any(|n| n.as_str().unwrap().contains("50.00%")), "{}", v["notes"]);
+    assert_eq!(v["summary"]["all"]["epe"], 0.0);
+    // Every pixel valid: no warning.
+    let (table, v) = run(5.0);
+    assert!(!table.contains("warning"), "{table}");
+    assert!(v["notes"].as_array().unwrap().is_empty(), "{}", v["notes"]);
+}
