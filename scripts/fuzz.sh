@@ -107,6 +107,7 @@ fuzz_one() {
         tail -n 30 "$FUZZ/out/$t.log" >&2
         return 1
     }
+    rm -rf /dev/shm/stereoflow-fuzz-"$t"-* "${TMPDIR:-/tmp}"/stereoflow-fuzz-"$t"-*  # the targets' scratch files
     stats "$t"
     local c
     for c in "$out"/default/crashes/id:* "$out"/default/hangs/id:*; do

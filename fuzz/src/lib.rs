@@ -8,10 +8,14 @@
 
 use std::path::{Path, PathBuf};
 
-/// The per-process scratch folder (created on first use).
+/// The scratch folder of this fuzzer instance (created on first use). AFL++ forks
+/// every target process from one fork server, so the folder is named after the
+/// target and the parent's pid: one folder per run, not one per forked child.
+/// scripts/fuzz.sh removes it after the run.
 pub fn scratch_dir() -> PathBuf {
     let base = if Path::new("/dev/shm").is_dir() { PathBuf::from("/dev/shm") } else { std::env::temp_dir() };
-    let dir = base.join(format!("stereoflow-fuzz-{}", std::process::id()));
+    let exe = std::env::current_exe().ok().and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()));
+    let dir = base.join(format!("stereoflow-fuzz-{}-{}", exe.unwrap_or_default(), std::os::unix::process::parent_id()));
     std::fs::create_dir_all(&dir).expect("cannot create the fuzz scratch folder");
     dir
 }
