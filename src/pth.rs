@@ -77,20 +77,15 @@ fn load_checked(path: &Path, key: Option<&str>, entry_sizes: &HashMap<String, u6
         let info = &pth.tensor_infos()[*name];
         let layout = &info.layout;
         let elem = info.dtype.size_in_bytes() as u64;
-        // The furthest element the layout reaches, in elements from the storage start.
-        let reach = layout
+        // Elements the layout spans from its first one (strides are in elements); candle
+        // keeps the storage offset in bytes, already multiplied by the element size.
+        let span = layout
             .dims()
             .iter()
             .zip(layout.stride())
-            .try_fold(layout.start_offset() as u64, |acc, (&d, &s)| {
-                if d == 0 {
-                    Some(acc)
-                } else {
-                    (d as u64 - 1).checked_mul(s as u64).and_then(|x| acc.checked_add(x))
-                }
-            })
+            .try_fold(0u64, |acc, (&d, &s)| if d == 0 { Some(acc) } else { (d as u64 - 1).checked_mul(s as u64).and_then(|x| acc.checked_add(x)) })
             .and_then(|last| if checked_product(layout.dims()) == Some(0) { Some(0) } else { last.checked_add(1) });
-        let needed = reach.and_then(|n| n.checked_mul(elem));
+        let needed = span.and_then(|n| n.checked_mul(elem)).and_then(|b| b.checked_add(layout.start_offset() as u64));
         let stored = entry_sizes.get(&info.path).copied();
         match (needed, stored) {
             (_, None) => bail!("tensor {name:?}: its storage {} is missing from the archive", info.path),

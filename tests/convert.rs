@@ -155,3 +155,13 @@ fn glob_and_mapping_rules() {
         Mapping::read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("weights-spec/mappings").join(f)).unwrap();
     }
 }
+
+/// A tensor that starts past the beginning of its storage (torch's storage_offset) is
+/// read, not refused: candle keeps that offset in bytes, the strides in elements.
+#[test]
+fn tensor_at_a_storage_offset_is_read() {
+    let seed = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/pth/bare-f16.pth");
+    let tensors = stereoflow::convert::read_checkpoint(&seed).unwrap();
+    assert!(!tensors.is_empty());
+    assert!(tensors.iter().any(|(_, t)| t.dtype() == candle_core::DType::F16 && t.dims() == [3]), "{:?}", tensors.iter().map(|(n, t)| (n, t.dims().to_vec())).collect::<Vec<_>>());
+}
