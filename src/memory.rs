@@ -85,12 +85,7 @@ fn width_per_pixel(cfg: &Config) -> f64 {
 
 /// Memory available to this process: MemAvailable, bounded by a cgroup limit if there is one.
 pub fn available() -> Option<u64> {
-    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let mut avail = meminfo
-        .lines()
-        .find_map(|l| l.strip_prefix("MemAvailable:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
-        .map(|kb| kb * 1024)?;
+    let mut avail = proc_kb_field("/proc/meminfo", "MemAvailable:")?;
     let cgroup = |name: &str| std::fs::read_to_string(name).ok().and_then(|t| t.trim().parse::<u64>().ok());
     if let (Some(max), current) = (cgroup("/sys/fs/cgroup/memory.max"), cgroup("/sys/fs/cgroup/memory.current")) {
         avail = avail.min(max.saturating_sub(current.unwrap_or(0)));
@@ -100,10 +95,14 @@ pub fn available() -> Option<u64> {
 
 /// Peak resident memory of this process so far (VmHWM), in bytes.
 pub fn peak_rss() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
+    proc_kb_field("/proc/self/status", "VmHWM:")
+}
+
+/// The `KEY:   N kB` line of a /proc file, in bytes.
+fn proc_kb_field(file: &str, key: &str) -> Option<u64> {
+    let text = std::fs::read_to_string(file).ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix(key))
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
         .map(|kb| kb * 1024)
 }
