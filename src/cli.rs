@@ -366,6 +366,18 @@ pub struct EvalArgs {
     /// Score only part K of N (samples at positions K, K+N, ...), to split a run.
     #[arg(long, value_name = "K/N")]
     pub shard: Option<String>,
+    /// Per image, write the KITTI devkit's error map (<id>.error.png) and the prediction's
+    /// colour map (<id>.color.png) into DIR.
+    #[arg(long, value_name = "DIR")]
+    pub error_maps: Option<PathBuf>,
+    /// Write an HTML report (DIR/index.html, thumbnails in DIR/thumbs; the maps go to
+    /// DIR/maps unless --error-maps says otherwise).
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<PathBuf>,
+    /// Merge the --json results of the shards of one run (every K of N) into the result
+    /// the unsharded run gives; takes no dataset or predictions.
+    #[arg(long, value_name = "PART.json", num_args = 1.., conflicts_with_all = ["dataset", "root", "pred_dir", "weights", "shard", "error_maps", "save_dir"])]
+    pub merge: Vec<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -406,6 +418,10 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
 }
 
 fn run_eval(args: &EvalArgs, quiet: bool) -> Result<()> {
+    if !args.merge.is_empty() {
+        let result = crate::merge::merge(&args.merge)?;
+        return finish_eval(&result, args, &args.merge, quiet);
+    }
     let kind = DatasetKind::parse(args.data.dataset.as_deref().context("--dataset is required")?)?;
     if kind != DatasetKind::Folder && args.data.root.is_none() {
         bail!("--root is required for --dataset {}", kind.name());
@@ -441,16 +457,26 @@ fn run_eval(args: &EvalArgs, quiet: bool) -> Result<()> {
         skip_missing: args.skip_missing,
         shard: args.shard.as_deref().map(parse_shard).transpose()?,
         result_files: args.json.iter().chain(args.csv.iter()).cloned().collect(),
+        error_maps: args.error_maps.clone(),
+        report_dir: args.report.clone(),
         progress: !quiet,
     };
     let result = eval::run(&job)?;
-    for (id, why) in &result.skipped {
+    for s in &result.skipped {
         if !quiet {
-            eprintln!("warning: skipped {id}: {why}");
+            eprintln!("warning: skipped {}: {}", s.id, s.reason);
         }
     }
-    eval::write_results(&result, args.json.as_deref(), args.csv.as_deref())?;
-    stdout(&report::to_table(&result))
+    finish_eval(&result, args, &[], quiet)
+}
+
+/// Writes what a scored or merged evaluation asked for, then prints the table.
+fn finish_eval(result: &eval::Report, args: &EvalArgs, inputs: &[PathBuf], quiet: bool) -> Result<()> {
+    eval::write_outputs(result, args.json.as_deref(), args.csv.as_deref(), args.report.as_deref(), inputs)?;
+    if let (Some(dir), false) = (&args.report, quiet) {
+        eprintln!("report: {}", dir.join("index.html").display());
+    }
+    stdout(&report::to_table(result))
 }
 
 fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {

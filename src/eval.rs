@@ -1,6 +1,7 @@
 //! Scoring stored predictions against a dataset's ground truth.
 
 use crate::datasets::{self, middlebury::Calib, DatasetKind, DatasetSpec, Sample};
+use crate::error_map::{self, Rgb};
 use crate::io::{self, image_file::image_size, DisparityMap};
 use crate::metrics::{self, kitti, middlebury as mb, Accum, InvalidPolicy, MetricSet, PixelRule, Pooling, Prepared, Protocol, Region};
 use crate::metrics::protocol::Validity;
@@ -26,7 +27,29 @@ pub struct RegionScore {
 #[derive(Clone, Debug)]
 pub struct ImageScore {
     pub id: String,
+    /// Position in the dataset's listing before sharding: merged parts are put
+    /// back in this order, so their sums run as in the whole run.
+    pub index: usize,
     pub regions: Vec<RegionScore>,
+    /// The pictures written for this image (--error-maps, --report).
+    pub pictures: Option<Pictures>,
+}
+
+/// Where an image's pictures are: its left view, the error map and the colour
+/// map of the prediction (absolute paths, so a merged report finds them).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Pictures {
+    pub left: PathBuf,
+    pub error: PathBuf,
+    pub color: PathBuf,
+}
+
+/// A sample left out of the scores, with the reason.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Skipped {
+    pub index: usize,
+    pub id: String,
+    pub reason: String,
 }
 
 #[derive(Clone, Debug)]
@@ -36,8 +59,16 @@ pub struct Report {
     pub notes: Vec<String>,
     pub images: Vec<ImageScore>,
     pub summary: Vec<(Region, Option<MetricSet>)>,
-    /// Samples left out under --skip-missing, with the reason.
-    pub skipped: Vec<(String, String)>,
+    /// Samples left out under --skip-missing, in listing order.
+    pub skipped: Vec<Skipped>,
+    /// Which part of the listing this is (None: all of it).
+    pub shard: Option<(usize, usize)>,
+    /// Samples in the whole listing, before sharding.
+    pub listed: usize,
+    /// The resolution the listing found (Middlebury: 1, 2 or 4), which the protocol depends on.
+    pub split_factor: u32,
+    /// The listing's own notes (the warnings about hidden invalid pixels are derived from the summary).
+    pub listing_notes: Vec<String>,
 }
 
 impl Report {
@@ -91,8 +122,15 @@ fn is_valid(v: Validity, d: f32, width: usize) -> bool {
     }
 }
 
-/// Scores one sample whose prediction is `pred_map` (already read).
-pub fn score_sample(sample: &Sample, pred_map: DisparityMap, pred_path: &Path, protocol: &Protocol) -> Result<ImageScore> {
+/// Scores one sample whose prediction is `pred_map` (already read). With
+/// `pictures`, also draws its error map and the colour map of the prediction.
+pub fn score_sample(
+    sample: &Sample,
+    pred_map: DisparityMap,
+    pred_path: &Path,
+    protocol: &Protocol,
+    pictures: bool,
+) -> Result<(ImageScore, Option<(Rgb, Rgb)>)> {
     let gt_path = sample.gt.as_ref().with_context(|| format!("sample {}: no ground truth in this dataset", sample.id))?;
     let gt = io::read_disparity(gt_path)?;
     let size = gt.size();
@@ -118,6 +156,14 @@ pub fn score_sample(sample: &Sample, pred_map: DisparityMap, pred_path: &Path, p
             }
         }
     }
+    if protocol.round_if_isint && scene_is_integer(sample)? {
+        // After clamping, as runeval's rounddisp does; f32::round is C's round (half away from zero).
+        for (d, &ok) in pred.data.iter_mut().zip(&valid) {
+            if ok {
+                *d = d.round();
+            }
+        }
+    }
     let fill = protocol.invalid == InvalidPolicy::FillBackground;
     let main = if fill {
         // Every pixel has a value after interpolation (or -1 if none had one).
@@ -135,32 +181,48 @@ pub fn score_sample(sample: &Sample, pred_map: DisparityMap, pred_path: &Path, p
         Some(p) if protocol.regions.contains(&Region::Noc) => Some(read_mask(p, size)?),
         _ => None,
     };
+    let noc_gt = match (&sample.gt_noc, &mask) {
+        (Some(p), _) if protocol.regions.contains(&Region::Noc) => {
+            let noc = io::read_disparity(p)?;
+            check_size(p, noc.size(), size, gt_path)?;
+            Some(noc)
+        }
+        (_, Some(m)) => {
+            let data = gt.data.iter().zip(m).map(|(&g, &mv)| if mv == 255 { g } else { f32::INFINITY }).collect();
+            Some(DisparityMap::new(size.0, size.1, data))
+        }
+        _ => None, // this dataset has no occlusion information
+    };
+    let drawn = pictures.then(|| {
+        (
+            error_map::error_image(&gt, noc_gt.as_ref(), &main.values, &main.valid),
+            error_map::prediction_image(&main.values, &main.valid, &gt),
+        )
+    });
     let rule = protocol.pixel_rule();
     let mut regions = Vec::new();
     for &region in &protocol.regions {
         let region_gt = match region {
-            Region::All => gt.clone(),
-            Region::Noc => match (&sample.gt_noc, &mask) {
-                (Some(p), _) => {
-                    let noc = io::read_disparity(p)?;
-                    check_size(p, noc.size(), size, gt_path)?;
-                    noc
-                }
-                (None, Some(m)) => {
-                    let data = gt.data.iter().zip(m).map(|(&g, &mv)| if mv == 255 { g } else { f32::INFINITY }).collect();
-                    DisparityMap::new(size.0, size.1, data)
-                }
-                (None, None) => continue, // this dataset has no occlusion information
+            Region::All => &gt,
+            Region::Noc => match &noc_gt {
+                Some(noc) => noc,
+                None => continue,
             },
         };
-        let acc = metrics::score(&region_gt, &main, obj_map.as_deref(), &rule);
-        let est = original.as_ref().map(|o| metrics::score(&region_gt, o, obj_map.as_deref(), &rule));
+        let acc = metrics::score(region_gt, &main, obj_map.as_deref(), &rule);
+        let est = original.as_ref().map(|o| metrics::score(region_gt, o, obj_map.as_deref(), &rule));
         let metrics = region_metrics(&acc, est.as_ref(), &rule, protocol);
         let mut acc = acc;
         acc.errors = Vec::new(); // only needed for this image's quantiles
         regions.push(RegionScore { region, acc, est, metrics });
     }
-    Ok(ImageScore { id: sample.id.clone(), regions })
+    Ok((ImageScore { id: sample.id.clone(), index: 0, regions, pictures: None }, drawn))
+}
+
+/// Whether the scene's calib.txt says its disparities are integers (isint=1).
+fn scene_is_integer(sample: &Sample) -> Result<bool> {
+    let Some(calib) = &sample.calib else { return Ok(false) };
+    Ok(Calib::read(calib)?.number("isint")?.is_some_and(|v| v == 1.0))
 }
 
 /// Metrics of one region from its accumulators, including the KITTI
@@ -168,10 +230,12 @@ pub fn score_sample(sample: &Sample, pred_map: DisparityMap, pred_path: &Path, p
 fn region_metrics(acc: &Accum, est: Option<&Accum>, rule: &PixelRule, protocol: &Protocol) -> Option<MetricSet> {
     let mut m = metrics::derive(acc, rule, protocol.invalid, protocol.quantiles)?;
     if let Some(est) = est {
+        // As the KITTI 2012 devkit scores it: a frame with nothing valid gets 0.
+        let zero = protocol.empty_est_scores_zero && est.valid == 0;
         if let Some(e) = metrics::derive(est, rule, InvalidPolicy::Exclude, false) {
             for (k, v) in e {
                 if k != "coverage" && k != "rmse" {
-                    m.push((format!("{k}_est"), v));
+                    m.push((format!("{k}_est"), if zero { 0.0 } else { v }));
                 }
             }
         }
@@ -231,7 +295,23 @@ pub struct EvalJob<'a> {
     pub shard: Option<(usize, usize)>,
     /// Where the results will be written (JSON, CSV): checked before scoring starts.
     pub result_files: Vec<PathBuf>,
+    /// Where each image's error map and prediction colour map go (--error-maps).
+    pub error_maps: Option<PathBuf>,
+    /// The HTML report's folder (--report); it takes the maps too when there is no `error_maps`.
+    pub report_dir: Option<PathBuf>,
     pub progress: bool,
+}
+
+impl EvalJob<'_> {
+    /// The folder the pictures are written to, if any are wanted.
+    pub fn maps_dir(&self) -> Option<PathBuf> {
+        self.error_maps.clone().or_else(|| self.report_dir.as_ref().map(|d| d.join("maps")))
+    }
+}
+
+/// The error map and colour map file names of a sample under `dir`.
+pub fn picture_paths(dir: &Path, id: &str) -> Result<(PathBuf, PathBuf)> {
+    Ok((outputs::output_path(dir, id, ".error.png")?, outputs::output_path(dir, id, ".color.png")?))
 }
 
 /// Writes the JSON and CSV results together: both are in place, or neither is touched.
@@ -248,6 +328,33 @@ pub fn write_results(report: &Report, json: Option<&Path>, csv: Option<&Path>) -
     io::atomic::write_all_atomic(&files)
 }
 
+/// Writes the results (JSON and CSV together) and the HTML report, after checking
+/// that none of them replaces one of `inputs` (a merge's parts) or another output.
+pub fn write_outputs(report: &Report, json: Option<&Path>, csv: Option<&Path>, report_dir: Option<&Path>, inputs: &[PathBuf]) -> Result<()> {
+    let mut plan = OutputPlan::new();
+    inputs.iter().for_each(|p| plan.input(p));
+    for im in &report.images {
+        if let Some(p) = &im.pictures {
+            [&p.left, &p.error, &p.color].into_iter().for_each(|f| plan.input(f));
+        }
+    }
+    for p in json.iter().chain(csv.iter()) {
+        plan.output(p)?;
+    }
+    if let Some(dir) = report_dir {
+        let ids: Vec<&str> = report.images.iter().map(|im| im.id.as_str()).collect();
+        for p in crate::html_report::planned_files(dir, &ids)? {
+            plan.output(&p)?;
+        }
+    }
+    plan.check()?;
+    write_results(report, json, csv)?;
+    if let Some(dir) = report_dir {
+        crate::html_report::write(report, dir)?;
+    }
+    Ok(())
+}
+
 /// Lists the dataset, scores every prediction in parallel and summarises.
 pub fn run(job: &EvalJob) -> Result<Report> {
     // The listing needs the protocol's name only (subset defaults); the
@@ -260,35 +367,50 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     if job.predictor.is_none() && !job.pred_dir.is_dir() {
         bail!("{}: prediction folder not found", job.pred_dir.display());
     }
-    let samples = datasets::take_shard(listing.samples, job.shard);
+    let listed = listing.samples.len();
+    let samples = datasets::take_shard(listing.samples.into_iter().enumerate().collect(), job.shard);
     let mut skipped = Vec::new();
     // Missing files are found up front, so a run does not fail at image 190 of 200.
-    let mut present = Vec::with_capacity(samples.len());
-    for s in samples {
+    let mut present: Vec<(usize, Sample)> = Vec::with_capacity(samples.len());
+    for (index, s) in samples {
         let missing = s.first_missing_file().cloned().map(|p| format!("{}: file not found", p.display()));
         match missing {
-            Some(reason) if job.skip_missing => skipped.push((s.id.clone(), reason)),
+            Some(reason) if job.skip_missing => skipped.push(Skipped { index, id: s.id.clone(), reason }),
             Some(reason) => bail!("{reason} (sample {}); --skip-missing skips such samples", s.id),
-            None => present.push(s),
+            None => present.push((index, s)),
         }
     }
     // Result files and saved predictions: distinct, and never over a file the run reads.
     let mut plan = OutputPlan::new();
-    for s in &present {
+    for (_, s) in &present {
         s.files().for_each(|f| plan.input(f));
     }
     for p in &job.result_files {
         plan.output(p)?;
     }
     if let (Some(_), Some(dir)) = (job.predictor, &job.save_dir) {
-        for s in &present {
+        for (_, s) in &present {
             plan.output(&outputs::output_path(dir, &s.id, ".pfm")?)?;
+        }
+    }
+    let maps_dir = job.maps_dir();
+    if let Some(dir) = &maps_dir {
+        for (_, s) in &present {
+            let (error, color) = picture_paths(dir, &s.id)?;
+            plan.output(&error)?;
+            plan.output(&color)?;
+        }
+    }
+    if let Some(dir) = &job.report_dir {
+        let ids: Vec<&str> = present.iter().map(|(_, s)| s.id.as_str()).collect();
+        for p in crate::html_report::planned_files(dir, &ids)? {
+            plan.output(&p)?;
         }
     }
     plan.check()?;
     crate::interrupt::counting(if job.predictor.is_some() { "prediction(s)" } else { "result file(s)" });
     let bar = crate::progress::bar(present.len() as u64, if job.predictor.is_some() { "inferring" } else { "scoring" }, job.progress);
-    let one = |s: &Sample| -> Result<ImageScore> {
+    let one = |index: usize, s: &Sample| -> Result<ImageScore> {
         let (map, path) = match job.predictor {
             Some(predict) => {
                 let map = predict(s)?;
@@ -308,34 +430,65 @@ pub fn run(job: &EvalJob) -> Result<Report> {
                 (io::read_disparity(&p)?, p)
             }
         };
-        let r = score_sample(s, map, &path, &protocol);
+        let (mut score, drawn) = score_sample(s, map, &path, &protocol, maps_dir.is_some())?;
+        score.index = index;
+        if let (Some(dir), Some((error, color))) = (&maps_dir, drawn) {
+            let (error_path, color_path) = picture_paths(dir, &s.id)?;
+            error_map::write_png(&error_path, &error)?;
+            error_map::write_png(&color_path, &color)?;
+            score.pictures = Some(Pictures { left: absolute(&s.left), error: absolute(&error_path), color: absolute(&color_path) });
+        }
         bar.inc(1);
-        r
+        Ok(score)
     };
     // Stored predictions stream through all cores; a model already uses them
     // all per sample, so samples then go one at a time (bounded memory).
-    let results: Vec<(String, Result<ImageScore>)> = if job.predictor.is_some() {
-        present.iter().map(|s| (s.id.clone(), one(s))).collect()
+    let results: Vec<(usize, String, Result<ImageScore>)> = if job.predictor.is_some() {
+        present.iter().map(|(i, s)| (*i, s.id.clone(), one(*i, s))).collect()
     } else {
-        present.par_iter().map(|s| (s.id.clone(), one(s))).collect()
+        present.par_iter().map(|(i, s)| (*i, s.id.clone(), one(*i, s))).collect()
     };
     bar.finish_and_clear();
     let mut images = Vec::with_capacity(results.len());
-    for (id, r) in results {
+    for (index, id, r) in results {
         match r {
             Ok(score) => images.push(score),
-            Err(e) if job.skip_missing => skipped.push((id, format!("{e:#}"))),
+            Err(e) if job.skip_missing => skipped.push(Skipped { index, id, reason: format!("{e:#}") }),
             Err(e) => return Err(e),
         }
     }
-    if images.is_empty() {
+    let shard = job.shard.filter(|&(_, n)| n > 1);
+    // A shard may hold nothing scorable (more shards than samples): it is still a part to merge.
+    if images.is_empty() && shard.is_none() {
         bail!("no sample could be scored ({} skipped)", skipped.len());
     }
+    Ok(assemble(job.kind, protocol, listing.notes, images, skipped, shard, listed, listing.split_factor))
+}
+
+/// The report of scored images: skipped samples in listing order, the summaries
+/// pooled as the protocol says, and the notes. The one place a report is made,
+/// for a run and for a merge of parts alike.
+#[allow(clippy::too_many_arguments)]
+pub fn assemble(
+    dataset: DatasetKind,
+    protocol: Protocol,
+    listing_notes: Vec<String>,
+    images: Vec<ImageScore>,
+    mut skipped: Vec<Skipped>,
+    shard: Option<(usize, usize)>,
+    listed: usize,
+    split_factor: u32,
+) -> Report {
+    skipped.sort_by_key(|s| s.index);
     let summary: Vec<(Region, Option<MetricSet>)> =
         protocol.regions.iter().map(|&r| (r, summarize(&images, r, &protocol))).filter(|(_, m)| m.is_some()).collect();
-    let mut notes = listing.notes;
+    let mut notes = listing_notes.clone();
     notes.extend(hidden_invalid_warnings(&summary, &protocol));
-    Ok(Report { dataset: job.kind, protocol, notes, images, summary, skipped })
+    Report { dataset, protocol, notes, images, summary, skipped, shard, listed, split_factor, listing_notes }
+}
+
+fn absolute(p: &Path) -> PathBuf {
+    std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())
 }
 
 /// A warning for each summary whose epe/bad/d1 leave out pixels without a valid

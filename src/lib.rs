@@ -10,13 +10,16 @@
 pub mod cli;
 pub mod convert;
 pub mod datasets;
+pub mod error_map;
 pub mod eval;
+pub mod html_report;
 pub mod infer;
 pub mod info;
 pub mod interrupt;
 pub mod io;
 pub mod manifest;
 pub mod memory;
+pub mod merge;
 pub mod metrics;
 pub mod model;
 pub mod numpy_rng;

@@ -36,7 +36,7 @@ pub fn to_json(report: &Report) -> Value {
             Value::Object(o)
         })
         .collect();
-    let skipped: Vec<Value> = report.skipped.iter().map(|(id, why)| json!({"id": id, "reason": why})).collect();
+    let skipped: Vec<Value> = report.skipped.iter().map(|s| json!({"id": s.id, "reason": s.reason})).collect();
     json!({
         "dataset": report.dataset.name(),
         "protocol": report.protocol.describe(),
@@ -46,6 +46,7 @@ pub fn to_json(report: &Report) -> Value {
         "without_ground_truth": report.without_ground_truth(),
         "summary": summary,
         "images": images,
+        "merge": crate::merge::merge_data(report),
     })
 }
 
@@ -106,6 +107,9 @@ pub fn to_table(report: &Report) -> String {
     );
     if !report.skipped.is_empty() {
         out.push_str(&format!(", {} skipped", report.skipped.len()));
+    }
+    if let Some((k, n)) = report.shard {
+        out.push_str(&format!(" | shard {k}/{n} of {} listed", report.listed));
     }
     out.push('\n');
     for n in &report.notes {

@@ -8,7 +8,7 @@ use stereoflow::datasets::{self, DatasetKind, DatasetSpec};
 use stereoflow::numpy_rng;
 use stereoflow::eval::{self, EvalJob};
 use stereoflow::io::DisparityMap;
-use stereoflow::metrics::Region;
+use stereoflow::metrics::{Protocol, Region};
 
 fn job(kind: DatasetKind, root: &Path, pred: &Path, protocol: &str) -> EvalJob<'static> {
     EvalJob {
@@ -22,6 +22,8 @@ fn job(kind: DatasetKind, root: &Path, pred: &Path, protocol: &str) -> EvalJob<'
         skip_missing: false,
         shard: None,
         result_files: Vec::new(),
+        error_maps: None,
+        report_dir: None,
         progress: false,
     }
 }
@@ -159,6 +161,66 @@ fn middlebury_sdk_semantics() {
     assert_close(metric(noc, "bad_2.0"), 100.0 * 2.0 / 15.0, 1e-9, "igev bad 2.0 noc");
     assert_close(metric(noc, "totbad_2.0"), 100.0 * 4.0 / 15.0, 1e-9, "igev totbad 2.0 noc");
     assert_close(metric(noc, "epe"), (2.0 + 2.0 * 196.0) / 13.0, 1e-5, "igev epe (no clamp)");
+}
+
+/// The KITTI 2012 devkit scores a frame whose prediction is entirely invalid as 0
+/// in its `*_est` figures and still averages over every frame.
+#[test]
+fn kitti2012_official_empty_frame_scores_zero_est() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, pred) = (d.path().join("k12"), d.path().join("pred"));
+    let t = root.join("training");
+    let gt = map_from_fn(5, 2, |_, _| 20.0);
+    let good = map_from_fn(5, 2, |x, _| if x == 0 { 22.5 } else { 20.0 });
+    let empty = map_from_fn(5, 2, |_, _| f32::INFINITY); // stored as 0: no prediction
+    for (name, p) in [("000000_10.png", &empty), ("000001_10.png", &good), ("000002_10.png", &good)] {
+        write_rgb(&t.join("colored_0").join(name), 5, 2);
+        write_rgb(&t.join("colored_1").join(name), 5, 2);
+        write_kitti(&t.join("disp_occ").join(name), &gt);
+        write_kitti(&t.join("disp_noc").join(name), &gt);
+        write_kitti(&pred.join("training/colored_0").join(name), p);
+    }
+    let r = eval::run(&job(DatasetKind::Kitti2012, &root, &pred, "official")).unwrap();
+    let noc = summary(&r, Region::Noc);
+    // Frames 1 and 2: 2 of 10 pixels off by 2.5 px; frame 0 scores 0 (not left out).
+    assert_close(metric(noc, "bad_2.0_est"), (0.0 + 20.0 + 20.0) / 3.0, 1e-9, "Out-Noc 2px est");
+    assert_close(metric(noc, "epe_est"), (0.0 + 0.5 + 0.5) / 3.0, 1e-6, "Avg-Noc est");
+    assert_close(metric(noc, "density"), 200.0 / 3.0, 1e-9, "density");
+    let frame0 = r.images[0].regions.iter().find(|g| g.region == Region::Noc).unwrap().metrics.as_ref().unwrap();
+    assert_eq!(metric(frame0, "bad_3.0_est"), 0.0);
+    // KITTI 2015's devkit pools pixels: an empty frame adds nothing there.
+    let p = Protocol::new(DatasetKind::Kitti2015, "official", 1).unwrap();
+    assert!(!p.empty_est_scores_zero);
+}
+
+/// MiddEval3 trainingQ scene 4x1 with gt 2 and an all-255 mask; `isint` as given.
+fn make_integer_scene(root: &Path, pred: &Path, isint: u8) {
+    let s = root.join("trainingQ").join("Int");
+    write_rgb(&s.join("im0.png"), 4, 1);
+    write_rgb(&s.join("im1.png"), 4, 1);
+    write_pfm(&s.join("disp0GT.pfm"), &map_from_fn(4, 1, |_, _| 2.0));
+    write_gray8(&s.join("mask0nocc.png"), 4, 1, |_, _| 255);
+    std::fs::write(s.join("calib.txt"), format!("ndisp=10\nisint={isint}\n")).unwrap();
+    write_pfm(&pred.join("trainingQ/Int/im0.pfm"), &DisparityMap::new(4, 1, vec![2.4, 2.5, 2.2, 3.6]));
+}
+
+/// The SDK's runeval passes isint as rounddisp: predictions are rounded (half away
+/// from zero, after clamping) before scoring, under the official protocol only.
+#[test]
+fn middlebury_isint_rounds_predictions() {
+    for (isint, epe, bad) in [(1, 0.75, 50.0), (0, 2.7 / 4.0, 25.0)] {
+        let d = tempfile::tempdir().unwrap();
+        let (root, pred) = (d.path().join("MiddEval3"), d.path().join("pred"));
+        make_integer_scene(&root, &pred, isint);
+        let r = eval::run(&job(DatasetKind::Middlebury, &root, &pred, "official")).unwrap();
+        let all = summary(&r, Region::All);
+        // Rounded: 2, 3, 2, 4 (errors 0, 1, 0, 2). At Q the 2 px threshold compares at 0.5.
+        assert_close(metric(all, "epe"), epe, 1e-6, &format!("epe isint={isint}"));
+        assert_close(metric(all, "bad_2.0"), bad, 1e-9, &format!("bad 2.0 isint={isint}"));
+        // A paper's script never rounds.
+        let r = eval::run(&job(DatasetKind::Middlebury, &root, &pred, "raft")).unwrap();
+        assert_close(metric(summary(&r, Region::All), "epe"), 2.7 / 4.0, 1e-6, "raft epe");
+    }
 }
 
 #[test]

@@ -121,6 +121,14 @@ pub struct Protocol {
     pub error_pooling: Pooling,
     pub rate_pooling: Pooling,
     pub quantiles: bool,
+    /// Middlebury SDK: round valid predictions (after clamping) when the
+    /// scene's calib.txt says isint=1 (runeval passes it as rounddisp).
+    pub round_if_isint: bool,
+    /// KITTI 2012 devkit: a frame without any valid prediction scores 0 in
+    /// its `*_est` figures and still counts in their mean over frames.
+    pub empty_est_scores_zero: bool,
+    /// The metric a ranking of images sorts by (the benchmark's headline figure).
+    pub headline: String,
     /// Samples whose ground truth is entirely filtered out are skipped
     /// (their per-image values would be NaN).
     pub resolution_rule: String,
@@ -163,6 +171,9 @@ impl Protocol {
             error_pooling: ImageMean,
             rate_pooling: ImageMean,
             quantiles: false,
+            round_if_isint: false,
+            empty_est_scores_zero: false,
+            headline: String::new(),
             resolution_rule: "ground truth's own resolution".into(),
         };
         match (dataset, paper) {
@@ -181,6 +192,8 @@ impl Protocol {
                 p.thresholds = vec![1.0, 2.0, 3.0, 4.0, 5.0];
                 p.validity = Validity::NonNegative;
                 p.invalid = InvalidPolicy::FillBackground;
+                p.empty_est_scores_zero = true;
+                p.headline = "bad_3.0".into();
             }
             (D::Kitti2015 | D::Kitti2012, true) => {
                 // All three scripts: disp_occ, |e| > 3 px, D1 pooled over pixels,
@@ -198,6 +211,7 @@ impl Protocol {
                 p.threshold_divisor = split_factor as f32;
                 p.validity = Validity::NotInfinite;
                 p.clamp_to_ndisp = true;
+                p.round_if_isint = true;
                 p.upsample_lower_res = true;
                 p.primary = Noc;
                 p.resolution_rule = format!(
@@ -265,12 +279,32 @@ impl Protocol {
                 p.d1 = Some(D1Rule::Abs(3.0));
             }
         }
+        if p.headline.is_empty() {
+            p.headline = p.default_headline();
+        }
         Ok(p)
+    }
+
+    /// D1 where the protocol has it, else bad at its 2 px threshold (Middlebury,
+    /// or the nearest one), else the EPE.
+    fn default_headline(&self) -> String {
+        if self.d1.is_some() {
+            return "d1".into();
+        }
+        let near_two = self.thresholds.iter().copied().min_by(|a, b| (a - 2.0).abs().total_cmp(&(b - 2.0).abs()));
+        match near_two {
+            Some(t) => super::threshold_key("bad", t),
+            None => "epe".into(),
+        }
     }
 
     /// Replaces the reported thresholds (e.g. from `--thresholds`).
     pub fn with_thresholds(mut self, thresholds: Vec<f32>) -> Self {
         self.thresholds = thresholds;
+        let still_reported = self.thresholds.iter().any(|&t| super::threshold_key("bad", t) == self.headline);
+        if self.headline.starts_with("bad_") && !still_reported {
+            self.headline = self.default_headline();
+        }
         self
     }
 
@@ -312,6 +346,17 @@ impl Protocol {
             "thresholds": self.thresholds,
             "comparison": "error strictly greater than threshold",
             "resolution_rule": self.resolution_rule,
+            "rounding": if self.round_if_isint {
+                "predictions rounded to integers (after clamping) where calib.txt says isint=1, as the SDK's runeval does"
+            } else {
+                "none"
+            },
+            "empty_frames": if self.empty_est_scores_zero {
+                "a frame without any valid prediction scores 0 in every *_est figure and still counts in their mean (as the KITTI 2012 devkit does)"
+            } else {
+                "no special case"
+            },
+            "headline": self.headline,
         })
     }
 }
