@@ -116,10 +116,12 @@ pub fn shrink(img: &Rgb, max_width: usize) -> Rgb {
     Rgb { width: nw, height: nh, data }
 }
 
-/// Writes `img` as an 8-bit RGB PNG (atomically).
+/// Writes `img` as an 8-bit RGB PNG (atomically), with fast compression: these
+/// pictures are for looking at, and encoding dominates the time of `--error-maps`.
 pub fn write_png(path: &Path, img: &Rgb) -> Result<()> {
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
     write_atomic(path, |w| {
-        image::codecs::png::PngEncoder::new(w).write_image(&img.data, img.width as u32, img.height as u32, image::ExtendedColorType::Rgb8)?;
+        PngEncoder::new_with_quality(w, CompressionType::Fast, FilterType::Adaptive).write_image(&img.data, img.width as u32, img.height as u32, image::ExtendedColorType::Rgb8)?;
         Ok(())
     })
 }
@@ -136,11 +138,13 @@ mod tests {
 
     #[test]
     fn log_scale_bins_follow_the_devkit() {
-        // n_err = min(e/3, 20 e/|gt|): with gt = 100 the 3 px term decides.
-        assert_eq!(log_color(0.0, 100.0), [49, 54, 149]);
-        assert_eq!(log_color(2.99, 100.0), [224, 243, 248]);
-        assert_eq!(log_color(3.0, 100.0), [254, 224, 144]); // exactly the rule: bin [1, 2)
-        assert_eq!(log_color(48.0, 100.0), [165, 0, 38]);
+        // n_err = min(e/3, 20 e/|gt|): with gt = 40 (5 % = 2 px) the 3 px term decides.
+        assert_eq!(log_color(0.0, 40.0), [49, 54, 149]);
+        assert_eq!(log_color(2.99, 40.0), [224, 243, 248]);
+        assert_eq!(log_color(3.0, 40.0), [254, 224, 144]); // exactly the rule: bin [1, 2)
+        assert_eq!(log_color(48.0, 40.0), [165, 0, 38]);
+        // With gt = 100 (5 % = 5 px) 3 px is not yet an outlier: n = 3/5.
+        assert_eq!(log_color(3.0, 100.0), [224, 243, 248]);
         // With gt = 10 the 5 % term decides: e = 1 -> n = min(0.33, 2) = 0.33.
         assert_eq!(log_color(1.0, 10.0), [171, 217, 233]);
         assert_eq!(log_color(f32::NAN, 10.0), [0, 0, 0]);

@@ -16,7 +16,7 @@ use std::fmt::Write as _;
 use std::path::{Component, Path, PathBuf};
 
 /// Width of the thumbnails, in pixels.
-const THUMB_WIDTH: usize = 240;
+const THUMB_WIDTH: usize = 200;
 
 const KINDS: [&str; 3] = ["left", "color", "error"];
 
@@ -102,7 +102,7 @@ const STYLE: &str = "body{font-family:system-ui,sans-serif;margin:1.5em;color:#2
 h1{font-size:1.4em}table{border-collapse:collapse;margin:0.5em 0 1.5em}\
 td,th{border:1px solid #ccc;padding:3px 7px;text-align:right;font-size:0.9em}\
 th{background:#f0f0f0}td.id{text-align:left;font-family:monospace}\
-td.pic{padding:2px}td.pic img{display:block;width:240px}\
+td.pic{padding:2px}td.pic img{display:block;width:200px}\
 .notes{color:#a33}dl{display:grid;grid-template-columns:max-content auto;gap:2px 12px;font-size:0.9em}\
 dt{font-weight:600}dd{margin:0}.scale span{display:inline-block;padding:2px 6px;font-size:0.8em}";
 
@@ -122,20 +122,6 @@ fn page(report: &Report, dir: &Path, with_pictures: &[bool]) -> Result<String> {
         }
         let _ = writeln!(h, "</ul>");
     }
-    // The protocol, as stored in the JSON.
-    let _ = writeln!(h, "<h2>Protocol</h2><dl>");
-    if let serde_json::Value::Object(m) = p.describe() {
-        for (k, v) in m {
-            let text = match v {
-                serde_json::Value::String(s) => s,
-                serde_json::Value::Null => "none".into(),
-                other => other.to_string(),
-            };
-            let _ = writeln!(h, "<dt>{}</dt><dd>{}</dd>", escape(&k), escape(&text));
-        }
-    }
-    let _ = writeln!(h, "</dl>");
-
     // Summary: one row per mask.
     let keys: Vec<String> = report.summary.iter().flat_map(|(_, m)| m.iter().flatten().map(|(k, _)| k.clone())).fold(Vec::new(), |mut acc, k| {
         if !acc.contains(&k) {
@@ -196,19 +182,14 @@ fn page(report: &Report, dir: &Path, with_pictures: &[bool]) -> Result<String> {
         escape(&p.headline),
         legend()
     );
-    let _ = write!(h, "<table><tr><th>#</th><th>id</th>");
+    let _ = write!(h, "<table><tr><th>#</th><th>id</th><th>left</th><th>prediction</th><th>error</th>");
     for k in &image_keys {
         let _ = write!(h, "<th>{}</th>", escape(k));
     }
-    let _ = writeln!(h, "<th>left</th><th>prediction</th><th>error</th></tr>");
+    let _ = writeln!(h, "</tr>");
     for (rank, &i) in order.iter().enumerate() {
         let im = &report.images[i];
         let _ = write!(h, "<tr><td>{}</td><td class=\"id\">{}</td>", rank + 1, escape(&im.id));
-        let m = primary_of(im, region).and_then(|r| r.metrics.as_ref());
-        for k in &image_keys {
-            let v = m.and_then(|m| m.iter().find(|(kk, _)| kk == k).map(|(_, v)| *v));
-            let _ = write!(h, "<td>{}</td>", cell(v));
-        }
         match (&im.pictures, with_pictures[i]) {
             (Some(pics), true) => {
                 for (kind, full) in KINDS.iter().zip([&pics.left, &pics.color, &pics.error]) {
@@ -226,9 +207,29 @@ fn page(report: &Report, dir: &Path, with_pictures: &[bool]) -> Result<String> {
                 let _ = write!(h, "<td colspan=\"3\">no pictures</td>");
             }
         }
+        let m = primary_of(im, region).and_then(|r| r.metrics.as_ref());
+        for k in &image_keys {
+            let v = m.and_then(|m| m.iter().find(|(kk, _)| kk == k).map(|(_, v)| *v));
+            let _ = write!(h, "<td>{}</td>", cell(v));
+        }
         let _ = writeln!(h, "</tr>");
     }
-    let _ = writeln!(h, "</table>\n<p>Written by stereoflow {}.</p></body></html>", env!("CARGO_PKG_VERSION"));
+    let _ = writeln!(h, "</table>");
+    // The protocol, as stored in the JSON.
+    let _ = writeln!(h, "<h2>Protocol</h2><dl>");
+    if let serde_json::Value::Object(m) = p.describe() {
+        for (k, v) in m {
+            let text = match v {
+                serde_json::Value::String(s) => s,
+                serde_json::Value::Null => "none".into(),
+                other => other.to_string(),
+            };
+            let _ = writeln!(h, "<dt>{}</dt><dd>{}</dd>", escape(&k), escape(&text));
+        }
+    }
+    let _ = writeln!(h, "</dl>");
+
+    let _ = writeln!(h, "<p>Written by stereoflow {}.</p></body></html>", env!("CARGO_PKG_VERSION"));
     Ok(h)
 }
 
