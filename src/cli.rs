@@ -135,9 +135,22 @@ pub struct InferArgs {
     /// Output folder; for one pair also a file name whose extension picks the format.
     #[arg(short, long, value_name = "PATH")]
     pub output: Option<PathBuf>,
-    /// Comma-separated formats: pfm, exr, png16, npy, color.
+    /// Comma-separated formats: pfm, exr, png16, npy, color, and with a calibration
+    /// depth-pfm, depth-exr, depth-npy (metres) and ply (coloured point cloud).
     #[arg(long, value_name = "LIST")]
     pub format: Option<String>,
+    /// Camera for depth and ply: Middlebury calib.txt, KITTI calib_cam_to_cam.txt (or
+    /// 2012 calib/*.txt), or a file with K (9 numbers) on line 1 and the baseline in metres
+    /// on line 2. Middlebury and KITTI datasets find their own.
+    #[arg(long, value_name = "FILE")]
+    pub calib: Option<PathBuf>,
+    /// ply: leave out points farther than Z metres.
+    #[arg(long, value_name = "Z")]
+    pub z_far: Option<f32>,
+    /// ply: leave out a point whose disparity differs from a 4-neighbour's by more than
+    /// PX pixels (flying pixels at depth edges); 0 keeps every point.
+    #[arg(long, default_value_t = 1.0, value_name = "PX")]
+    pub flying_pixels: f32,
     #[command(flatten)]
     pub engine: EngineArgs,
     /// Print wall time per stage after the run.
@@ -235,6 +248,8 @@ fn run_infer(args: &InferArgs, quiet: bool) -> Result<()> {
         color: crate::io::disparity::ColorRange { vmin: args.vmin, vmax: args.vmax },
         scale: parse_scale(args.scale)?,
         max_memory: args.engine.max_memory.as_deref().map(crate::memory::parse_size).transpose()?,
+        calib: args.calib.clone(),
+        cloud: parse_cloud(args.z_far, args.flying_pixels)?,
         progress: !quiet,
     };
     let done = crate::infer::run(&job)?;
@@ -405,6 +420,18 @@ fn parse_scale(s: f64) -> Result<f64> {
         bail!("--scale {s}: expected a factor with 0 < S <= 1");
     }
     Ok(s)
+}
+
+fn parse_cloud(z_far: Option<f32>, flying_px: f32) -> Result<crate::depth::CloudOptions> {
+    if let Some(z) = z_far {
+        if !(z.is_finite() && z > 0.0) {
+            bail!("--z-far {z}: expected a positive distance in metres");
+        }
+    }
+    if !(flying_px.is_finite() && flying_px >= 0.0) {
+        bail!("--flying-pixels {flying_px}: expected 0 (off) or a positive number of pixels");
+    }
+    Ok(crate::depth::CloudOptions { z_far, flying_px })
 }
 
 fn parse_shard(s: &str) -> Result<(usize, usize)> {

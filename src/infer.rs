@@ -2,6 +2,7 @@
 //! benchmark, writing each disparity in the requested formats.
 
 use crate::datasets::{self, folder, DatasetKind, DatasetSpec};
+use crate::depth::{self, Camera, CloudOptions};
 use crate::outputs::{self, OutputPlan};
 use crate::io::{self, disparity::ColorRange, DispFormat, DisparityMap, RgbImage};
 use crate::model::{Noise, RunOptions, StereoFlow, Taps};
@@ -16,6 +17,8 @@ pub struct Pair {
     pub id: String,
     pub left: PathBuf,
     pub right: PathBuf,
+    /// The pair's own calibration, where its dataset has one (Middlebury calib.txt, KITTI calib files).
+    pub calib: Option<PathBuf>,
 }
 
 /// Pairs from a list file: one pair per line, `LEFT RIGHT [ID]`, paths
@@ -41,7 +44,7 @@ pub fn pairs_from_list(list: &Path) -> Result<Vec<Pair>> {
             Some(id) => outputs::explicit_id(&id).with_context(|| format!("{}: line {}", list.display(), n + 1))?,
             None => outputs::derived_id(Path::new(""), Path::new(l)),
         };
-        pairs.push(Pair { id, left: base.join(l), right: base.join(r) });
+        pairs.push(Pair { id, left: base.join(l), right: base.join(r), calib: None });
     }
     if pairs.is_empty() {
         bail!("{}: the pair list is empty", list.display());
@@ -63,7 +66,7 @@ pub fn pairs_from_dataset(kind: DatasetKind, spec: &DatasetSpec) -> Result<Vec<P
     } else {
         datasets::list(kind, spec, "official")?.samples
     };
-    Ok(samples.into_iter().map(|s| Pair { id: s.id, left: s.left, right: s.right }).collect())
+    Ok(samples.into_iter().map(|s| Pair { id: s.id, left: s.left, right: s.right, calib: s.calib }).collect())
 }
 
 fn check_unique(pairs: &[Pair]) -> Result<()> {
@@ -282,7 +285,12 @@ impl PairSource {
         match self {
             PairSource::One { left, right } => {
                 let id = left.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "disparity".into());
-                Ok(vec![Pair { id: outputs::explicit_id(&id).unwrap_or_else(|_| "disparity".into()), left: left.clone(), right: right.clone() }])
+                Ok(vec![Pair {
+                    id: outputs::explicit_id(&id).unwrap_or_else(|_| "disparity".into()),
+                    left: left.clone(),
+                    right: right.clone(),
+                    calib: None,
+                }])
             }
             PairSource::List(list) => pairs_from_list(list),
             PairSource::Dataset(kind, spec) => pairs_from_dataset(*kind, spec),
@@ -307,7 +315,26 @@ pub struct InferJob {
     pub scale: f64,
     /// Memory the run may use, in bytes (None: what the machine has available).
     pub max_memory: Option<u64>,
+    /// Calibration for the depth and point-cloud formats, for every pair (else each pair's own).
+    pub calib: Option<PathBuf>,
+    pub cloud: CloudOptions,
     pub progress: bool,
+}
+
+impl InferJob {
+    /// The calibration file of `pair` (--calib first), if the formats need one.
+    fn calib_of<'a>(&'a self, pair: &'a Pair, formats: &[DispFormat]) -> Result<Option<&'a Path>> {
+        if !formats.iter().any(|f| f.needs_camera()) {
+            return Ok(None);
+        }
+        match self.calib.as_deref().or(pair.calib.as_deref()) {
+            Some(c) => Ok(Some(c)),
+            None => bail!(
+                "{}: the depth and ply formats need the camera: give --calib FILE (Middlebury calib.txt, KITTI calib_cam_to_cam.txt, or K and baseline)",
+                pair.left.display()
+            ),
+        }
+    }
 }
 
 /// What a finished `infer` run did.
@@ -339,6 +366,10 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
     for p in &pairs {
         plan.input(&p.left);
         plan.input(&p.right);
+        if let Some(c) = job.calib_of(p, &formats)? {
+            Camera::read(c)?; // a bad calibration fails now, not after the model ran
+            plan.input(c);
+        }
         for (_, t) in targets(p)? {
             plan.output(&t)?;
         }
@@ -349,7 +380,7 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
     }
     plan.check()?;
     let created = prepare_output_dir(&out_dir)?;
-    let result = run_pairs(job, &mut pairs, &targets, out_dir.clone());
+    let result = run_pairs(job, &mut pairs, &targets, &formats, out_dir.clone());
     if result.is_err() {
         if let Some(top) = created {
             remove_empty_tree(&top);
@@ -369,7 +400,8 @@ fn output_layout(job: &InferJob, batch: bool) -> Result<(PathBuf, Option<PathBuf
                 "exr" => DispFormat::Exr,
                 "npy" => DispFormat::Npy,
                 "png" => DispFormat::Png16,
-                other => bail!("-o {}: unknown extension .{other} (pfm, exr, npy, png)", o.display()),
+                "ply" => DispFormat::Ply,
+                other => bail!("-o {}: unknown extension .{other} (pfm, exr, npy, png, ply)", o.display()),
             };
             match &formats {
                 Some(fs) if fs.as_slice() != [f] => bail!(
@@ -396,7 +428,7 @@ fn output_layout(job: &InferJob, batch: bool) -> Result<(PathBuf, Option<PathBuf
 
 type Targets<'a> = dyn Fn(&Pair) -> Result<Vec<(DispFormat, PathBuf)>> + 'a;
 
-fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, out_dir: PathBuf) -> Result<InferSummary> {
+fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, formats: &[DispFormat], out_dir: PathBuf) -> Result<InferSummary> {
     let mut stale_removed = 0;
     if job.skip_existing {
         // Clear what an interrupted run left, then leave the pairs that are complete.
@@ -434,7 +466,9 @@ fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, out_dir: 
         times.read += t.elapsed().as_secs_f64();
         let map = predict_scaled(&engine, &l, &r, job.scale, &mut times)?;
         let t = Instant::now();
-        write_outputs(&targets(p)?, &map, job.color)?;
+        let camera = job.calib_of(p, formats)?.map(Camera::read).transpose()?;
+        let scene = camera.as_ref().map(|camera| Scene { camera, left: &l, cloud: &job.cloud });
+        write_outputs(&targets(p)?, &map, job.color, scene.as_ref())?;
         times.write += t.elapsed().as_secs_f64();
         times.pairs += 1;
         crate::interrupt::done_one();
@@ -500,10 +534,30 @@ pub fn remove_empty_tree(dir: &Path) {
     let _ = std::fs::remove_dir(dir);
 }
 
-/// Writes one disparity in every format (each atomically).
-pub fn write_outputs(paths: &[(DispFormat, PathBuf)], map: &DisparityMap, range: ColorRange) -> Result<()> {
-    for (format, path) in paths {
-        io::write_disparity(path, map, *format, range)?;
+/// What the depth and point-cloud formats need besides the disparity.
+pub struct Scene<'a> {
+    pub camera: &'a Camera,
+    /// The left view, which colours the points.
+    pub left: &'a RgbImage,
+    pub cloud: &'a CloudOptions,
+}
+
+/// Writes one disparity in every format (each atomically); depth is computed once.
+pub fn write_outputs(paths: &[(DispFormat, PathBuf)], map: &DisparityMap, range: ColorRange, scene: Option<&Scene>) -> Result<()> {
+    let mut depth = None;
+    for &(format, ref path) in paths {
+        if !format.needs_camera() {
+            io::write_disparity(path, map, format, range)?;
+            continue;
+        }
+        let scene = scene.with_context(|| format!("{}: the {} format needs a calibration", path.display(), format.name()))?;
+        if format == DispFormat::Ply {
+            depth::write_ply(path, &depth::point_cloud(map, scene.camera, scene.left, scene.cloud))
+                .with_context(|| format!("writing {} as ply", path.display()))?;
+        } else {
+            let z = depth.get_or_insert_with(|| depth::depth_map(map, scene.camera));
+            io::write_disparity(path, z, format, range)?;
+        }
     }
     Ok(())
 }

@@ -10,6 +10,7 @@
 pub mod cli;
 pub mod convert;
 pub mod datasets;
+pub mod depth;
 pub mod error_map;
 pub mod eval;
 pub mod html_report;

@@ -120,7 +120,7 @@ fn image(id: &str, gt: Vec<f32>, pred: Vec<f32>, p: &Protocol) -> ImageScore {
     let r = p.pixel_rule();
     let acc = metrics::score(&row(gt), &prepared(pred), None, &r);
     let m = metrics::derive(&acc, &r, p.invalid, p.quantiles);
-    ImageScore { id: id.into(), regions: vec![RegionScore { region: Region::All, acc, est: None, metrics: m }] }
+    ImageScore { id: id.into(), index: 0, regions: vec![RegionScore { region: Region::All, acc, est: None, metrics: m }], pictures: None }
 }
 
 #[test]

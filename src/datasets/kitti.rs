@@ -16,6 +16,8 @@ struct Layout {
     occ: &'static str,
     noc: &'static str,
     obj: Option<&'static str>,
+    /// The calibration folder (from the benchmark's calibration archive).
+    calib: &'static str,
 }
 
 impl Edition {
@@ -27,8 +29,9 @@ impl Edition {
                 occ: "disp_occ_0",
                 noc: "disp_noc_0",
                 obj: Some("obj_map"),
+                calib: "calib_cam_to_cam",
             },
-            Edition::K2012 => Layout { left: "colored_0", right: "colored_1", occ: "disp_occ", noc: "disp_noc", obj: None },
+            Edition::K2012 => Layout { left: "colored_0", right: "colored_1", occ: "disp_occ", noc: "disp_noc", obj: None, calib: "calib" },
         }
     }
 }
@@ -53,7 +56,11 @@ pub fn list(root: &Path, edition: Edition) -> Result<Listing> {
         .into_iter()
         .map(|left| {
             let name = left.file_name().unwrap().to_owned();
+            // The calibration archive's per-frame file, where it was unpacked beside the images.
+            let frame = name.to_string_lossy().trim_end_matches("_10.png").to_string();
+            let calib = base.join(layout.calib).join(format!("{frame}.txt"));
             Sample {
+                calib: calib.is_file().then_some(calib),
                 id: sample_id(root, &left),
                 right: base.join(layout.right).join(&name),
                 gt: Some(base.join(layout.occ).join(&name)),

@@ -54,10 +54,17 @@ pub enum DispFormat {
     Npy,
     /// Turbo colour-mapped 8-bit PNG, for looking at only.
     Color,
+    /// Depth in metres (needs a calibration), as PFM, EXR or NPY.
+    DepthPfm,
+    DepthExr,
+    DepthNpy,
+    /// Coloured point cloud in metres, binary little-endian PLY (needs a calibration).
+    Ply,
 }
 
 impl DispFormat {
-    pub const ALL: [DispFormat; 5] = [Self::Pfm, Self::Exr, Self::Png16, Self::Npy, Self::Color];
+    pub const ALL: [DispFormat; 9] =
+        [Self::Pfm, Self::Exr, Self::Png16, Self::Npy, Self::Color, Self::DepthPfm, Self::DepthExr, Self::DepthNpy, Self::Ply];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -66,7 +73,16 @@ impl DispFormat {
             Self::Png16 => "png16",
             Self::Npy => "npy",
             Self::Color => "color",
+            Self::DepthPfm => "depth-pfm",
+            Self::DepthExr => "depth-exr",
+            Self::DepthNpy => "depth-npy",
+            Self::Ply => "ply",
         }
+    }
+
+    /// Whether writing this format needs the camera (depth and point clouds).
+    pub fn needs_camera(self) -> bool {
+        matches!(self, Self::DepthPfm | Self::DepthExr | Self::DepthNpy | Self::Ply)
     }
 
     pub fn parse(s: &str) -> Result<Self> {
@@ -76,7 +92,11 @@ impl DispFormat {
             "png16" | "png" | "kitti" => Self::Png16,
             "npy" => Self::Npy,
             "color" | "colour" => Self::Color,
-            other => bail!("unknown disparity format {other:?} (expected pfm, exr, png16, npy or color)"),
+            "depth-pfm" => Self::DepthPfm,
+            "depth-exr" => Self::DepthExr,
+            "depth-npy" => Self::DepthNpy,
+            "ply" => Self::Ply,
+            other => bail!("unknown output format {other:?} (expected pfm, exr, png16, npy, color, depth-pfm, depth-exr, depth-npy or ply)"),
         })
     }
 
@@ -89,6 +109,10 @@ impl DispFormat {
             Self::Png16 => ".png",
             Self::Npy => ".npy",
             Self::Color => ".color.png",
+            Self::DepthPfm => ".depth.pfm",
+            Self::DepthExr => ".depth.exr",
+            Self::DepthNpy => ".depth.npy",
+            Self::Ply => ".ply",
         }
     }
 }
@@ -119,14 +143,17 @@ pub fn read_disparity(path: &Path) -> Result<DisparityMap> {
     }
 }
 
-/// Writes a disparity map in `format` to exactly `path` (atomically).
+/// Writes a disparity map in `format` to exactly `path` (atomically). The depth
+/// formats write `map` as given (the caller converts it with the camera); a point
+/// cloud is not a map (`depth::write_ply`).
 pub fn write_disparity(path: &Path, map: &DisparityMap, format: DispFormat, range: ColorRange) -> Result<()> {
     match format {
-        DispFormat::Pfm => super::pfm::write_pfm(path, map),
-        DispFormat::Exr => super::exr_file::write_exr(path, map),
+        DispFormat::Pfm | DispFormat::DepthPfm => super::pfm::write_pfm(path, map),
+        DispFormat::Exr | DispFormat::DepthExr => super::exr_file::write_exr(path, map),
         DispFormat::Png16 => super::kitti_png::write_kitti_png(path, map),
-        DispFormat::Npy => super::npy::write_npy(path, map),
+        DispFormat::Npy | DispFormat::DepthNpy => super::npy::write_npy(path, map),
         DispFormat::Color => super::colormap::write_color_png(path, map, range),
+        DispFormat::Ply => bail!("a point cloud is written from the disparity with a camera, not as a map"),
     }
     .with_context(|| format!("writing {} as {}", path.display(), format.name()))
 }
