@@ -151,6 +151,14 @@ pub struct InferArgs {
     /// PX pixels (flying pixels at depth edges); 0 keeps every point.
     #[arg(long, default_value_t = 1.0, value_name = "PX")]
     pub flying_pixels: f32,
+    /// Run the sampler N times per pair (seeds --seed .. --seed+N-1), sharing the encoders
+    /// and the stage-1 prior; writes their mean (or --reduce median) as the disparity and
+    /// their standard deviation as <id>.std.<ext> for each disparity format.
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    pub samples: usize,
+    /// How samples combine: mean or median.
+    #[arg(long, default_value = "mean", value_name = "HOW")]
+    pub reduce: String,
     #[command(flatten)]
     pub engine: EngineArgs,
     /// Print wall time per stage after the run.
@@ -250,6 +258,11 @@ fn run_infer(args: &InferArgs, quiet: bool) -> Result<()> {
         max_memory: args.engine.max_memory.as_deref().map(crate::memory::parse_size).transpose()?,
         calib: args.calib.clone(),
         cloud: parse_cloud(args.z_far, args.flying_pixels)?,
+        samples: match args.samples {
+            0 => bail!("--samples 0: at least one sample is needed"),
+            n => n,
+        },
+        reduce: crate::samples::Reduce::parse(&args.reduce)?,
         progress: !quiet,
     };
     let done = crate::infer::run(&job)?;

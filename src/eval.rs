@@ -3,7 +3,7 @@
 use crate::datasets::{self, middlebury::Calib, DatasetKind, DatasetSpec, Sample};
 use crate::error_map::{self, Rgb};
 use crate::io::{self, image_file::image_size, DisparityMap};
-use crate::metrics::{self, kitti, middlebury as mb, Accum, InvalidPolicy, MetricSet, PixelRule, Pooling, Prepared, Protocol, Region};
+use crate::metrics::{self, kitti, middlebury as mb, uncertainty, Accum, InvalidPolicy, MetricSet, PixelRule, Pooling, Prepared, Protocol, Region};
 use crate::metrics::protocol::Validity;
 use crate::outputs::{self, OutputPlan};
 use anyhow::{bail, Context, Result};
@@ -130,6 +130,7 @@ pub fn score_sample(
     pred_path: &Path,
     protocol: &Protocol,
     pictures: bool,
+    std: Option<(DisparityMap, &Path)>,
 ) -> Result<(ImageScore, Option<(Rgb, Rgb)>)> {
     let gt_path = sample.gt.as_ref().with_context(|| format!("sample {}: no ground truth in this dataset", sample.id))?;
     let gt = io::read_disparity(gt_path)?;
@@ -140,9 +141,17 @@ pub fn score_sample(
     check_size(gt_path, size, left_size, &sample.left)?;
 
     let mut pred = pred_map;
+    let mut std = match std {
+        Some((map, path)) => {
+            check_size(path, map.size(), pred.size(), pred_path)?;
+            Some(map)
+        }
+        None => None,
+    };
     if protocol.upsample_lower_res {
         let k = mb::resolution_factor(pred.size(), size).with_context(|| format!("{}: wrong size", pred_path.display()))?;
         pred = mb::upsample_nearest(&pred, k);
+        std = std.map(|s| mb::upsample_nearest(&s, k)); // a spread scales with the disparity
     } else {
         check_size(pred_path, pred.size(), size, gt_path)?;
     }
@@ -211,12 +220,43 @@ pub fn score_sample(
         };
         let acc = metrics::score(region_gt, &main, obj_map.as_deref(), &rule);
         let est = original.as_ref().map(|o| metrics::score(region_gt, o, obj_map.as_deref(), &rule));
-        let metrics = region_metrics(&acc, est.as_ref(), &rule, protocol);
+        let mut metrics = region_metrics(&acc, est.as_ref(), &rule, protocol);
+        if let (Some(m), Some(std)) = (metrics.as_mut(), &std) {
+            // Over the prediction as made (before any filling of its holes).
+            let made = original.as_ref().unwrap_or(&main);
+            m.extend(uncertainty_metrics(region_gt, &made.values, &made.valid, std, &rule));
+        }
         let mut acc = acc;
         acc.errors = Vec::new(); // only needed for this image's quantiles
         regions.push(RegionScore { region, acc, est, metrics });
     }
     Ok((ImageScore { id: sample.id.clone(), index: 0, regions, pictures: None }, drawn))
+}
+
+/// AUSE (against the oracle and a random ranking) and Spearman's correlation of the
+/// spread `std` with the error, over the pixels with ground truth (under the rule's
+/// filter), a valid prediction and a finite spread.
+fn uncertainty_metrics(gt: &DisparityMap, pred: &DisparityMap, valid: &[bool], std: &DisparityMap, rule: &PixelRule) -> MetricSet {
+    let (mut errors, mut spread) = (Vec::new(), Vec::new());
+    for i in 0..gt.data.len() {
+        let g = gt.data[i];
+        if g.is_finite() && rule.gt_max.is_none_or(|m| g.abs() < m) && valid[i] && std.data[i].is_finite() {
+            errors.push((pred.data[i] - g).abs());
+            spread.push(std.data[i]);
+        }
+    }
+    if errors.is_empty() {
+        return Vec::new();
+    }
+    let (ause, ause_random) = uncertainty::ause(&errors, &spread);
+    vec![("ause".into(), ause), ("ause_random".into(), ause_random), ("spearman".into(), uncertainty::spearman(&spread, &errors))]
+}
+
+/// The spread file beside a prediction: X.std.EXT for X.EXT.
+pub fn std_path(pred: &Path) -> Option<PathBuf> {
+    let name = pred.file_name()?.to_str()?;
+    let (stem, ext) = name.rsplit_once('.')?;
+    Some(pred.with_file_name(format!("{stem}.std.{ext}")))
 }
 
 /// Whether the scene's calib.txt says its disparities are integers (isint=1).
@@ -430,7 +470,9 @@ pub fn run(job: &EvalJob) -> Result<Report> {
                 (io::read_disparity(&p)?, p)
             }
         };
-        let (mut score, drawn) = score_sample(s, map, &path, &protocol, maps_dir.is_some())?;
+        let std_file = std_path(&path).filter(|p| p.is_file());
+        let std = std_file.as_ref().map(|p| io::read_disparity(p).map(|m| (m, p.as_path()))).transpose()?;
+        let (mut score, drawn) = score_sample(s, map, &path, &protocol, maps_dir.is_some(), std)?;
         score.index = index;
         if let (Some(dir), Some((error, color))) = (&maps_dir, drawn) {
             let (error_path, color_path) = picture_paths(dir, &s.id)?;

@@ -243,25 +243,43 @@ impl Engine {
 
     /// Runs one pair; `times` accumulates the stage times.
     pub fn predict(&self, left: &RgbImage, right: &RgbImage, times: &mut StageTimes) -> Result<DisparityMap> {
+        Ok(self.predict_samples(left, right, 1, times)?.remove(0))
+    }
+
+    /// `count` samples of the pair, with the sampler noises of seeds seed, seed+1, ...
+    /// (a noise file gives one sample only); the encoders and the stage-1 prior run once.
+    pub fn predict_samples(&self, left: &RgbImage, right: &RgbImage, count: usize, times: &mut StageTimes) -> Result<Vec<DisparityMap>> {
         let (l, r) = (image_tensor(left, &self.device)?, image_tensor(right, &self.device)?);
         let (hp, wp) = self.model.padded_size(left.height, left.width);
-        let noise = match &self.noise {
-            LoadedNoise::Seed(s) => Noise::from_seed(*s, (1, 1, hp, wp), &self.device).map_err(candle_err)?,
+        let noises: Vec<Noise> = match &self.noise {
+            LoadedNoise::Seed(s) => (0..count)
+                .map(|i| {
+                    let seed = s.checked_add(i as u32).context("--seed plus --samples passes 2^32")?;
+                    Noise::from_seed(seed, (1, 1, hp, wp), &self.device).map_err(candle_err)
+                })
+                .collect::<Result<_>>()?,
             LoadedNoise::Fixed { noise, path } => {
+                if count != 1 {
+                    bail!("{}: a noise file holds one sample; --samples needs seeds (--seed)", path.display());
+                }
                 if noise.stage1.dims() != [1, 1, hp, wp] || noise.stage2.dims() != [1, 1, hp, wp] {
                     bail!("{}: noise must be 1x1x{hp}x{wp} for this input (padded size)", path.display());
                 }
-                noise.clone()
+                vec![noise.clone()]
             }
         };
         // The one cascade, timed stage by stage through its taps.
         let mut taps = Taps::timing();
-        let out = self.model.forward(&l, &r, &noise, self.opts, &mut taps).map_err(candle_err)?;
+        let outs = self.model.forward_samples(&l, &r, &noises, self.opts, &mut taps).map_err(candle_err)?;
         times.encoders += taps.seconds("encoders");
         times.stage1 += taps.seconds("stage1");
         times.stage2 += taps.seconds("stage2");
-        let data = out.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(candle_err)?;
-        Ok(DisparityMap::new(left.width, left.height, data))
+        outs.iter()
+            .map(|out| {
+                let data = out.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(candle_err)?;
+                Ok(DisparityMap::new(left.width, left.height, data))
+            })
+            .collect()
     }
 }
 
@@ -318,6 +336,10 @@ pub struct InferJob {
     /// Calibration for the depth and point-cloud formats, for every pair (else each pair's own).
     pub calib: Option<PathBuf>,
     pub cloud: CloudOptions,
+    /// Sampler runs per pair (seeds seed .. seed+N-1); with more than one, the disparity
+    /// is their `reduce` and `<id>.std.<ext>` their spread.
+    pub samples: usize,
+    pub reduce: crate::samples::Reduce,
     pub progress: bool,
 }
 
@@ -356,11 +378,28 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
     let batch = job.source.is_batch();
     let mut pairs = datasets::take_shard(job.source.pairs()?, job.shard);
     let (out_dir, exact_file, formats) = output_layout(job, batch)?;
-    let targets = |p: &Pair| -> Result<Vec<(DispFormat, PathBuf)>> {
-        match &exact_file {
-            Some(f) => Ok(vec![(formats[0], f.clone())]),
-            None => formats.iter().map(|&f| Ok((f, outputs::output_path(&out_dir, &p.id, f.suffix())?))).collect(),
+    let targets = |p: &Pair| -> Result<Vec<Target>> {
+        let mut all = match &exact_file {
+            Some(f) => vec![Target { format: formats[0], path: f.clone(), layer: Layer::Disparity }],
+            None => formats
+                .iter()
+                .map(|&f| Ok(Target { format: f, path: outputs::output_path(&out_dir, &p.id, f.suffix())?, layer: Layer::Disparity }))
+                .collect::<Result<_>>()?,
+        };
+        if job.samples > 1 {
+            // The spread beside each disparity file: <id>.std.<ext> (disp.std.pfm for -o disp.pfm).
+            let std: Vec<Target> = all
+                .iter()
+                .filter(|t| !t.format.needs_camera())
+                .map(|t| {
+                    let name = t.path.file_name().unwrap_or_default().to_string_lossy();
+                    let stem = name.strip_suffix(t.format.suffix()).unwrap_or(&name);
+                    Target { format: t.format, path: t.path.with_file_name(format!("{stem}.std{}", t.format.suffix())), layer: Layer::Std }
+                })
+                .collect();
+            all.extend(std);
         }
+        Ok(all)
     };
     let mut plan = OutputPlan::new();
     for p in &pairs {
@@ -370,8 +409,8 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
             Camera::read(c)?; // a bad calibration fails now, not after the model ran
             plan.input(c);
         }
-        for (_, t) in targets(p)? {
-            plan.output(&t)?;
+        for t in targets(p)? {
+            plan.output(&t.path)?;
         }
     }
     job.engine.inputs(&mut plan);
@@ -426,7 +465,24 @@ fn output_layout(job: &InferJob, batch: bool) -> Result<(PathBuf, Option<PathBuf
     Ok((out_dir, exact_file, formats))
 }
 
-type Targets<'a> = dyn Fn(&Pair) -> Result<Vec<(DispFormat, PathBuf)>> + 'a;
+type Targets<'a> = dyn Fn(&Pair) -> Result<Vec<Target>> + 'a;
+
+/// Which map an output file holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layer {
+    /// The disparity (the reduced samples with --samples), or what the format derives from it.
+    Disparity,
+    /// The samples' per-pixel standard deviation (--samples N > 1).
+    Std,
+}
+
+/// One output file of a pair.
+#[derive(Clone, Debug)]
+pub struct Target {
+    pub format: DispFormat,
+    pub path: PathBuf,
+    pub layer: Layer,
+}
 
 fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, formats: &[DispFormat], out_dir: PathBuf) -> Result<InferSummary> {
     let mut stale_removed = 0;
@@ -434,15 +490,15 @@ fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, formats: 
         // Clear what an interrupted run left, then leave the pairs that are complete.
         let mut by_dir: std::collections::HashMap<PathBuf, std::collections::HashSet<String>> = Default::default();
         for p in pairs.iter() {
-            for (_, t) in targets(p)? {
-                let dir = t.parent().map(Path::to_path_buf).unwrap_or_default();
-                by_dir.entry(dir).or_default().insert(t.file_name().unwrap_or_default().to_string_lossy().into_owned());
+            for t in targets(p)? {
+                let dir = t.path.parent().map(Path::to_path_buf).unwrap_or_default();
+                by_dir.entry(dir).or_default().insert(t.path.file_name().unwrap_or_default().to_string_lossy().into_owned());
             }
         }
         stale_removed = by_dir.iter().map(|(d, names)| io::atomic::remove_stale_temps(d, names)).sum();
         let mut keep = Vec::with_capacity(pairs.len());
         for p in pairs.drain(..) {
-            if !targets(&p)?.iter().all(|(_, path)| path.is_file()) {
+            if !targets(&p)?.iter().all(|t| t.path.is_file()) {
                 keep.push(p);
             }
         }
@@ -464,11 +520,17 @@ fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, formats: 
         let t = Instant::now();
         let (l, r) = io::read_pair(&p.left, &p.right)?;
         times.read += t.elapsed().as_secs_f64();
-        let map = predict_scaled(&engine, &l, &r, job.scale, &mut times)?;
+        let maps = predict_scaled_samples(&engine, &l, &r, job.scale, job.samples, &mut times)?;
+        let (map, std) = if maps.len() == 1 {
+            (maps.into_iter().next().context("no sample")?, None)
+        } else {
+            let (value, std) = crate::samples::reduce(&maps, job.reduce);
+            (value, Some(std))
+        };
         let t = Instant::now();
         let camera = job.calib_of(p, formats)?.map(Camera::read).transpose()?;
         let scene = camera.as_ref().map(|camera| Scene { camera, left: &l, cloud: &job.cloud });
-        write_outputs(&targets(p)?, &map, job.color, scene.as_ref())?;
+        write_outputs(&targets(p)?, &map, std.as_ref(), job.color, scene.as_ref())?;
         times.write += t.elapsed().as_secs_f64();
         times.pairs += 1;
         crate::interrupt::done_one();
@@ -487,17 +549,27 @@ pub fn scaled_size(size: (usize, usize), scale: f64) -> (usize, usize) {
 /// Runs the engine on the pair resized by `scale`, returning the disparity at
 /// the input's size in the input's pixels.
 pub fn predict_scaled(engine: &Engine, left: &RgbImage, right: &RgbImage, scale: f64, times: &mut StageTimes) -> Result<DisparityMap> {
+    Ok(predict_scaled_samples(engine, left, right, scale, 1, times)?.remove(0))
+}
+
+/// [`predict_scaled`] for `count` samples of the sampler (see `Engine::predict_samples`).
+pub fn predict_scaled_samples(engine: &Engine, left: &RgbImage, right: &RgbImage, scale: f64, count: usize, times: &mut StageTimes) -> Result<Vec<DisparityMap>> {
     if scale == 1.0 {
-        return engine.predict(left, right, times);
+        return engine.predict_samples(left, right, count, times);
     }
     let (w, h) = (left.width, left.height);
     let (sw, sh) = scaled_size((w, h), scale);
     let small = |img: &RgbImage| RgbImage { width: sw, height: sh, data: io::resize::bilinear(&img.data, w, h, 3, sw, sh) };
-    let map = engine.predict(&small(left), &small(right), times)?;
+    let maps = engine.predict_samples(&small(left), &small(right), count, times)?;
     // Disparities are in pixels of the width they were measured at.
     let gain = w as f32 / sw as f32;
-    let data = io::resize::bilinear(&map.data, sw, sh, 1, w, h).into_iter().map(|d| d * gain).collect();
-    Ok(DisparityMap::new(w, h, data))
+    Ok(maps
+        .into_iter()
+        .map(|map| {
+            let data = io::resize::bilinear(&map.data, sw, sh, 1, w, h).into_iter().map(|d| d * gain).collect();
+            DisparityMap::new(w, h, data)
+        })
+        .collect())
 }
 
 /// Creates `dir` if needed and checks it takes files, before any model work.
@@ -542,10 +614,19 @@ pub struct Scene<'a> {
     pub cloud: &'a CloudOptions,
 }
 
-/// Writes one disparity in every format (each atomically); depth is computed once.
-pub fn write_outputs(paths: &[(DispFormat, PathBuf)], map: &DisparityMap, range: ColorRange, scene: Option<&Scene>) -> Result<()> {
+/// Writes one disparity (and its spread, with samples) in every format, each atomically;
+/// depth is computed once.
+pub fn write_outputs(targets: &[Target], map: &DisparityMap, std: Option<&DisparityMap>, range: ColorRange, scene: Option<&Scene>) -> Result<()> {
     let mut depth = None;
-    for &(format, ref path) in paths {
+    for t in targets {
+        let (format, path) = (t.format, &t.path);
+        if t.layer == Layer::Std {
+            let std = std.with_context(|| format!("{}: no samples to take the spread of", path.display()))?;
+            // The spread's colour map starts at 0 (no spread) unless --vmin says otherwise.
+            let range = ColorRange { vmin: Some(range.vmin.unwrap_or(0.0)), vmax: range.vmax };
+            io::write_disparity(path, std, format, range)?;
+            continue;
+        }
         if !format.needs_camera() {
             io::write_disparity(path, map, format, range)?;
             continue;

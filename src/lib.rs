@@ -28,3 +28,4 @@ pub mod outputs;
 pub mod progress;
 pub mod pth;
 pub mod report;
+pub mod samples;

@@ -7,7 +7,7 @@ use common::*;
 use std::path::Path;
 use std::process::Command;
 use stereoflow::depth::{Camera, CloudOptions};
-use stereoflow::infer::{write_outputs, Scene};
+use stereoflow::infer::{write_outputs, Layer, Scene, Target};
 use stereoflow::io::{disparity::ColorRange, read_disparity, DispFormat, DisparityMap, RgbImage};
 
 const CAM: Camera = Camera { fx: 500.0, fy: 480.0, cx: 15.5, cy: 9.5, baseline_m: 0.12, doffs: 4.0 };
@@ -39,8 +39,9 @@ fn parse_ply(bytes: &[u8]) -> Vec<([f32; 3], [u8; 3])> {
 fn write_all(dir: &Path, map: &DisparityMap, cloud: CloudOptions) -> (DisparityMap, Vec<([f32; 3], [u8; 3])>) {
     let left = gray(map.width, map.height);
     let scene = Scene { camera: &CAM, left: &left, cloud: &cloud };
-    let paths = [(DispFormat::DepthPfm, dir.join("d.depth.pfm")), (DispFormat::Ply, dir.join("d.ply")), (DispFormat::DepthNpy, dir.join("d.depth.npy"))];
-    write_outputs(&paths, map, ColorRange::default(), Some(&scene)).unwrap();
+    let target = |format, name: &str| Target { format, path: dir.join(name), layer: Layer::Disparity };
+    let targets = [target(DispFormat::DepthPfm, "d.depth.pfm"), target(DispFormat::Ply, "d.ply"), target(DispFormat::DepthNpy, "d.depth.npy")];
+    write_outputs(&targets, map, None, ColorRange::default(), Some(&scene)).unwrap();
     let depth = read_disparity(&dir.join("d.depth.pfm")).unwrap();
     assert_eq!(read_disparity(&dir.join("d.depth.npy")).unwrap().data, depth.data, "npy and pfm agree");
     (depth, parse_ply(&std::fs::read(dir.join("d.ply")).unwrap()))

@@ -128,7 +128,7 @@ fn entry(target: &str, data: &[u8], dir: &Path) {
             }
             let pred = DisparityMap::new(4, 4, (0..16).map(|i| i as f32 * 0.9 - 1.0).collect());
             let protocol = Protocol::new(DatasetKind::Middlebury, "official", 1).unwrap();
-            let _ = stereoflow::eval::score_sample(&sample, pred, &dir.join("pred.pfm"), &protocol, true);
+            let _ = stereoflow::eval::score_sample(&sample, pred.clone(), &dir.join("pred.pfm"), &protocol, true, Some((pred, &dir.join("pred.std.pfm"))));
         }
         "list" => {
             let _ = stereoflow::infer::pairs_from_list(&input());

@@ -261,3 +261,36 @@ fn scale_runs_smaller_and_maps_back() {
         assert_eq!(o.status.code(), Some(1), "--scale {bad} accepted");
     }
 }
+
+/// `--samples N`: sharing the encoders and the stage-1 prior changes nothing: sample
+/// i equals a plain run with seed + i; the written disparity is their mean and the
+/// `.std` files their spread.
+#[test]
+fn samples_share_work_and_match_separate_runs() {
+    use stereoflow::infer::{Engine, NoiseSource, StageTimes, WeightsSource};
+    let d = tempfile::tempdir().unwrap();
+    let (l, r) = small_pair(d.path(), "p", 96, 64);
+    let (li, ri) = io::read_pair(&l, &r).unwrap();
+    let mut times = StageTimes::default();
+    let load = |seed| Engine::load(&WeightsSource::File(weights().into()), candle_core::Device::Cpu, NoiseSource::Seed(seed), None).unwrap();
+    let samples = load(5).predict_samples(&li, &ri, 3, &mut times).unwrap();
+    for (i, sample) in samples.iter().enumerate() {
+        let alone = load(5 + i as u32).predict(&li, &ri, &mut times).unwrap();
+        let worst = sample.data.iter().zip(&alone.data).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(worst <= 1e-4, "sample {i} differs from its own run by {worst} px");
+    }
+    assert!(samples[0].data != samples[1].data, "different noises give different samples");
+    let out = d.path().join("out");
+    let o = stereoflow(&["--quiet", "infer", s(&l), s(&r), "-o", s(&out), "--weights", &weights(), "--seed", "5", "--samples", "3", "--format", "pfm,npy,color"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (mean, std) = stereoflow::samples::reduce(&samples, stereoflow::samples::Reduce::Mean);
+    let written = io::read_disparity(&out.join("left.pfm")).unwrap();
+    let worst = written.data.iter().zip(&mean.data).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(worst <= 1e-4, "mean differs by {worst}");
+    let spread = io::read_disparity(&out.join("left.std.npy")).unwrap();
+    let worst = spread.data.iter().zip(&std.data).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(worst <= 1e-4, "std differs by {worst}");
+    assert!(out.join("left.std.pfm").is_file() && out.join("left.std.color.png").is_file());
+    let o = stereoflow(&["--quiet", "infer", s(&l), s(&r), "-o", s(&out), "--weights", &weights(), "--samples", "0"]);
+    assert_eq!(o.status.code(), Some(1));
+}

@@ -179,3 +179,53 @@ fn protocol_descriptions_say_what_they_do() {
     assert_eq!(metrics::threshold_key("bad", 2.0), "bad_2.0");
     assert_eq!(metrics::threshold_key("bad", 0.5), "bad_0.5");
 }
+
+/// `eval` reads `<id>.std.<ext>` beside a prediction: a spread equal to the error
+/// ranks it perfectly (AUSE 0, Spearman 1); a constant one is uninformative.
+#[test]
+fn uncertainty_beside_predictions_is_scored() {
+    use stereoflow::datasets::{DatasetKind, DatasetSpec};
+    use stereoflow::eval::{self, EvalJob};
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("data");
+    let pred = d.path().join("pred");
+    write_rgb(&root.join("im0.png"), 8, 4);
+    write_rgb(&root.join("im1.png"), 8, 4);
+    write_pfm(&root.join("gt.pfm"), &map_from_fn(8, 4, |_, _| 10.0));
+    let p = map_from_fn(8, 4, |x, y| 10.0 + (x + 8 * y) as f32 * 0.25);
+    write_pfm(&pred.join("im0.pfm"), &p);
+    let run = || {
+        let job = EvalJob {
+            kind: DatasetKind::Folder,
+            spec: DatasetSpec {
+                root: root.clone(),
+                left: Some(root.join("im0.png").to_string_lossy().into()),
+                right: Some(root.join("im1.png").to_string_lossy().into()),
+                gt: Some(root.join("gt.pfm").to_string_lossy().into()),
+                ..Default::default()
+            },
+            protocol_name: "official".into(),
+            thresholds: None,
+            pred_dir: pred.clone(),
+            predictor: None,
+            save_dir: None,
+            skip_missing: false,
+            shard: None,
+            result_files: vec![],
+            error_maps: None,
+            report_dir: None,
+            progress: false,
+        };
+        let r = eval::run(&job).unwrap();
+        r.summary[0].1.clone().unwrap()
+    };
+    assert!(run().iter().all(|(k, _)| k != "ause"), "no spread file, no uncertainty metrics");
+    write_pfm(&pred.join("im0.std.pfm"), &map_from_fn(8, 4, |x, y| (x + 8 * y) as f32));
+    let m = run();
+    assert_eq!(metric(&m, "ause"), 0.0);
+    assert!((metric(&m, "spearman") - 1.0).abs() < 1e-12);
+    assert!(metric(&m, "ause_random") > 1.0);
+    write_pfm(&pred.join("im0.std.pfm"), &map_from_fn(8, 4, |_, _| 1.0));
+    let m = run();
+    assert!(metric(&m, "spearman").is_nan(), "a constant spread has no rank correlation");
+}

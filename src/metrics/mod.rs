@@ -10,6 +10,7 @@ pub mod kitti;
 pub mod middlebury;
 pub mod protocol;
 pub mod quantile;
+pub mod uncertainty;
 
 pub use protocol::{D1Rule, InvalidPolicy, Pooling, Protocol, Region};
 

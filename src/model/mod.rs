@@ -196,8 +196,9 @@ impl StereoFlow {
         Ok(Features { left: lp, right: rp, pads, depth, context, fmap_l, fmap_r })
     }
 
-    /// Stage 1 and its sampler: returns `dit1.out` (B, 1, Hp, Wp) (the prior without `refine`).
-    pub fn stage1(&self, f: &Features, eps: &Tensor, opts: RunOptions, taps: &mut Taps) -> Result<Tensor> {
+    /// Stage 1 up to its sampler: the correlation lookup and the convex-upsampled prior
+    /// (B, 1, Hp, Wp). None of it depends on the sampler's noise.
+    pub fn stage1_prior(&self, f: &Features, opts: RunOptions, taps: &mut Taps) -> Result<(Lookup, Tensor)> {
         let s1 = self.cfg.stage1_settings();
         let guide = guidance_maps(&self.cfg, f.depth.as_ref(), &f.context)?;
         let out = self.stage1.forward(&f.fmap_l, &f.fmap_r, &guide)?;
@@ -212,29 +213,53 @@ impl StereoFlow {
         let lookup = Lookup::geo(&out.gev, &out.match_l, &out.match_r, s1.corr_radius, s1.corr_levels)?;
         let net = f.context.net[o..o + n].to_vec();
         let (_, prior) = refine(&self.update1, net, &zqr, &lookup, out.init_disp, opts.iters[0], &s1, taps, "stage1.")?;
-        if !opts.refine {
-            return Ok(prior);
-        }
-        let inputs = self.sampler_inputs(&lookup, s1.scale, f);
-        sampler::sample(&self.dit1, &prior, eps, opts.steps, &inputs, taps, "dit1.")
+        Ok((lookup, prior))
     }
 
-    /// Stage 2 from the stage-1 output x1 (B, 1, Hp, Wp): returns `dit2.out` (padded; the prior
-    /// without `refine`).
-    pub fn stage2(&self, f: &Features, x1: &Tensor, eps: &Tensor, opts: RunOptions, taps: &mut Taps) -> Result<Tensor> {
+    /// StereoDiT_1/8 from the stage-1 prior with noise `eps`: `dit1.out` (the prior without `refine`).
+    pub fn stage1_sample(&self, f: &Features, lookup: &Lookup, prior: &Tensor, eps: &Tensor, opts: RunOptions, taps: &mut Taps) -> Result<Tensor> {
+        if !opts.refine {
+            return Ok(prior.clone());
+        }
+        let inputs = self.sampler_inputs(lookup, self.cfg.stage1_settings().scale, f);
+        sampler::sample(&self.dit1, prior, eps, opts.steps, &inputs, taps, "dit1.")
+    }
+
+    /// Stage 1 and its sampler: returns `dit1.out` (B, 1, Hp, Wp) (the prior without `refine`).
+    pub fn stage1(&self, f: &Features, eps: &Tensor, opts: RunOptions, taps: &mut Taps) -> Result<Tensor> {
+        let (lookup, prior) = self.stage1_prior(f, opts, taps)?;
+        self.stage1_sample(f, &lookup, &prior, eps, opts, taps)
+    }
+
+    /// What stage 2 computes from the features alone: the gate inputs and the correlation
+    /// lookup (the same for every sample of a pair).
+    pub fn stage2_shared(&self, f: &Features) -> Result<Stage2Shared> {
+        let n = self.cfg.stage2_settings().gru_levels;
+        let zqr = self.zqr2.forward(&f.context.inp[..n])?;
+        let s2 = self.cfg.stage2_settings();
+        let lookup = Lookup::corr(&f.fmap_l, &f.fmap_r, s2.corr_radius, s2.corr_levels)?;
+        Ok(Stage2Shared { zqr, lookup })
+    }
+
+    /// Stage 2 from the stage-1 output x1 (B, 1, Hp, Wp) with the shared parts: returns
+    /// `dit2.out` (padded; the prior without `refine`).
+    pub fn stage2_from(&self, f: &Features, shared: &Stage2Shared, x1: &Tensor, eps: &Tensor, opts: RunOptions, taps: &mut Taps) -> Result<Tensor> {
         let s2 = self.cfg.stage2_settings();
         let init = (ops::avg_pool(x1, s2.scale)? / s2.scale as f64)?;
         taps.put("stage2.init_disp", &init);
-        let n = s2.gru_levels;
-        let zqr = self.zqr2.forward(&f.context.inp[..n])?;
-        let lookup = Lookup::corr(&f.fmap_l, &f.fmap_r, s2.corr_radius, s2.corr_levels)?;
-        let net = f.context.net[..n].to_vec();
-        let (_, prior) = refine(&self.update2, net, &zqr, &lookup, init, opts.iters[1], &s2, taps, "stage2.")?;
+        let net = f.context.net[..s2.gru_levels].to_vec();
+        let (_, prior) = refine(&self.update2, net, &shared.zqr, &shared.lookup, init, opts.iters[1], &s2, taps, "stage2.")?;
         if !opts.refine {
             return Ok(prior);
         }
-        let inputs = self.sampler_inputs(&lookup, s2.scale, f);
+        let inputs = self.sampler_inputs(&shared.lookup, s2.scale, f);
         sampler::sample(&self.dit2, &prior, eps, opts.steps, &inputs, taps, "dit2.")
+    }
+
+    /// Stage 2 from the stage-1 output x1: returns `dit2.out` (padded; the prior without `refine`).
+    pub fn stage2(&self, f: &Features, x1: &Tensor, eps: &Tensor, opts: RunOptions, taps: &mut Taps) -> Result<Tensor> {
+        let shared = self.stage2_shared(f)?;
+        self.stage2_from(f, &shared, x1, eps, opts, taps)
     }
 
     fn sampler_inputs<'a>(&self, lookup: &'a Lookup, scale: usize, f: &'a Features) -> SamplerInputs<'a> {
@@ -243,29 +268,52 @@ impl StereoFlow {
 
     /// The whole graph: cropped disparity (B, 1, H, W) in pixels of the input.
     /// `noise` is at padded size (see `padded_size`). Taps are recorded when `taps` is enabled.
-    pub fn forward(
-        &self,
-        left: &Tensor,
-        right: &Tensor,
-        noise: &Noise,
-        opts: RunOptions,
-        taps: &mut Taps,
-    ) -> Result<Tensor> {
+    pub fn forward(&self, left: &Tensor, right: &Tensor, noise: &Noise, opts: RunOptions, taps: &mut Taps) -> Result<Tensor> {
+        let mut out = self.forward_samples(left, right, std::slice::from_ref(noise), opts, taps)?;
+        Ok(out.remove(0))
+    }
+
+    /// The whole graph once per noise, sharing what does not depend on it: the encoders,
+    /// stage 1 up to its prior, and stage 2's gate inputs and correlation. Each sample's
+    /// StereoDiT_1/8 and stage 2 (which starts from that sample) run per noise. Returns
+    /// the cropped disparities in the order of `noises`; stage times sum over samples.
+    pub fn forward_samples(&self, left: &Tensor, right: &Tensor, noises: &[Noise], opts: RunOptions, taps: &mut Taps) -> Result<Vec<Tensor>> {
         let f = self.features(left, right, taps)?;
         taps.mark("encoders");
-        taps.put("noise.stage1", &noise.stage1);
-        taps.put("noise.stage2", &noise.stage2);
-        let x1 = self.stage1(&f, &noise.stage1, opts, taps)?;
+        let mut stage1 = Some(self.stage1_prior(&f, opts, taps)?);
         taps.mark("stage1");
-        let x = if opts.stage1_only {
-            x1
-        } else {
-            let opts2 = RunOptions { refine: opts.refine && opts.final_dit, ..opts };
-            self.stage2(&f, &x1, &noise.stage2, opts2, taps)?
-        };
-        let out = ops::crop(&x, f.pads)?;
-        taps.mark("stage2");
-        taps.put("final", &out);
-        Ok(out)
+        let mut shared2: Option<Stage2Shared> = None;
+        let mut outs = Vec::with_capacity(noises.len());
+        for (i, noise) in noises.iter().enumerate() {
+            taps.put("noise.stage1", &noise.stage1);
+            taps.put("noise.stage2", &noise.stage2);
+            let (lookup1, prior1) = stage1.as_ref().ok_or_else(|| candle_core::Error::Msg("stage 1 already freed".into()))?;
+            let x1 = self.stage1_sample(&f, lookup1, prior1, &noise.stage1, opts, taps)?;
+            if i + 1 == noises.len() {
+                stage1 = None; // the last sample: free stage 1's volume before stage 2 runs
+            }
+            taps.mark("stage1");
+            let x = if opts.stage1_only {
+                x1
+            } else {
+                if shared2.is_none() {
+                    shared2 = Some(self.stage2_shared(&f)?);
+                }
+                let shared = shared2.as_ref().ok_or_else(|| candle_core::Error::Msg("stage 2 shared parts missing".into()))?;
+                let opts2 = RunOptions { refine: opts.refine && opts.final_dit, ..opts };
+                self.stage2_from(&f, shared, &x1, &noise.stage2, opts2, taps)?
+            };
+            let out = ops::crop(&x, f.pads)?;
+            taps.mark("stage2");
+            taps.put("final", &out);
+            outs.push(out);
+        }
+        Ok(outs)
     }
+}
+
+/// Stage 2's noise-independent parts, computed once per pair.
+pub struct Stage2Shared {
+    zqr: Vec<update::Zqr>,
+    lookup: Lookup,
 }

@@ -33,6 +33,6 @@ fn main() {
                 let _ = c.number(k);
             }
         }
-        let _ = stereoflow::eval::score_sample(&sample, pred.clone(), &pred_path, &protocol, false);
+        let _ = stereoflow::eval::score_sample(&sample, pred.clone(), &pred_path, &protocol, false, None);
     });
 }
