@@ -159,6 +159,14 @@ pub struct InferArgs {
     /// How samples combine: mean or median.
     #[arg(long, default_value = "mean", value_name = "HOW")]
     pub reduce: String,
+    /// Write the layout a benchmark server takes: kitti2015, kitti2012 (disp_0/ and
+    /// submission.zip), middlebury (<split>/<scene>/disp0METHOD.pfm, timeMETHOD.txt) or
+    /// eth3d (low_res_two_view/<scene>.pfm, <scene>.txt); with --dataset and its test split.
+    #[arg(long, value_name = "NAME")]
+    pub submission: Option<String>,
+    /// The method name in Middlebury's file names.
+    #[arg(long, value_name = "NAME")]
+    pub method: Option<String>,
     #[command(flatten)]
     pub engine: EngineArgs,
     /// Print wall time per stage after the run.
@@ -263,6 +271,8 @@ fn run_infer(args: &InferArgs, quiet: bool) -> Result<()> {
             n => n,
         },
         reduce: crate::samples::Reduce::parse(&args.reduce)?,
+        submission: args.submission.as_deref().map(crate::submission::Submission::parse).transpose()?,
+        method: args.method.clone(),
         progress: !quiet,
     };
     let done = crate::infer::run(&job)?;

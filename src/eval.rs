@@ -407,6 +407,17 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     if job.predictor.is_none() && !job.pred_dir.is_dir() {
         bail!("{}: prediction folder not found", job.pred_dir.display());
     }
+    if let Some(s) = listing.samples.iter().find(|s| s.gt.is_none()) {
+        bail!(
+            "sample {}: no ground truth to score against ({})",
+            s.id,
+            if job.kind == DatasetKind::Folder {
+                "give --gt GLOB"
+            } else {
+                "a test split: `infer --submission` writes it for the benchmark's server"
+            }
+        );
+    }
     let listed = listing.samples.len();
     let samples = datasets::take_shard(listing.samples.into_iter().enumerate().collect(), job.shard);
     let mut skipped = Vec::new();

@@ -3,6 +3,7 @@
 
 use crate::datasets::{self, folder, DatasetKind, DatasetSpec};
 use crate::depth::{self, Camera, CloudOptions};
+use crate::submission::Submission;
 use crate::outputs::{self, OutputPlan};
 use crate::io::{self, disparity::ColorRange, DispFormat, DisparityMap, RgbImage};
 use crate::model::{Noise, RunOptions, StereoFlow, Taps};
@@ -340,6 +341,10 @@ pub struct InferJob {
     /// is their `reduce` and `<id>.std.<ext>` their spread.
     pub samples: usize,
     pub reduce: crate::samples::Reduce,
+    /// Write the layout a benchmark server accepts instead of files named by id.
+    pub submission: Option<Submission>,
+    /// The method name Middlebury's file names carry (disp0NAME.pfm).
+    pub method: Option<String>,
     pub progress: bool,
 }
 
@@ -378,7 +383,20 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
     let batch = job.source.is_batch();
     let mut pairs = datasets::take_shard(job.source.pairs()?, job.shard);
     let (out_dir, exact_file, formats) = output_layout(job, batch)?;
+    if let Some(sub) = job.submission {
+        match &job.source {
+            PairSource::Dataset(kind, _) if *kind == sub.dataset() => {}
+            _ => bail!("--submission {} takes the pairs of --dataset {} (its test split: --split ...)", sub.name(), sub.dataset().name()),
+        }
+        if job.formats.is_some() || exact_file.is_some() || job.samples > 1 {
+            bail!("--submission {} fixes the files it writes: drop --format, -o FILE and --samples", sub.name());
+        }
+        sub.check_method(job.method.as_deref())?;
+    }
     let targets = |p: &Pair| -> Result<Vec<Target>> {
+        if let Some(sub) = job.submission {
+            return sub.targets(p, &out_dir, job.method.as_deref());
+        }
         let mut all = match &exact_file {
             Some(f) => vec![Target { format: formats[0], path: f.clone(), layer: Layer::Disparity }],
             None => formats
@@ -417,9 +435,25 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
     if let PairSource::List(list) = &job.source {
         plan.input(list);
     }
+    let archive = job.submission.and_then(|sub| sub.archive(&out_dir));
+    if let Some(a) = &archive {
+        plan.output(a)?;
+    }
     plan.check()?;
+    // Every pair's disparity file, for the archive (pairs --skip-existing leaves included).
+    let mut packed = Vec::new();
+    if archive.is_some() {
+        for p in &pairs {
+            packed.extend(targets(p)?.into_iter().filter(|t| t.layer == Layer::Disparity).map(|t| t.path));
+        }
+    }
     let created = prepare_output_dir(&out_dir)?;
-    let result = run_pairs(job, &mut pairs, &targets, &formats, out_dir.clone());
+    let result = run_pairs(job, &mut pairs, &targets, &formats, out_dir.clone()).and_then(|summary| {
+        if let Some(sub) = job.submission {
+            sub.pack(&out_dir, &packed)?;
+        }
+        Ok(summary)
+    });
     if result.is_err() {
         if let Some(top) = created {
             remove_empty_tree(&top);
@@ -474,6 +508,8 @@ pub enum Layer {
     Disparity,
     /// The samples' per-pixel standard deviation (--samples N > 1).
     Std,
+    /// A submission's run-time file (the pair's model time, in the layout's words).
+    Runtime(Submission),
 }
 
 /// One output file of a pair.
@@ -520,7 +556,9 @@ fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, formats: 
         let t = Instant::now();
         let (l, r) = io::read_pair(&p.left, &p.right)?;
         times.read += t.elapsed().as_secs_f64();
+        let model_s = times.encoders + times.stage1 + times.stage2;
         let maps = predict_scaled_samples(&engine, &l, &r, job.scale, job.samples, &mut times)?;
+        let model_s = times.encoders + times.stage1 + times.stage2 - model_s;
         let (map, std) = if maps.len() == 1 {
             (maps.into_iter().next().context("no sample")?, None)
         } else {
@@ -530,7 +568,8 @@ fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, formats: 
         let t = Instant::now();
         let camera = job.calib_of(p, formats)?.map(Camera::read).transpose()?;
         let scene = camera.as_ref().map(|camera| Scene { camera, left: &l, cloud: &job.cloud });
-        write_outputs(&targets(p)?, &map, std.as_ref(), job.color, scene.as_ref())?;
+        let made = Made { disparity: &map, std: std.as_ref(), model_s };
+        write_outputs(&targets(p)?, &made, job.color, scene.as_ref())?;
         times.write += t.elapsed().as_secs_f64();
         times.pairs += 1;
         crate::interrupt::done_one();
@@ -614,12 +653,26 @@ pub struct Scene<'a> {
     pub cloud: &'a CloudOptions,
 }
 
-/// Writes one disparity (and its spread, with samples) in every format, each atomically;
-/// depth is computed once.
-pub fn write_outputs(targets: &[Target], map: &DisparityMap, std: Option<&DisparityMap>, range: ColorRange, scene: Option<&Scene>) -> Result<()> {
+/// What the model made for one pair.
+pub struct Made<'a> {
+    pub disparity: &'a DisparityMap,
+    /// The samples' spread (--samples N > 1).
+    pub std: Option<&'a DisparityMap>,
+    /// Seconds the model took for the pair.
+    pub model_s: f64,
+}
+
+/// Writes one pair's disparity (and its spread, with samples) in every format, each
+/// atomically; depth is computed once.
+pub fn write_outputs(targets: &[Target], made: &Made, range: ColorRange, scene: Option<&Scene>) -> Result<()> {
+    let (map, std) = (made.disparity, made.std);
     let mut depth = None;
     for t in targets {
         let (format, path) = (t.format, &t.path);
+        if let Layer::Runtime(sub) = t.layer {
+            io::atomic::write_bytes_atomic(path, sub.runtime_text(made.model_s).as_bytes())?;
+            continue;
+        }
         if t.layer == Layer::Std {
             let std = std.with_context(|| format!("{}: no samples to take the spread of", path.display()))?;
             // The spread's colour map starts at 0 (no spread) unless --vmin says otherwise.

@@ -29,3 +29,4 @@ pub mod progress;
 pub mod pth;
 pub mod report;
 pub mod samples;
+pub mod submission;

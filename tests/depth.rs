@@ -7,7 +7,7 @@ use common::*;
 use std::path::Path;
 use std::process::Command;
 use stereoflow::depth::{Camera, CloudOptions};
-use stereoflow::infer::{write_outputs, Layer, Scene, Target};
+use stereoflow::infer::{write_outputs, Layer, Made, Scene, Target};
 use stereoflow::io::{disparity::ColorRange, read_disparity, DispFormat, DisparityMap, RgbImage};
 
 const CAM: Camera = Camera { fx: 500.0, fy: 480.0, cx: 15.5, cy: 9.5, baseline_m: 0.12, doffs: 4.0 };
@@ -41,7 +41,8 @@ fn write_all(dir: &Path, map: &DisparityMap, cloud: CloudOptions) -> (DisparityM
     let scene = Scene { camera: &CAM, left: &left, cloud: &cloud };
     let target = |format, name: &str| Target { format, path: dir.join(name), layer: Layer::Disparity };
     let targets = [target(DispFormat::DepthPfm, "d.depth.pfm"), target(DispFormat::Ply, "d.ply"), target(DispFormat::DepthNpy, "d.depth.npy")];
-    write_outputs(&targets, map, None, ColorRange::default(), Some(&scene)).unwrap();
+    let made = Made { disparity: map, std: None, model_s: 0.0 };
+    write_outputs(&targets, &made, ColorRange::default(), Some(&scene)).unwrap();
     let depth = read_disparity(&dir.join("d.depth.pfm")).unwrap();
     assert_eq!(read_disparity(&dir.join("d.depth.npy")).unwrap().data, depth.data, "npy and pfm agree");
     (depth, parse_ply(&std::fs::read(dir.join("d.ply")).unwrap()))

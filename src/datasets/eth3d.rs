@@ -5,8 +5,14 @@ use super::{sample_id, scene_dirs, Listing, Sample};
 use anyhow::{bail, Result};
 use std::path::Path;
 
-pub fn list(root: &Path) -> Result<Listing> {
-    let images = if root.join("two_view_training").is_dir() { root.join("two_view_training") } else { root.to_path_buf() };
+pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
+    let split = split.unwrap_or("training");
+    if split != "training" && split != "test" {
+        bail!("--split {split:?}: ETH3D has training and test");
+    }
+    let test = split == "test"; // two_view_test: images only
+    let folder = format!("two_view_{split}");
+    let images = if root.join(&folder).is_dir() { root.join(&folder) } else { root.to_path_buf() };
     let gt_root = root.join("two_view_training_gt");
     let scenes = scene_dirs(&images, "im0.png");
     if scenes.is_empty() {
@@ -21,8 +27,8 @@ pub fn list(root: &Path) -> Result<Listing> {
             Sample {
                 id: sample_id(root, &left),
                 right: scene.join("im1.png"),
-                gt: Some(gt_dir.join("disp0GT.pfm")),
-                mask_noc: Some(gt_dir.join("mask0nocc.png")),
+                gt: (!test).then(|| gt_dir.join("disp0GT.pfm")),
+                mask_noc: (!test).then(|| gt_dir.join("mask0nocc.png")),
                 left,
                 ..Default::default()
             }

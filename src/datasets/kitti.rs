@@ -38,13 +38,19 @@ impl Edition {
 
 /// Lists ROOT/training/<left>/NNNNNN_10.png (or ROOT/<left>/... when ROOT is
 /// the training folder itself). Only the _10 frames have ground truth.
-pub fn list(root: &Path, edition: Edition) -> Result<Listing> {
+pub fn list(root: &Path, edition: Edition, split: Option<&str>) -> Result<Listing> {
     let layout = edition.layout();
-    let base = if root.join("training").join(layout.left).is_dir() { root.join("training") } else { root.to_path_buf() };
+    let split = split.unwrap_or("training");
+    if split != "training" && split != "testing" {
+        bail!("--split {split:?}: KITTI has training and testing");
+    }
+    // The test split has images and calibration only: no ground truth.
+    let test = split == "testing";
+    let base = if root.join(split).join(layout.left).is_dir() { root.join(split) } else { root.to_path_buf() };
     let left_dir = base.join(layout.left);
     if !left_dir.is_dir() {
         bail!(
-            "{}: not a KITTI {} folder (expected {}/training/{}/)",
+            "{}: not a KITTI {} folder (expected {}/{split}/{}/)",
             root.display(),
             if edition == Edition::K2015 { "2015" } else { "2012" },
             root.display(),
@@ -63,9 +69,9 @@ pub fn list(root: &Path, edition: Edition) -> Result<Listing> {
                 calib: calib.is_file().then_some(calib),
                 id: sample_id(root, &left),
                 right: base.join(layout.right).join(&name),
-                gt: Some(base.join(layout.occ).join(&name)),
-                gt_noc: Some(base.join(layout.noc).join(&name)),
-                obj_map: layout.obj.map(|o| base.join(o).join(&name)),
+                gt: (!test).then(|| base.join(layout.occ).join(&name)),
+                gt_noc: (!test).then(|| base.join(layout.noc).join(&name)),
+                obj_map: layout.obj.filter(|_| !test).map(|o| base.join(o).join(&name)),
                 left,
                 ..Default::default()
             }

@@ -1,5 +1,6 @@
 //! Middlebury 2014 / MiddEval3 layout: ROOT/training{F,H,Q}/<Scene>/ with
-//! im0.png, im1.png, disp0GT.pfm, mask0nocc.png and calib.txt.
+//! im0.png, im1.png, disp0GT.pfm, mask0nocc.png and calib.txt; ROOT/test{F,H,Q}/
+//! without the ground truth.
 
 use super::{sample_id, scene_dirs, Listing, Sample};
 use anyhow::{bail, Context, Result};
@@ -18,15 +19,20 @@ pub fn split_factor(split: &str) -> Result<u32> {
 
 /// Finds the folder holding the scenes and its split. ROOT may be MiddEval3
 /// (with trainingF/H/Q inside) or a folder of scenes itself.
-fn resolve(root: &Path, split: Option<&str>) -> Result<(PathBuf, u32)> {
+fn resolve(root: &Path, split: Option<&str>) -> Result<(PathBuf, u32, bool)> {
     if let Some(s) = split {
-        let factor = split_factor(s)?;
-        let dir = root.join(format!("training{}", s.to_ascii_uppercase()));
-        return Ok((if dir.is_dir() { dir } else { root.to_path_buf() }, factor));
+        // F, H, Q (training) or the folder's own name: trainingH, testQ, ...
+        let (set, letter) = match s.strip_prefix("training").or_else(|| s.strip_prefix("test")) {
+            Some(l) => (if s.starts_with("test") { "test" } else { "training" }, l),
+            None => ("training", s),
+        };
+        let factor = split_factor(letter)?;
+        let dir = root.join(format!("{set}{}", letter.to_ascii_uppercase()));
+        return Ok((if dir.is_dir() { dir } else { root.to_path_buf() }, factor, set == "test"));
     }
     let present: Vec<&str> = ["F", "H", "Q"].into_iter().filter(|s| root.join(format!("training{s}")).is_dir()).collect();
     match present.as_slice() {
-        [one] => Ok((root.join(format!("training{one}")), split_factor(one)?)),
+        [one] => Ok((root.join(format!("training{one}")), split_factor(one)?, false)),
         [] => {
             // A folder named trainingX / testX says its own split.
             let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
@@ -34,14 +40,14 @@ fn resolve(root: &Path, split: Option<&str>) -> Result<(PathBuf, u32)> {
                 Some(c) if name.starts_with("training") || name.starts_with("test") => split_factor(&c.to_string()).unwrap_or(1),
                 _ => 1,
             };
-            Ok((root.to_path_buf(), factor))
+            Ok((root.to_path_buf(), factor, name.starts_with("test")))
         }
         many => bail!("{}: holds several splits ({}); choose one with --split", root.display(), many.join(", ")),
     }
 }
 
 pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
-    let (dir, factor) = resolve(root, split)?;
+    let (dir, factor, test) = resolve(root, split)?;
     let scenes = scene_dirs(&dir, "im0.png");
     if scenes.is_empty() {
         bail!("{}: not a Middlebury folder (expected trainingF|H|Q/<Scene>/im0.png)", root.display());
@@ -53,8 +59,9 @@ pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
             Sample {
                 id: sample_id(root, &left),
                 right: scene.join("im1.png"),
-                gt: Some(scene.join("disp0GT.pfm")),
-                mask_noc: Some(scene.join("mask0nocc.png")),
+                // The test splits have no ground truth.
+                gt: (!test).then(|| scene.join("disp0GT.pfm")),
+                mask_noc: (!test).then(|| scene.join("mask0nocc.png")),
                 calib: Some(scene.join("calib.txt")),
                 left,
                 ..Default::default()
@@ -66,7 +73,8 @@ pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
         4 => "Q",
         _ => "F",
     };
-    Ok(Listing { samples, split_factor: factor, notes: vec![format!("split {letter}")] })
+    let set = if test { "test" } else { "training" };
+    Ok(Listing { samples, split_factor: factor, notes: vec![format!("split {set}{letter}")] })
 }
 
 /// calib.txt as key = value pairs. Spacing around '=' varies between

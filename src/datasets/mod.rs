@@ -87,7 +87,8 @@ impl Sample {
 #[derive(Clone, Debug, Default)]
 pub struct DatasetSpec {
     pub root: PathBuf,
-    /// Middlebury resolution: F, H or Q.
+    /// Which part: Middlebury F, H, Q (training) or testF/testH/testQ; KITTI training or
+    /// testing; ETH3D training or test. None: training (Middlebury: the only one present).
     pub split: Option<String>,
     /// Scene Flow: "full" or "raft400"; None = the protocol's default.
     pub subset: Option<String>,
@@ -117,10 +118,10 @@ pub fn list(kind: DatasetKind, spec: &DatasetSpec, protocol: &str) -> Result<Lis
         bail!("{}: dataset root not found (or not a folder)", spec.root.display());
     }
     let listing = match kind {
-        DatasetKind::Kitti2015 => kitti::list(&spec.root, kitti::Edition::K2015)?,
-        DatasetKind::Kitti2012 => kitti::list(&spec.root, kitti::Edition::K2012)?,
+        DatasetKind::Kitti2015 => kitti::list(&spec.root, kitti::Edition::K2015, spec.split.as_deref())?,
+        DatasetKind::Kitti2012 => kitti::list(&spec.root, kitti::Edition::K2012, spec.split.as_deref())?,
         DatasetKind::Middlebury => middlebury::list(&spec.root, spec.split.as_deref())?,
-        DatasetKind::Eth3d => eth3d::list(&spec.root)?,
+        DatasetKind::Eth3d => eth3d::list(&spec.root, spec.split.as_deref())?,
         DatasetKind::SceneFlow => sceneflow::list(&spec.root, spec, protocol)?,
         DatasetKind::Folder => folder::list(spec)?,
     };
