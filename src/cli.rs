@@ -2,6 +2,8 @@
 
 use crate::datasets::{DatasetKind, DatasetSpec};
 use crate::eval::{self, EvalJob};
+use crate::io::DispFormat;
+use crate::metrics::ProtocolName;
 use crate::{info, report};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -105,8 +107,8 @@ pub struct EngineArgs {
     #[arg(long, value_name = "D")]
     pub max_disp: Option<usize>,
     /// cpu, or cuda (builds with the `cuda` feature).
-    #[arg(long, default_value = "cpu", value_name = "DEVICE")]
-    pub device: String,
+    #[arg(long, value_enum, default_value_t = DeviceName::Cpu, value_name = "DEVICE")]
+    pub device: DeviceName,
     /// Skip both StereoDiTs: the matcher's priors only (ablation).
     #[arg(long)]
     pub no_dit: bool,
@@ -135,10 +137,10 @@ pub struct InferArgs {
     /// Output folder; for one pair also a file name whose extension picks the format.
     #[arg(short, long, value_name = "PATH")]
     pub output: Option<PathBuf>,
-    /// Comma-separated formats: pfm, exr, png16, npy, color, and with a calibration
-    /// depth-pfm, depth-exr, depth-npy (metres) and ply (coloured point cloud).
-    #[arg(long, value_name = "LIST")]
-    pub format: Option<String>,
+    /// Comma-separated formats; depth-pfm, depth-exr, depth-npy (metres) and ply (coloured
+    /// point cloud) need a calibration.
+    #[arg(long, value_name = "LIST", value_delimiter = ',')]
+    pub format: Option<Vec<DispFormat>>,
     /// Camera for depth and ply: Middlebury calib.txt, KITTI calib_cam_to_cam.txt (or
     /// 2012 calib/*.txt), or a file with K (9 numbers) on line 1 and the baseline in metres
     /// on line 2. Middlebury and KITTI datasets find their own.
@@ -156,14 +158,14 @@ pub struct InferArgs {
     /// their standard deviation as <id>.std.<ext> for each disparity format.
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub samples: usize,
-    /// How samples combine: mean or median.
-    #[arg(long, default_value = "mean", value_name = "HOW")]
-    pub reduce: String,
+    /// How samples combine.
+    #[arg(long, value_enum, default_value_t = crate::samples::Reduce::Mean, value_name = "HOW")]
+    pub reduce: crate::samples::Reduce,
     /// Write the layout a benchmark server takes: kitti2015, kitti2012 (disp_0/ and
     /// submission.zip), middlebury (<split>/<scene>/disp0METHOD.pfm, timeMETHOD.txt) or
     /// eth3d (low_res_two_view/<scene>.pfm, <scene>.txt); with --dataset and its test split.
     #[arg(long, value_name = "NAME")]
-    pub submission: Option<String>,
+    pub submission: Option<crate::submission::Submission>,
     /// The method name in Middlebury's file names.
     #[arg(long, value_name = "NAME")]
     pub method: Option<String>,
@@ -189,16 +191,29 @@ pub struct InferArgs {
     pub vmax: Option<f32>,
 }
 
-fn parse_device(name: &str) -> Result<candle_core::Device> {
+/// `--device` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DeviceName {
+    Cpu,
+    Cuda,
+}
+
+/// `--dtype` values of `convert`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum StoredDType {
+    F32,
+    F16,
+}
+
+fn parse_device(name: DeviceName) -> Result<candle_core::Device> {
     match name {
-        "cpu" => Ok(candle_core::Device::Cpu),
-        "cuda" => {
+        DeviceName::Cpu => Ok(candle_core::Device::Cpu),
+        DeviceName::Cuda => {
             if !cfg!(feature = "cuda") {
                 bail!("--device cuda: this build has no CUDA support (rebuild with `cargo build --release --features cuda`)");
             }
             candle_core::Device::new_cuda(0).map_err(|e| anyhow::anyhow!("--device cuda: {e}"))
         }
-        other => bail!("--device {other:?}: expected cpu or cuda"),
     }
 }
 
@@ -222,7 +237,7 @@ fn engine_spec(args: &EngineArgs) -> Result<crate::infer::EngineSpec> {
     Ok(EngineSpec {
         // Without --weights, the shipped default model built into the binary.
         weights: args.weights.clone().map_or(WeightsSource::BuiltIn, WeightsSource::File),
-        device: parse_device(&args.device)?,
+        device: parse_device(args.device)?,
         noise: args.noise.clone().map_or(NoiseSource::Seed(args.seed), NoiseSource::File),
         max_disp: args.max_disp,
         iters: args.iters.as_deref().map(parse_iters).transpose()?,
@@ -241,8 +256,8 @@ fn run_infer(args: &InferArgs, quiet: bool) -> Result<()> {
         ([], true) => {
             if let Some(list) = &args.list {
                 PairSource::List(list.clone())
-            } else if let Some(name) = &args.data.dataset {
-                PairSource::Dataset(DatasetKind::parse(name)?, args.data.spec())
+            } else if let Some(kind) = args.data.dataset {
+                PairSource::Dataset(kind, args.data.spec())
             } else {
                 if args.data.right.is_none() {
                     bail!("--left needs --right");
@@ -257,7 +272,12 @@ fn run_infer(args: &InferArgs, quiet: bool) -> Result<()> {
     let job = InferJob {
         source,
         output: args.output.clone(),
-        formats: args.format.as_deref().map(crate::io::disparity::parse_format_list).transpose()?,
+        formats: args.format.as_ref().map(|fs| fs.iter().fold(Vec::new(), |mut acc, &f| {
+            if !acc.contains(&f) {
+                acc.push(f); // a format asked twice is written once
+            }
+            acc
+        })),
         engine: engine_spec(&args.engine)?,
         skip_existing: args.skip_existing,
         shard: args.shard.as_deref().map(parse_shard).transpose()?,
@@ -270,8 +290,8 @@ fn run_infer(args: &InferArgs, quiet: bool) -> Result<()> {
             0 => bail!("--samples 0: at least one sample is needed"),
             n => n,
         },
-        reduce: crate::samples::Reduce::parse(&args.reduce)?,
-        submission: args.submission.as_deref().map(crate::submission::Submission::parse).transpose()?,
+        reduce: args.reduce,
+        submission: args.submission,
         method: args.method.clone(),
         progress: !quiet,
     };
@@ -322,15 +342,15 @@ pub struct ConvertArgs {
     #[arg(long, value_name = "FILE")]
     pub map: Option<PathBuf>,
     /// Stored float type.
-    #[arg(long, default_value = "f32", value_name = "f32|f16")]
-    pub dtype: String,
+    #[arg(long, value_enum, default_value_t = StoredDType::F32, value_name = "f32|f16")]
+    pub dtype: StoredDType,
 }
 
 #[derive(Args, Debug, Clone, Default)]
 pub struct DatasetArgs {
-    /// Dataset layout: kitti2015, kitti2012, middlebury, eth3d, sceneflow or folder.
+    /// Dataset layout.
     #[arg(long, value_name = "NAME")]
-    pub dataset: Option<String>,
+    pub dataset: Option<DatasetKind>,
     /// Dataset root folder (sample ids are relative to it).
     #[arg(long, value_name = "DIR")]
     pub root: Option<PathBuf>,
@@ -387,8 +407,8 @@ pub struct EvalArgs {
     #[arg(long, value_name = "DIR")]
     pub save_dir: Option<PathBuf>,
     /// official (the benchmark's own evaluator), or a paper's script: igev, raft, defom.
-    #[arg(long, default_value = "official", value_name = "NAME")]
-    pub protocol: String,
+    #[arg(long, value_enum, default_value_t = ProtocolName::Official, value_name = "NAME")]
+    pub protocol: ProtocolName,
     /// Comma-separated bad-N thresholds, replacing the protocol's.
     #[arg(long, value_name = "LIST")]
     pub thresholds: Option<String>,
@@ -472,7 +492,7 @@ fn run_eval(args: &EvalArgs, quiet: bool) -> Result<()> {
         let result = crate::merge::merge(&args.merge)?;
         return finish_eval(&result, args, &args.merge, quiet);
     }
-    let kind = DatasetKind::parse(args.data.dataset.as_deref().context("--dataset is required")?)?;
+    let kind = args.data.dataset.context("--dataset is required")?;
     if kind != DatasetKind::Folder && args.data.root.is_none() {
         bail!("--root is required for --dataset {}", kind.name());
     }
@@ -482,27 +502,20 @@ fn run_eval(args: &EvalArgs, quiet: bool) -> Result<()> {
     if args.save_dir.is_some() && args.pred_dir.is_some() {
         bail!("--save-dir keeps the model's predictions: it needs a model run, not --pred-dir");
     }
-    let engine = match &args.pred_dir {
-        None => Some(engine_spec(&args.engine)?.load()?),
+    let model = match &args.pred_dir {
+        None => Some(eval::ModelRun {
+            engine: engine_spec(&args.engine)?,
+            max_memory: args.engine.max_memory.as_deref().map(crate::memory::parse_size).transpose()?,
+        }),
         Some(_) => None,
-    };
-    let budget = crate::memory::Budget::new(args.engine.max_memory.as_deref().map(crate::memory::parse_size).transpose()?)?;
-    if let Some(dir) = &args.save_dir {
-        crate::infer::prepare_output_dir(dir)?;
-    }
-    let predict = |s: &crate::datasets::Sample| -> Result<crate::io::DisparityMap> {
-        let engine = engine.as_ref().context("no model loaded")?;
-        budget.check(engine, crate::io::image_file::image_size(&s.left)?, &s.left)?;
-        let (l, r) = crate::io::read_pair(&s.left, &s.right)?;
-        engine.predict(&l, &r, &mut crate::infer::StageTimes::default())
     };
     let job = EvalJob {
         kind,
         spec: args.data.spec(),
-        protocol_name: args.protocol.clone(),
+        protocol: args.protocol,
         thresholds: args.thresholds.as_deref().map(parse_thresholds).transpose()?,
         pred_dir: args.pred_dir.clone().unwrap_or_default(),
-        predictor: if engine.is_some() { Some(&predict) } else { None },
+        model,
         save_dir: args.save_dir.clone(),
         skip_missing: args.skip_missing,
         shard: args.shard.as_deref().map(parse_shard).transpose()?,
@@ -532,10 +545,9 @@ fn finish_eval(result: &eval::Report, args: &EvalArgs, inputs: &[PathBuf], quiet
 fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {
     let spec = crate::manifest::Spec::shipped(&args.config)?;
     let mapping = args.map.as_deref().map(crate::convert::Mapping::read).transpose()?.unwrap_or_default();
-    let dtype = match args.dtype.as_str() {
-        "f32" => candle_core::DType::F32,
-        "f16" => candle_core::DType::F16,
-        other => bail!("--dtype {other:?}: expected f32 or f16"),
+    let dtype = match args.dtype {
+        StoredDType::F32 => candle_core::DType::F32,
+        StoredDType::F16 => candle_core::DType::F16,
     };
     let done = crate::convert::convert(&args.checkpoint, &args.output, &spec, &mapping, dtype)?;
     if !quiet {
@@ -543,7 +555,10 @@ fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {
             "{}: {} tensors stored as {} ({:.2} MB), config {}\n{}",
             args.output.display(),
             done.stored,
-            args.dtype,
+            match args.dtype {
+                StoredDType::F32 => "f32",
+                StoredDType::F16 => "f16",
+            },
             done.bytes as f64 / 1e6,
             spec.name,
             done.check.report(20)
@@ -569,7 +584,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => run_eval(a, cli.quiet),
         Command::Infer(a) => run_infer(a, cli.quiet),
         Command::Convert(a) => run_convert(a, cli.quiet),
-        Command::Info(a) => stdout(&info::describe(&a.path, &a.data.dataset, &a.data.spec())?),
+        Command::Info(a) => stdout(&info::describe(&a.path, a.data.dataset, &a.data.spec())?),
     }
 }
 

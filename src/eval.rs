@@ -3,7 +3,7 @@
 use crate::datasets::{self, middlebury::Calib, DatasetKind, DatasetSpec, Sample};
 use crate::error_map::{self, Rgb};
 use crate::io::{self, image_file::image_size, DisparityMap};
-use crate::metrics::{self, kitti, middlebury as mb, uncertainty, Accum, InvalidPolicy, MetricSet, PixelRule, Pooling, Prepared, Protocol, Region};
+use crate::metrics::{self, kitti, middlebury as mb, uncertainty, ProtocolName, Accum, InvalidPolicy, MetricSet, PixelRule, Pooling, Prepared, Protocol, Region};
 use crate::metrics::protocol::Validity;
 use crate::outputs::{self, OutputPlan};
 use anyhow::{bail, Context, Result};
@@ -315,20 +315,25 @@ pub fn summarize(images: &[ImageScore], region: Region, protocol: &Protocol) -> 
     Some(template.iter().filter_map(|(k, _)| pick(k).map(|v| (k.clone(), v))).collect())
 }
 
-/// Makes the prediction of a sample (the model, in `eval --weights`).
-pub type Predictor<'a> = &'a (dyn Fn(&Sample) -> Result<DisparityMap> + Sync);
+/// The model `eval` runs on every sample when there are no stored predictions.
+#[derive(Clone, Debug)]
+pub struct ModelRun {
+    pub engine: crate::infer::EngineSpec,
+    /// Memory a pair may use, in bytes (None: what the machine has available).
+    pub max_memory: Option<u64>,
+}
 
 /// Everything `eval` needs besides the dataset listing.
-pub struct EvalJob<'a> {
+pub struct EvalJob {
     pub kind: DatasetKind,
     pub spec: DatasetSpec,
-    pub protocol_name: String,
+    pub protocol: ProtocolName,
     pub thresholds: Option<Vec<f32>>,
-    /// Stored predictions, used when there is no `predictor`.
+    /// Stored predictions, used when there is no `model`.
     pub pred_dir: PathBuf,
     /// Runs a model per sample instead of reading `pred_dir`.
-    pub predictor: Option<Predictor<'a>>,
-    /// With a predictor: where to keep its predictions (PFM, by sample id).
+    pub model: Option<ModelRun>,
+    /// With a model: where to keep its predictions (PFM, by sample id).
     pub save_dir: Option<PathBuf>,
     pub skip_missing: bool,
     /// (index, count): score only samples with position % count == index.
@@ -342,7 +347,7 @@ pub struct EvalJob<'a> {
     pub progress: bool,
 }
 
-impl EvalJob<'_> {
+impl EvalJob {
     /// The folder the pictures are written to, if any are wanted.
     pub fn maps_dir(&self) -> Option<PathBuf> {
         self.error_maps.clone().or_else(|| self.report_dir.as_ref().map(|d| d.join("maps")))
@@ -399,12 +404,12 @@ pub fn write_outputs(report: &Report, json: Option<&Path>, csv: Option<&Path>, r
 pub fn run(job: &EvalJob) -> Result<Report> {
     // The listing needs the protocol's name only (subset defaults); the
     // protocol itself needs the split the listing found.
-    let listing = datasets::list(job.kind, &job.spec, &job.protocol_name)?;
-    let mut protocol = Protocol::new(job.kind, &job.protocol_name, listing.split_factor)?;
+    let listing = datasets::list(job.kind, &job.spec, job.protocol)?;
+    let mut protocol = Protocol::new(job.kind, job.protocol, listing.split_factor)?;
     if let Some(t) = &job.thresholds {
         protocol = protocol.with_thresholds(t.clone());
     }
-    if job.predictor.is_none() && !job.pred_dir.is_dir() {
+    if job.model.is_none() && !job.pred_dir.is_dir() {
         bail!("{}: prediction folder not found", job.pred_dir.display());
     }
     if let Some(s) = listing.samples.iter().find(|s| s.gt.is_none()) {
@@ -439,7 +444,7 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     for p in &job.result_files {
         plan.output(p)?;
     }
-    if let (Some(_), Some(dir)) = (job.predictor, &job.save_dir) {
+    if let (Some(_), Some(dir)) = (&job.model, &job.save_dir) {
         for (_, s) in &present {
             plan.output(&outputs::output_path(dir, &s.id, ".pfm")?)?;
         }
@@ -459,12 +464,23 @@ pub fn run(job: &EvalJob) -> Result<Report> {
         }
     }
     plan.check()?;
-    crate::interrupt::counting(if job.predictor.is_some() { "prediction(s)" } else { "result file(s)" });
-    let bar = crate::progress::bar(present.len() as u64, if job.predictor.is_some() { "inferring" } else { "scoring" }, job.progress);
+    // The model loads once the run is known to be well formed.
+    let engine = job.model.as_ref().map(|m| m.engine.load()).transpose()?;
+    let budget = crate::memory::Budget::new(job.model.as_ref().and_then(|m| m.max_memory))?;
+    if let (Some(_), Some(dir)) = (&engine, &job.save_dir) {
+        crate::infer::prepare_output_dir(dir)?;
+    }
+    let predict = |s: &Sample, engine: &crate::infer::Engine| -> Result<DisparityMap> {
+        budget.check(engine, image_size(&s.left)?, &s.left)?;
+        let (l, r) = io::read_pair(&s.left, &s.right)?;
+        engine.predict(&l, &r, &mut crate::infer::StageTimes::default())
+    };
+    crate::interrupt::counting(if engine.is_some() { "prediction(s)" } else { "result file(s)" });
+    let bar = crate::progress::bar(present.len() as u64, if engine.is_some() { "inferring" } else { "scoring" }, job.progress);
     let one = |index: usize, s: &Sample| -> Result<ImageScore> {
-        let (map, path) = match job.predictor {
-            Some(predict) => {
-                let map = predict(s)?;
+        let (map, path) = match &engine {
+            Some(engine) => {
+                let map = predict(s, engine)?;
                 let path = match &job.save_dir {
                     Some(dir) => {
                         let p = outputs::output_path(dir, &s.id, ".pfm")?;
@@ -496,7 +512,7 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     };
     // Stored predictions stream through all cores; a model already uses them
     // all per sample, so samples then go one at a time (bounded memory).
-    let results: Vec<(usize, String, Result<ImageScore>)> = if job.predictor.is_some() {
+    let results: Vec<(usize, String, Result<ImageScore>)> = if engine.is_some() {
         present.iter().map(|(i, s)| (*i, s.id.clone(), one(*i, s))).collect()
     } else {
         present.par_iter().map(|(i, s)| (*i, s.id.clone(), one(*i, s))).collect()

@@ -65,7 +65,7 @@ pub fn pairs_from_dataset(kind: DatasetKind, spec: &DatasetSpec) -> Result<Vec<P
         }
         folder::list(&spec)?.samples
     } else {
-        datasets::list(kind, spec, "official")?.samples
+        datasets::list(kind, spec, crate::metrics::ProtocolName::Official)?.samples
     };
     Ok(samples.into_iter().map(|s| Pair { id: s.id, left: s.left, right: s.right, calib: s.calib }).collect())
 }

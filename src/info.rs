@@ -60,7 +60,7 @@ fn describe_dataset(path: &Path, kind: Option<DatasetKind>, spec: &DatasetSpec) 
     };
     let mut last_err = None;
     for k in kinds {
-        match datasets::list(k, &spec, "official") {
+        match datasets::list(k, &spec, crate::metrics::ProtocolName::Official) {
             Ok(listing) => {
                 let missing = listing.samples.iter().filter(|s| s.first_missing_file().is_some()).count();
                 let mut out = format!("{}: {} dataset, {} samples\n", path.display(), k.name(), listing.samples.len());
@@ -88,10 +88,9 @@ fn describe_image(path: &Path) -> Result<String> {
     Ok(format!("{}: image {}x{}, {:?}\n", path.display(), img.width(), img.height(), img.color()))
 }
 
-pub fn describe(path: &Path, dataset: &Option<String>, spec: &DatasetSpec) -> Result<String> {
+pub fn describe(path: &Path, dataset: Option<DatasetKind>, spec: &DatasetSpec) -> Result<String> {
     if path.is_dir() {
-        let kind = dataset.as_deref().map(DatasetKind::parse).transpose()?;
-        return describe_dataset(path, kind, spec);
+        return describe_dataset(path, dataset, spec);
     }
     if !path.exists() {
         bail!("{}: file not found", path.display());

@@ -14,7 +14,7 @@
 
 use crate::datasets::DatasetKind;
 use crate::eval::{self, ImageScore, Pictures, RegionScore, Report, Skipped};
-use crate::metrics::{Accum, MetricSet, Protocol, Region};
+use crate::metrics::{Accum, MetricSet, Protocol, ProtocolName, Region};
 use anyhow::{bail, Context, Result};
 use serde_json::{json, Map, Value};
 use std::path::{Path, PathBuf};
@@ -162,7 +162,8 @@ fn read_part(path: &Path) -> Result<Part> {
         .map(|t| as_f64(t, "protocol.thresholds", path).map(|t| t as f32))
         .collect::<Result<Vec<f32>>>()?;
     let split_factor = as_u64(field(m, "split_factor", path)?, "merge.split_factor", path)? as u32;
-    let protocol = Protocol::new(dataset, name, split_factor)
+    let which = ProtocolName::parse(name).with_context(|| format!("{}: protocol", path.display()))?;
+    let protocol = Protocol::new(dataset, which, split_factor)
         .with_context(|| format!("{}: protocol", path.display()))?
         .with_thresholds(thresholds);
     if let Some(key) = first_difference(&protocol.describe(), &protocol_json) {

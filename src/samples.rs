@@ -2,24 +2,13 @@
 //! mean or median is the disparity, their spread the uncertainty.
 
 use crate::io::DisparityMap;
-use anyhow::{bail, Result};
 
 /// How samples combine into the disparity written.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Reduce {
     #[default]
     Mean,
     Median,
-}
-
-impl Reduce {
-    pub fn parse(s: &str) -> Result<Reduce> {
-        match s {
-            "mean" => Ok(Reduce::Mean),
-            "median" => Ok(Reduce::Median),
-            other => bail!("--reduce {other:?}: expected mean or median"),
-        }
-    }
 }
 
 /// The reduced disparity and the per-pixel standard deviation (population: divided

@@ -17,11 +17,14 @@ use anyhow::{bail, Context, Result};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Submission {
+    #[value(name = "kitti2015")]
     Kitti2015,
+    #[value(name = "kitti2012")]
     Kitti2012,
     Middlebury,
+    #[value(name = "eth3d")]
     Eth3d,
 }
 
@@ -29,16 +32,6 @@ pub enum Submission {
 pub const KITTI_ZIP: &str = "submission.zip";
 
 impl Submission {
-    pub fn parse(s: &str) -> Result<Submission> {
-        Ok(match s {
-            "kitti2015" => Submission::Kitti2015,
-            "kitti2012" => Submission::Kitti2012,
-            "middlebury" => Submission::Middlebury,
-            "eth3d" => Submission::Eth3d,
-            other => bail!("--submission {other:?}: expected kitti2015, kitti2012, middlebury or eth3d"),
-        })
-    }
-
     pub fn name(self) -> &'static str {
         match self {
             Submission::Kitti2015 => "kitti2015",

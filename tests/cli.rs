@@ -157,11 +157,20 @@ fn prediction_of_wrong_size() {
 
 #[test]
 fn bad_arguments() {
+    // Names are clap value enums: a usage error (exit 2) that lists the accepted values.
     let out = stereoflow(&["eval", "--dataset", "nope", "--root", ".", "--pred-dir", "."]);
-    assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown dataset"));
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("invalid value 'nope'") && err.contains("kitti2015") && err.contains("sceneflow"), "{err}");
     let out = stereoflow(&["eval", "--dataset", "kitti2015", "--root", ".", "--pred-dir", ".", "--protocol", "xyz"]);
-    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("igev"));
+    let out = stereoflow(&["infer", "a.png", "b.png", "--format", "pfm,tiff"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("depth-pfm"));
+    // Aliases still work.
+    let out = stereoflow(&["info", ".", "--dataset", "kitti"]);
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("invalid value"));
     let out = stereoflow(&["eval", "--dataset", "kitti2015", "--root", ".", "--pred-dir", ".", "--shard", "3/2"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--shard"));
     // clap's own usage errors exit with 2.

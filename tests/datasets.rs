@@ -8,16 +8,16 @@ use stereoflow::datasets::{self, DatasetKind, DatasetSpec};
 use stereoflow::numpy_rng;
 use stereoflow::eval::{self, EvalJob};
 use stereoflow::io::DisparityMap;
-use stereoflow::metrics::{Protocol, Region};
+use stereoflow::metrics::{Protocol, ProtocolName, Region};
 
-fn job(kind: DatasetKind, root: &Path, pred: &Path, protocol: &str) -> EvalJob<'static> {
+fn job(kind: DatasetKind, root: &Path, pred: &Path, protocol: &str) -> EvalJob {
     EvalJob {
         kind,
         spec: DatasetSpec { root: root.to_path_buf(), ..Default::default() },
-        protocol_name: protocol.into(),
+        protocol: ProtocolName::parse(protocol).unwrap(),
         thresholds: None,
         pred_dir: pred.to_path_buf(),
-        predictor: None,
+        model: None,
         save_dir: None,
         skip_missing: false,
         shard: None,
@@ -189,7 +189,7 @@ fn kitti2012_official_empty_frame_scores_zero_est() {
     let frame0 = r.images[0].regions.iter().find(|g| g.region == Region::Noc).unwrap().metrics.as_ref().unwrap();
     assert_eq!(metric(frame0, "bad_3.0_est"), 0.0);
     // KITTI 2015's devkit pools pixels: an empty frame adds nothing there.
-    let p = Protocol::new(DatasetKind::Kitti2015, "official", 1).unwrap();
+    let p = Protocol::new(DatasetKind::Kitti2015, ProtocolName::Official, 1).unwrap();
     assert!(!p.empty_est_scores_zero);
 }
 
@@ -276,7 +276,7 @@ fn sceneflow_layout_and_subset() {
             }
         }
     }
-    let listing = datasets::list(DatasetKind::SceneFlow, &DatasetSpec { root: root.clone(), ..Default::default() }, "igev").unwrap();
+    let listing = datasets::list(DatasetKind::SceneFlow, &DatasetSpec { root: root.clone(), ..Default::default() }, ProtocolName::Igev).unwrap();
     assert_eq!(listing.samples.len(), 8);
     assert_eq!(listing.samples[0].id, "frames_finalpass/TEST/A/0000/left/0006");
     assert!(listing.samples[0].gt.as_ref().unwrap().ends_with("disparity/TEST/A/0000/left/0006.pfm"));

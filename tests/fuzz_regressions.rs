@@ -103,7 +103,7 @@ fn entry(target: &str, data: &[u8], dir: &Path) {
         "kitti_png" => {
             let p = input();
             let _ = stereoflow::io::read_disparity(&p);
-            let _ = stereoflow::info::describe(&p, &None, &spec);
+            let _ = stereoflow::info::describe(&p, None, &spec);
         }
         "safetensors" => {
             if let Ok(h) = stereoflow::manifest::safetensors_header_of_buffer(data, "input.safetensors") {
@@ -111,7 +111,7 @@ fn entry(target: &str, data: &[u8], dir: &Path) {
             }
             let p = input();
             let _ = stereoflow::manifest::check_weights_file(&p);
-            let _ = stereoflow::info::describe(&p, &None, &spec);
+            let _ = stereoflow::info::describe(&p, None, &spec);
             let _ = stereoflow::convert::read_checkpoint(&p);
         }
         "pth" => {
@@ -127,7 +127,7 @@ fn entry(target: &str, data: &[u8], dir: &Path) {
                 }
             }
             let pred = DisparityMap::new(4, 4, (0..16).map(|i| i as f32 * 0.9 - 1.0).collect());
-            let protocol = Protocol::new(DatasetKind::Middlebury, "official", 1).unwrap();
+            let protocol = Protocol::new(DatasetKind::Middlebury, stereoflow::metrics::ProtocolName::Official, 1).unwrap();
             let _ = stereoflow::eval::score_sample(&sample, pred.clone(), &dir.join("pred.pfm"), &protocol, true, Some((pred, &dir.join("pred.std.pfm"))));
         }
         "list" => {

@@ -140,7 +140,10 @@ fn every_format_writes_and_reads_back_through_dispatch() {
     let dir = tempfile::tempdir().unwrap();
     // Multiples of 1/256 and no valid zero, so KITTI PNG is lossless too.
     let m = map_from_fn(9, 4, |x, y| (x + y + 1) as f32 * 0.5);
-    for f in DispFormat::ALL {
+    // A point cloud is no map: depth::write_ply writes it (tests/depth.rs).
+    let maps: Vec<DispFormat> = DispFormat::ALL.into_iter().filter(|&f| f != DispFormat::Ply).collect();
+    assert!(io::write_disparity(&dir.path().join("x.ply"), &m, DispFormat::Ply, ColorRange::default()).is_err());
+    for &f in &maps {
         let p = dir.path().join(format!("out{}", f.suffix()));
         io::write_disparity(&p, &m, f, ColorRange::default()).unwrap();
         if f == DispFormat::Color {
@@ -154,7 +157,7 @@ fn every_format_writes_and_reads_back_through_dispatch() {
     }
     // Nothing but the outputs is left in the folder (no temporary files).
     let names: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
-    assert_eq!(names.len(), DispFormat::ALL.len(), "{names:?}");
+    assert_eq!(names.len(), maps.len(), "{names:?}");
 }
 
 #[test]

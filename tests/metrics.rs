@@ -5,7 +5,7 @@ use common::*;
 use stereoflow::datasets::DatasetKind;
 use stereoflow::eval::{summarize, ImageScore, RegionScore};
 use stereoflow::io::DisparityMap;
-use stereoflow::metrics::{self, kitti, middlebury, quantile, D1Rule, InvalidPolicy, PixelRule, Prepared, Protocol, Region};
+use stereoflow::metrics::{self, kitti, middlebury, quantile, D1Rule, InvalidPolicy, PixelRule, Prepared, Protocol, ProtocolName, Region};
 
 fn rule(thresholds: &[f32], d1: Option<D1Rule>) -> PixelRule {
     PixelRule { thresholds: thresholds.to_vec(), labels: thresholds.to_vec(), d1, gt_max: None, keep_errors: true }
@@ -127,8 +127,8 @@ fn image(id: &str, gt: Vec<f32>, pred: Vec<f32>, p: &Protocol) -> ImageScore {
 fn pixel_pooling_versus_image_mean() {
     // Image A: one pixel, error 10. Image B: three pixels, error 0.
     // Image C: ground truth all >= 192 (filtered out by the papers' protocol).
-    let folder_official = Protocol::new(DatasetKind::Folder, "official", 1).unwrap();
-    let folder_paper = Protocol::new(DatasetKind::Folder, "igev", 1).unwrap();
+    let folder_official = Protocol::new(DatasetKind::Folder, ProtocolName::Official, 1).unwrap();
+    let folder_paper = Protocol::new(DatasetKind::Folder, ProtocolName::Igev, 1).unwrap();
     for (p, epe, bad) in [(&folder_official, 2.5, 25.0), (&folder_paper, 5.0, 50.0)] {
         let images = vec![
             image("a", vec![20.0], vec![30.0], p),
@@ -151,7 +151,7 @@ fn pixel_pooling_versus_image_mean() {
 #[test]
 fn papers_pool_d1_over_pixels_but_epe_over_images() {
     // RAFT-Stereo's KITTI script: EPE per image then averaged; D1 concatenated.
-    let p = Protocol::new(DatasetKind::Kitti2015, "raft", 1).unwrap();
+    let p = Protocol::new(DatasetKind::Kitti2015, ProtocolName::Raft, 1).unwrap();
     let images = vec![image("a", vec![20.0], vec![30.0], &p), image("b", vec![5.0, 5.0, 5.0], vec![5.0, 5.0, 5.0], &p)];
     let s = summarize(&images, Region::All, &p).unwrap();
     assert_close(metric(&s, "epe"), 5.0, 1e-12, "epe image mean");
@@ -160,19 +160,19 @@ fn papers_pool_d1_over_pixels_but_epe_over_images() {
 
 #[test]
 fn protocol_descriptions_say_what_they_do() {
-    for kind in DatasetKind::NAMES {
-        let kind = DatasetKind::parse(kind).unwrap();
-        for name in stereoflow::metrics::protocol::PROTOCOL_NAMES {
+    use clap::ValueEnum;
+    for &kind in DatasetKind::value_variants() {
+        for &name in ProtocolName::value_variants() {
             let p = Protocol::new(kind, name, 1).unwrap();
             let d = p.describe();
             for key in ["masks", "disparity_filter", "pooling", "thresholds", "resolution_rule"] {
-                assert!(d.get(key).is_some(), "{kind:?}/{name} lacks {key}");
+                assert!(d.get(key).is_some(), "{kind:?}/{name:?} lacks {key}");
             }
         }
     }
-    assert!(Protocol::new(DatasetKind::Folder, "nonsense", 1).is_err());
+    assert!(ProtocolName::parse("nonsense").is_err());
     // Middlebury official at Q compares 2.0 at 0.5.
-    let q = Protocol::new(DatasetKind::Middlebury, "official", 4).unwrap();
+    let q = Protocol::new(DatasetKind::Middlebury, ProtocolName::Official, 4).unwrap();
     let r = q.pixel_rule();
     assert_eq!(r.labels, vec![0.5, 1.0, 2.0, 4.0]);
     assert_eq!(r.thresholds, vec![0.125, 0.25, 0.5, 1.0]);
@@ -204,10 +204,10 @@ fn uncertainty_beside_predictions_is_scored() {
                 gt: Some(root.join("gt.pfm").to_string_lossy().into()),
                 ..Default::default()
             },
-            protocol_name: "official".into(),
+            protocol: ProtocolName::Official,
             thresholds: None,
             pred_dir: pred.clone(),
-            predictor: None,
+            model: None,
             save_dir: None,
             skip_missing: false,
             shard: None,

@@ -10,28 +10,30 @@ pub mod sceneflow;
 use anyhow::{bail, Result};
 use std::path::{Path, PathBuf};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+/// The dataset layouts; also the command line's `--dataset` values (a new one does not
+/// compile until every match handles it).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum DatasetKind {
+    #[value(name = "kitti2015", alias = "kitti", alias = "kitti15")]
     Kitti2015,
+    #[value(name = "kitti2012", alias = "kitti12")]
     Kitti2012,
+    #[value(name = "middlebury", alias = "middeval3")]
     Middlebury,
+    #[value(name = "eth3d")]
     Eth3d,
+    #[value(name = "sceneflow", alias = "things", alias = "flyingthings3d")]
     SceneFlow,
+    #[value(name = "folder")]
     Folder,
 }
 
 impl DatasetKind {
-    pub const NAMES: [&'static str; 6] = ["kitti2015", "kitti2012", "middlebury", "eth3d", "sceneflow", "folder"];
-
+    /// By name or alias, as on the command line (e.g. from a result JSON).
     pub fn parse(s: &str) -> Result<Self> {
-        Ok(match s.to_ascii_lowercase().as_str() {
-            "kitti2015" | "kitti" | "kitti15" => Self::Kitti2015,
-            "kitti2012" | "kitti12" => Self::Kitti2012,
-            "middlebury" | "middeval3" => Self::Middlebury,
-            "eth3d" => Self::Eth3d,
-            "sceneflow" | "things" | "flyingthings3d" => Self::SceneFlow,
-            "folder" => Self::Folder,
-            other => bail!("unknown dataset {other:?} (expected one of {})", Self::NAMES.join(", ")),
+        <Self as clap::ValueEnum>::from_str(s, true).map_err(|_| {
+            let names: Vec<&str> = <Self as clap::ValueEnum>::value_variants().iter().map(|k| k.name()).collect();
+            anyhow::anyhow!("unknown dataset {s:?} (expected one of {})", names.join(", "))
         })
     }
 
@@ -113,7 +115,7 @@ pub struct Listing {
 
 /// Lists the samples of `kind` under `spec.root`. `protocol` picks defaults
 /// that differ between protocols (the Scene Flow subset).
-pub fn list(kind: DatasetKind, spec: &DatasetSpec, protocol: &str) -> Result<Listing> {
+pub fn list(kind: DatasetKind, spec: &DatasetSpec, protocol: crate::metrics::ProtocolName) -> Result<Listing> {
     if kind != DatasetKind::Folder && !spec.root.is_dir() {
         bail!("{}: dataset root not found (or not a folder)", spec.root.display());
     }

@@ -29,7 +29,7 @@ fn replace_component(path: &Path, from: &str, to: &str) -> PathBuf {
         .collect()
 }
 
-pub fn list(root: &Path, spec: &DatasetSpec, protocol: &str) -> Result<Listing> {
+pub fn list(root: &Path, spec: &DatasetSpec, protocol: crate::metrics::ProtocolName) -> Result<Listing> {
     let base = if root.join("FlyingThings3D").is_dir() { root.join("FlyingThings3D") } else { root.to_path_buf() };
     let pass = spec.pass.as_deref().unwrap_or("finalpass");
     if !matches!(pass, "finalpass" | "cleanpass") {
@@ -42,7 +42,11 @@ pub fn list(root: &Path, spec: &DatasetSpec, protocol: &str) -> Result<Listing> 
     }
     let lefts = glob_sorted(&test.join("*").join("*").join("left").join("*.png"))?;
     // RAFT-Stereo and DEFOM-Stereo evaluate a 400-image subset, IGEV the full list.
-    let default_subset = if matches!(protocol, "raft" | "defom") { "raft400" } else { "full" };
+    use crate::metrics::ProtocolName as P;
+    let default_subset = match protocol {
+        P::Raft | P::Defom => "raft400",
+        P::Official | P::Igev => "full",
+    };
     let subset = spec.subset.as_deref().unwrap_or(default_subset);
     let mut notes = vec![format!("{pass}, {} TEST images found", lefts.len())];
     let keep: Vec<usize> = match subset {

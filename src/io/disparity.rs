@@ -41,18 +41,20 @@ impl DisparityMap {
     }
 }
 
-/// Output formats, named as on the command line.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+/// Output formats, named as on the command line (`--format`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum DispFormat {
     /// Little-endian PFM, the lossless interchange format.
     Pfm,
     /// Single-channel f32 OpenEXR (channel "Y").
     Exr,
     /// KITTI uint16 PNG (value = disparity * 256, 0 = invalid).
+    #[value(name = "png16", alias = "png", alias = "kitti")]
     Png16,
     /// NumPy .npy, f32, shape (H, W).
     Npy,
     /// Turbo colour-mapped 8-bit PNG, for looking at only.
+    #[value(alias = "colour")]
     Color,
     /// Depth in metres (needs a calibration), as PFM, EXR or NPY.
     DepthPfm,
@@ -85,18 +87,11 @@ impl DispFormat {
         matches!(self, Self::DepthPfm | Self::DepthExr | Self::DepthNpy | Self::Ply)
     }
 
+    /// By name or alias, as on the command line.
     pub fn parse(s: &str) -> Result<Self> {
-        Ok(match s.trim().to_ascii_lowercase().as_str() {
-            "pfm" => Self::Pfm,
-            "exr" => Self::Exr,
-            "png16" | "png" | "kitti" => Self::Png16,
-            "npy" => Self::Npy,
-            "color" | "colour" => Self::Color,
-            "depth-pfm" => Self::DepthPfm,
-            "depth-exr" => Self::DepthExr,
-            "depth-npy" => Self::DepthNpy,
-            "ply" => Self::Ply,
-            other => bail!("unknown output format {other:?} (expected pfm, exr, png16, npy, color, depth-pfm, depth-exr, depth-npy or ply)"),
+        <Self as clap::ValueEnum>::from_str(s.trim(), true).map_err(|_| {
+            let names: Vec<&str> = Self::ALL.iter().map(|f| f.name()).collect();
+            anyhow::anyhow!("unknown output format {s:?} (expected one of {})", names.join(", "))
         })
     }
 
@@ -158,17 +153,3 @@ pub fn write_disparity(path: &Path, map: &DisparityMap, format: DispFormat, rang
     .with_context(|| format!("writing {} as {}", path.display(), format.name()))
 }
 
-/// Parses a comma-separated list of formats, rejecting duplicates.
-pub fn parse_format_list(s: &str) -> Result<Vec<DispFormat>> {
-    let mut out = Vec::new();
-    for part in s.split(',').filter(|p| !p.trim().is_empty()) {
-        let f = DispFormat::parse(part)?;
-        if !out.contains(&f) {
-            out.push(f);
-        }
-    }
-    if out.is_empty() {
-        bail!("no output format given");
-    }
-    Ok(out)
-}

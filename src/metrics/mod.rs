@@ -12,7 +12,7 @@ pub mod protocol;
 pub mod quantile;
 pub mod uncertainty;
 
-pub use protocol::{D1Rule, InvalidPolicy, Pooling, Protocol, Region};
+pub use protocol::{D1Rule, InvalidPolicy, Pooling, Protocol, ProtocolName, Region};
 
 use crate::io::DisparityMap;
 

@@ -5,7 +5,7 @@
 //! field here, and the scorer in `metrics` reads only these fields.
 
 use crate::datasets::DatasetKind;
-use anyhow::{bail, Result};
+use anyhow::Result;
 use serde_json::{json, Value};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -134,24 +134,49 @@ pub struct Protocol {
     pub resolution_rule: String,
 }
 
-pub const PROTOCOL_NAMES: [&str; 4] = ["official", "igev", "raft", "defom"];
+/// The evaluators a protocol reproduces: the benchmark's own, or a paper's script.
+/// Also the command line's `--protocol` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
+pub enum ProtocolName {
+    Official,
+    Igev,
+    Raft,
+    Defom,
+}
+
+impl ProtocolName {
+    pub fn name(self) -> &'static str {
+        match self {
+            ProtocolName::Official => "official",
+            ProtocolName::Igev => "igev",
+            ProtocolName::Raft => "raft",
+            ProtocolName::Defom => "defom",
+        }
+    }
+
+    /// By name (e.g. from a result JSON).
+    pub fn parse(s: &str) -> Result<Self> {
+        <Self as clap::ValueEnum>::from_str(s, false).map_err(|_| {
+            let names: Vec<&str> = <Self as clap::ValueEnum>::value_variants().iter().map(|p| p.name()).collect();
+            anyhow::anyhow!("unknown protocol {s:?} (expected one of {})", names.join(", "))
+        })
+    }
+}
 
 impl Protocol {
-    /// The protocol `name` for `dataset`. `split_factor` is the Middlebury
+    /// The protocol `which` for `dataset`. `split_factor` is the Middlebury
     /// resolution (1 = F, 2 = H, 4 = Q), 1 elsewhere.
-    pub fn new(dataset: DatasetKind, name: &str, split_factor: u32) -> Result<Protocol> {
+    pub fn new(dataset: DatasetKind, which: ProtocolName, split_factor: u32) -> Result<Protocol> {
         use DatasetKind as D;
         use Pooling::*;
         use Region::*;
-        if !PROTOCOL_NAMES.contains(&name) {
-            bail!("unknown protocol {name:?} (expected one of {})", PROTOCOL_NAMES.join(", "));
-        }
-        let paper = name != "official";
-        let paper_src = match name {
-            "igev" => "IGEV-Stereo evaluate_stereo.py",
-            "raft" => "RAFT-Stereo evaluate_stereo.py",
-            "defom" => "DEFOM-Stereo evaluate_stereo.py",
-            _ => "",
+        let name = which.name();
+        let paper = which != ProtocolName::Official;
+        let paper_src = match which {
+            ProtocolName::Igev => "IGEV-Stereo evaluate_stereo.py",
+            ProtocolName::Raft => "RAFT-Stereo evaluate_stereo.py",
+            ProtocolName::Defom => "DEFOM-Stereo evaluate_stereo.py",
+            ProtocolName::Official => "",
         };
         // Defaults shared by the papers' scripts: finite predictions, invalid
         // ones counted as wrong, EPE averaged per image, no resolution rule.

@@ -15,7 +15,7 @@ fn main() {
     let gt = DisparityMap::new(4, 4, (0..16).map(|i| i as f32).collect());
     stereoflow::io::pfm::write_pfm(&dir.join("disp0GT.pfm"), &gt).unwrap();
     let pred = DisparityMap::new(4, 4, (0..16).map(|i| i as f32 * 0.9 - 1.0).collect());
-    let protocol = Protocol::new(DatasetKind::Middlebury, "official", 1).unwrap();
+    let protocol = Protocol::new(DatasetKind::Middlebury, stereoflow::metrics::ProtocolName::Official, 1).unwrap();
     let sample = Sample {
         id: "fuzz".into(),
         left: dir.join("im0.png"),

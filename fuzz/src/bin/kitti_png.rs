@@ -5,6 +5,6 @@ fn main() {
     afl::fuzz!(|data: &[u8]| {
         let path = stereoflow_fuzz::write_input("input.png", data);
         let _ = stereoflow::io::read_disparity(&path);
-        let _ = stereoflow::info::describe(&path, &None, &spec);
+        let _ = stereoflow::info::describe(&path, None, &spec);
     });
 }

@@ -9,7 +9,7 @@ fn main() {
         }
         let path = stereoflow_fuzz::write_input("input.safetensors", data);
         let _ = stereoflow::manifest::check_weights_file(&path);
-        let _ = stereoflow::info::describe(&path, &None, &spec);
+        let _ = stereoflow::info::describe(&path, None, &spec);
         let _ = stereoflow::convert::read_checkpoint(&path);
     });
 }
