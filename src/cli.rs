@@ -331,16 +331,17 @@ config JSON in the file's metadata.";
 
 #[derive(Args, Debug)]
 pub struct ConvertArgs {
-    /// PyTorch checkpoint (.pth/.pt, zip format) or a .safetensors file.
-    pub checkpoint: PathBuf,
-    /// Output .safetensors file (written atomically).
-    pub output: PathBuf,
+    /// Checkpoints (.pth/.pt, zip format, or .safetensors), then the output .safetensors
+    /// file (written atomically). A later checkpoint fills only what earlier ones lack.
+    #[arg(value_name = "CHECKPOINT... OUT", num_args = 2.., required = true)]
+    pub files: Vec<PathBuf>,
     /// Config name: stereoflow-l, stereoflow-b, stereoflow-s, stereoflow-tiny, stereoflow-tiny-vit.
     #[arg(long, value_name = "NAME")]
     pub config: String,
-    /// Rename table (TOML with `drop`, `[exact]`, `[prefix]`), applied after stripping `module.`.
+    /// Rename table (TOML with `drop`, `[exact]`, `[prefix]`), applied after stripping
+    /// `module.`: once for every checkpoint, or once per checkpoint in order (`-` = none).
     #[arg(long, value_name = "FILE")]
-    pub map: Option<PathBuf>,
+    pub map: Vec<PathBuf>,
     /// Stored float type.
     #[arg(long, value_enum, default_value_t = StoredDType::F32, value_name = "f32|f16")]
     pub dtype: StoredDType,
@@ -544,16 +545,31 @@ fn finish_eval(result: &eval::Report, args: &EvalArgs, inputs: &[PathBuf], quiet
 
 fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {
     let spec = crate::manifest::Spec::shipped(&args.config)?;
-    let mapping = args.map.as_deref().map(crate::convert::Mapping::read).transpose()?.unwrap_or_default();
+    let (output, inputs) = args.files.split_last().context("give CHECKPOINT... OUT")?;
+    let read = |p: &PathBuf| -> Result<crate::convert::Mapping> {
+        if p.as_os_str() == "-" {
+            Ok(Default::default())
+        } else {
+            crate::convert::Mapping::read(p)
+        }
+    };
+    let mappings: Vec<crate::convert::Mapping> = match args.map.len() {
+        0 => vec![Default::default(); inputs.len()],
+        1 => vec![read(&args.map[0])?; inputs.len()],
+        n if n == inputs.len() => args.map.iter().map(read).collect::<Result<_>>()?,
+        n => bail!("{n} --map given for {} checkpoints: give one for all, or one per checkpoint in order (`-` for none)", inputs.len()),
+    };
+    let sources: Vec<crate::convert::Source> =
+        inputs.iter().zip(&mappings).map(|(path, mapping)| crate::convert::Source { path, mapping }).collect();
     let dtype = match args.dtype {
         StoredDType::F32 => candle_core::DType::F32,
         StoredDType::F16 => candle_core::DType::F16,
     };
-    let done = crate::convert::convert(&args.checkpoint, &args.output, &spec, &mapping, dtype)?;
+    let done = crate::convert::convert_sources(&sources, output, &spec, dtype)?;
     if !quiet {
         let mut text = format!(
             "{}: {} tensors stored as {} ({:.2} MB), config {}\n{}",
-            args.output.display(),
+            output.display(),
             done.stored,
             match args.dtype {
                 StoredDType::F32 => "f32",
@@ -563,7 +579,9 @@ fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {
             spec.name,
             done.check.report(20)
         );
-        if done.dropped_by_map > 0 {
+        if sources.len() > 1 {
+            text += &done.provenance_report();
+        } else if done.dropped_by_map > 0 {
             text += &format!("{} tensors dropped by the mapping\n", done.dropped_by_map);
         }
         stdout(&text)?;

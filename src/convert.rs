@@ -1,9 +1,15 @@
-//! `stereoflow convert`: a PyTorch checkpoint to a checked safetensors file.
+//! `stereoflow convert`: PyTorch checkpoints to a checked safetensors file.
 //!
 //! Accepts a bare state_dict or one nested under `state_dict` / `model`,
 //! strips DataParallel's `module.` prefix, applies an optional rename table,
 //! checks every tensor against the config's manifest, and stores only the
 //! inference tensors with the config JSON in the metadata.
+//!
+//! Several sources combine in order: a later source fills only what the earlier
+//! ones lack (e.g. a Depth-Anything-V2 ViT, then a DEFOM-Stereo matcher, then a
+//! StereoFlow checkpoint of the new modules), each through its own rename table.
+//! Where each stored tensor came from is reported and kept in the metadata
+//! (`provenance`: tensor name -> source file name).
 
 use crate::io::atomic::write_bytes_atomic;
 use crate::manifest::{Check, Spec};
@@ -94,37 +100,110 @@ pub fn read_checkpoint(path: &Path) -> Result<Vec<(String, Tensor)>> {
     crate::pth::read_pth(path)
 }
 
+/// One checkpoint to read, with its rename table.
+pub struct Source<'a> {
+    pub path: &'a Path,
+    pub mapping: &'a Mapping,
+}
+
+/// What one source gave.
+#[derive(Clone, Debug, Default)]
+pub struct SourceUse {
+    pub path: std::path::PathBuf,
+    /// Tensors taken from it and stored.
+    pub stored: usize,
+    /// Tensors an earlier source already had.
+    pub shadowed: usize,
+    pub dropped_by_map: usize,
+}
+
 /// What `convert` produced or found.
 pub struct Converted {
     pub check: Check,
     pub stored: usize,
     pub dropped_by_map: usize,
     pub bytes: usize,
+    /// Per source, in order.
+    pub sources: Vec<SourceUse>,
+    /// Stored tensor name -> index into `sources`.
+    pub provenance: BTreeMap<String, usize>,
+}
+
+impl Converted {
+    /// Where the stored tensors came from, by top-level module (`cnet`, `stage1`, ...).
+    pub fn provenance_report(&self) -> String {
+        let mut by_module: BTreeMap<&str, BTreeMap<usize, usize>> = BTreeMap::new();
+        for (name, &src) in &self.provenance {
+            let module = name.split('.').next().unwrap_or(name);
+            *by_module.entry(module).or_default().entry(src).or_default() += 1;
+        }
+        let mut out = String::new();
+        for (i, s) in self.sources.iter().enumerate() {
+            out += &format!(
+                "source {}: {}: {} stored, {} already given by an earlier source, {} dropped by its mapping\n",
+                i + 1,
+                s.path.display(),
+                s.stored,
+                s.shadowed,
+                s.dropped_by_map
+            );
+        }
+        for (module, srcs) in by_module {
+            let from: Vec<String> = srcs.iter().map(|(s, n)| format!("{n} from source {}", s + 1)).collect();
+            out += &format!("  {module}.*: {}\n", from.join(", "));
+        }
+        out
+    }
 }
 
 /// Converts `input` to `output` for config `spec`. On a failed check nothing
 /// is written and the error carries the report.
 pub fn convert(input: &Path, output: &Path, spec: &Spec, mapping: &Mapping, dtype: DType) -> Result<Converted> {
-    let raw = read_checkpoint(input)?;
+    convert_sources(&[Source { path: input, mapping }], output, spec, dtype)
+}
+
+/// Converts `sources` (earlier ones first) into one file for config `spec`.
+pub fn convert_sources(sources: &[Source], output: &Path, spec: &Spec, dtype: DType) -> Result<Converted> {
+    if sources.is_empty() {
+        bail!("no checkpoint to convert");
+    }
     let mut tensors: BTreeMap<String, Tensor> = BTreeMap::new();
-    let mut dropped_by_map = 0;
-    for (name, t) in raw {
-        let mut stripped = name.as_str();
-        while let Some(rest) = stripped.strip_prefix("module.") {
-            stripped = rest;
+    let mut provenance: BTreeMap<String, usize> = BTreeMap::new();
+    let mut uses = Vec::with_capacity(sources.len());
+    for (index, src) in sources.iter().enumerate() {
+        let raw = read_checkpoint(src.path)?;
+        let mut used = SourceUse { path: src.path.to_path_buf(), ..Default::default() };
+        let mut seen = std::collections::HashSet::new();
+        for (name, t) in raw {
+            let mut stripped = name.as_str();
+            while let Some(rest) = stripped.strip_prefix("module.") {
+                stripped = rest;
+            }
+            let Some(new_name) = src.mapping.apply(stripped) else {
+                used.dropped_by_map += 1;
+                continue;
+            };
+            if !seen.insert(new_name.clone()) {
+                bail!("{}: two tensors map to the name {new_name:?}", src.path.display());
+            }
+            if tensors.contains_key(&new_name) {
+                used.shadowed += 1;
+                continue;
+            }
+            provenance.insert(new_name.clone(), index);
+            tensors.insert(new_name, t);
         }
-        let Some(new_name) = mapping.apply(stripped) else {
-            dropped_by_map += 1;
-            continue;
-        };
-        if tensors.insert(new_name.clone(), t).is_some() {
-            bail!("{}: two tensors map to the name {new_name:?}", input.display());
-        }
+        uses.push(used);
     }
     let shapes: BTreeMap<String, Vec<usize>> = tensors.iter().map(|(k, t)| (k.clone(), t.dims().to_vec())).collect();
     let check = spec.check(&shapes);
+    let shown = sources.iter().map(|s| s.path.display().to_string()).collect::<Vec<_>>().join(" + ");
     if !check.ok() {
-        bail!("{}: does not match config {}\n{}", input.display(), spec.name, check.report(20).trim_end());
+        bail!("{shown}: does not match config {}\n{}", spec.name, check.report(20).trim_end());
+    }
+    provenance.retain(|name, _| check.matched.contains(name));
+    for &i in provenance.values() {
+        uses[i].stored += 1;
     }
     let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(check.matched.len());
     for name in &check.matched {
@@ -141,14 +220,20 @@ pub fn convert(input: &Path, output: &Path, spec: &Spec, mapping: &Mapping, dtyp
         .map(|(n, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(st_dtype, s.clone(), b)?)))
         .collect::<Result<_>>()?;
     let config: serde_json::Value = serde_json::from_str(&spec.config_json)?;
+    let file_name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let source_names: Vec<String> = sources.iter().map(|s| file_name(s.path)).collect();
+    let by_tensor: serde_json::Map<String, serde_json::Value> =
+        provenance.iter().map(|(k, &i)| (k.clone(), serde_json::Value::String(source_names[i].clone()))).collect();
     let metadata = HashMap::from([
         ("config".to_string(), config.to_string()),
         ("format".to_string(), "stereoflow-weights-1".to_string()),
-        ("source".to_string(), input.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()),
+        ("source".to_string(), source_names.join(" + ")),
+        ("provenance".to_string(), serde_json::Value::Object(by_tensor).to_string()),
     ]);
     let bytes = safetensors::serialize(views, Some(metadata))?;
     write_bytes_atomic(output, &bytes)?;
-    Ok(Converted { check, stored: buffers.len(), dropped_by_map, bytes: bytes.len() })
+    let dropped_by_map = uses.iter().map(|u| u.dropped_by_map).sum();
+    Ok(Converted { check, stored: buffers.len(), dropped_by_map, bytes: bytes.len(), sources: uses, provenance })
 }
 
 /// Little-endian bytes of a float tensor in `dtype` (f32 or f16).

@@ -165,3 +165,92 @@ fn tensor_at_a_storage_offset_is_read() {
     assert!(!tensors.is_empty());
     assert!(tensors.iter().any(|(_, t)| t.dtype() == candle_core::DType::F16 && t.dims() == [3]), "{:?}", tensors.iter().map(|(n, t)| (n, t.dims().to_vec())).collect::<Vec<_>>());
 }
+
+/// The inverse of a mapping's prefix renames: StereoFlow name -> checkpoint name.
+fn checkpoint_name(mapping: &stereoflow::convert::Mapping, name: &str) -> Option<String> {
+    mapping.prefix.iter().filter(|(_, new)| name.starts_with(new.as_str())).max_by_key(|(_, new)| new.len()).map(|(old, new)| format!("{old}{}", &name[new.len()..]))
+}
+
+/// Published weights are a start: a Depth-Anything-V2 checkpoint (its ViT under its own
+/// names, plus a depth head StereoFlow drops), a DEFOM-Stereo checkpoint (the matcher,
+/// a ViT of its own and modules StereoFlow drops) and a StereoFlow checkpoint of the
+/// new modules only (stage1, dit1, dit2), built here from the reference fixture by the
+/// inverse tables, merge into weights equal to the fixture, which run like it.
+#[test]
+fn published_layouts_merge_with_new_modules_and_run() {
+    use candle_core::{Device, Tensor};
+    use std::collections::HashMap;
+    let d = tempfile::tempdir().unwrap();
+    let reference = load(&fixture("stereoflow-tiny-vit.weights.safetensors"));
+    let mapping = |name: &str| stereoflow::convert::Mapping::read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("weights-spec/mappings").join(name)).unwrap();
+    let (dav2_map, defom_map) = (mapping("dav2.toml"), mapping("defom.toml"));
+    let new_module = |n: &str| ["stage1.", "dit1.", "dit2."].iter().any(|p| n.starts_with(p));
+    let (mut dav2, mut defom, mut new) = (HashMap::new(), HashMap::new(), HashMap::new());
+    for (name, t) in &reference {
+        if new_module(name) {
+            new.insert(name.clone(), t.clone());
+            continue;
+        }
+        match checkpoint_name(&dav2_map, name) {
+            // DEFOM's copy of the ViT differs: the DAv2 checkpoint, given first, must win.
+            Some(old) => {
+                dav2.insert(old, t.clone());
+                defom.insert(name.clone(), (t + 1.0).unwrap());
+            }
+            None => {
+                defom.insert(name.clone(), t.clone());
+            }
+        }
+    }
+    assert!(!dav2.is_empty() && !new.is_empty(), "the fixture has a ViT and new modules");
+    dav2.insert("depth_head.scratch.output_conv.weight".into(), Tensor::zeros((2, 2), candle_core::DType::F32, &Device::Cpu).unwrap());
+    defom.insert("scale_update_block.gru.convz.weight".into(), Tensor::zeros((3,), candle_core::DType::F32, &Device::Cpu).unwrap());
+    let save = |name: &str, map: &HashMap<String, Tensor>| {
+        let p = d.path().join(name);
+        candle_core::safetensors::save(map, &p).unwrap();
+        p
+    };
+    let (a, b, c) = (save("dav2_vits.safetensors", &dav2), save("defom.safetensors", &defom), save("new.safetensors", &new));
+    let out = d.path().join("merged.safetensors");
+    let maps = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights-spec/mappings");
+    let (ma, mb) = (maps.join("dav2.toml"), maps.join("defom.toml"));
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    // One checkpoint alone is not a model: the new modules are missing.
+    let o = stereoflow(&["convert", &s(&b), &s(&out), "--config", "stereoflow-tiny-vit", "--map", &s(&mb)]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("221 missing"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = stereoflow(&["convert", &s(&a), &s(&b), &s(&c), &s(&out), "--config", "stereoflow-tiny-vit", "--map", &s(&ma), "--map", &s(&mb), "--map", "-"]);
+    let report = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(report.contains("stage1.*: 159 from source 3") && report.contains("1 dropped by its mapping"), "{report}");
+    let merged = load(&out);
+    assert_eq!(merged.len(), reference.len());
+    for (name, t) in &reference {
+        let same = merged[name].flatten_all().unwrap().to_vec1::<f32>().unwrap() == t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(same, "{name} differs from the fixture");
+    }
+    // Where each tensor came from is kept in the file.
+    let header = stereoflow::manifest::read_safetensors_header(&out).unwrap();
+    let prov: serde_json::Value = serde_json::from_str(&header.metadata["provenance"]).unwrap();
+    for (name, from) in prov.as_object().unwrap() {
+        let want = if new_module(name) {
+            "new.safetensors"
+        } else if name.contains("depth_anything.pretrained.") {
+            "dav2_vits.safetensors"
+        } else {
+            "defom.safetensors"
+        };
+        assert_eq!(from, want, "{name}");
+    }
+    assert_eq!(prov.as_object().unwrap().len(), reference.len());
+    // And the merged weights run exactly like the fixture.
+    let (l, r) = (d.path().join("l.png"), d.path().join("r.png"));
+    let img = |p: &Path, k: u32| image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([((x * 5 + y * k) % 256) as u8, (y * 3 % 256) as u8, 90])).save(p).unwrap();
+    img(&l, 7);
+    img(&r, 11);
+    for (w, name) in [(s(&out), "merged"), (s(&fixture("stereoflow-tiny-vit.weights.safetensors")), "fixture")] {
+        let o = stereoflow(&["--quiet", "infer", &s(&l), &s(&r), "-o", &s(&d.path().join(name)), "--weights", &w, "--format", "pfm"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let read = |name: &str| stereoflow::io::read_disparity(&d.path().join(name).join("l.pfm")).unwrap().data;
+    assert_eq!(read("merged"), read("fixture"));
+}
