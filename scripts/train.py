@@ -72,27 +72,108 @@ def training_init_(model):
 
 DIT = ("dit1.", "dit2.")
 
+# Parameters loaded from published checkpoints with --freeze-init: never trained.
+FROZEN = set()
+
 
 def phase_params(model, phase, full_train="all"):
     """Phase 1 trains the matching network; phase 2 everything, or (full_train="dit") only
-    the StereoDiTs on a frozen matcher."""
+    the StereoDiTs on a frozen matcher. Parameters in FROZEN are never trained."""
     if phase == "matching":
-        return [p for n, p in model.named_parameters() if not n.startswith(DIT)]
-    if full_train == "dit":
-        return [p for n, p in model.named_parameters() if n.startswith(DIT)]
-    return [p for p in model.parameters()]
+        ps = [(n, p) for n, p in model.named_parameters() if not n.startswith(DIT)]
+    elif full_train == "dit":
+        ps = [(n, p) for n, p in model.named_parameters() if n.startswith(DIT)]
+    else:
+        ps = list(model.named_parameters())
+    return [p for n, p in ps if n not in FROZEN]
 
 
 def set_phase_mode(model, phase, full_train):
-    """Train mode, except a frozen matcher (phase 2 with full_train="dit"): its BatchNorms keep
-    their running statistics and its parameters get no gradient."""
+    """Train mode, except a frozen matcher (phase 2 with full_train="dit") and modules whose
+    every parameter is FROZEN: their BatchNorms keep their running statistics and their
+    parameters get no gradient."""
     model.train()
     frozen = phase == "full" and full_train == "dit"
-    for name, module in model.named_children():
-        if frozen and name not in ("dit1", "dit2"):
+    for name, module in model.named_modules():
+        own = [name + "." + n if name else n for n, _ in module.named_parameters()]
+        if (frozen and name and not name.startswith(("dit1", "dit2"))) or (own and all(n in FROZEN for n in own)):
             module.eval()
     for n, p in model.named_parameters():
-        p.requires_grad_(not (frozen and not n.startswith(DIT)))
+        p.requires_grad_(not ((frozen and not n.startswith(DIT)) or n in FROZEN))
+
+
+# ----------------------------------------------------------------------------- published weights
+def read_state_dict(path):
+    """A checkpoint's tensors: safetensors, or a torch file holding a state_dict (bare or
+    under "state_dict" / "model"), DataParallel's "module." prefixes stripped."""
+    if path.endswith(".safetensors"):
+        from safetensors.torch import load_file
+        sd = load_file(path)
+    else:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        sd = ck.get("state_dict", ck.get("model", ck)) if isinstance(ck, dict) else ck
+    out = {}
+    for k, v in sd.items():
+        while k.startswith("module."):
+            k = k[len("module."):]
+        if torch.is_tensor(v):
+            out[k] = v
+    return out
+
+
+def read_mapping(path):
+    """A weights-spec/mappings/*.toml rename table ('-' or None: none)."""
+    if not path or path == "-":
+        return dict(drop=[], exact={}, prefix={})
+    import tomllib
+    with open(path, "rb") as f:
+        m = tomllib.load(f)
+    return dict(drop=m.get("drop", []), exact=m.get("exact", {}), prefix=m.get("prefix", {}))
+
+
+def map_name(m, name):
+    """The mapping's new name for `name` (None: dropped), as stereoflow convert applies it:
+    drop globs ('*' = any run), then an exact rename, else the longest matching prefix."""
+    import fnmatch
+    if any(fnmatch.fnmatchcase(name, p) for p in m["drop"]):
+        return None
+    if name in m["exact"]:
+        return m["exact"][name]
+    best = max((p for p in m["prefix"] if name.startswith(p)), key=len, default=None)
+    return name if best is None else m["prefix"][best] + name[len(best):]
+
+
+def init_from_published(model, inits):
+    """Loads (checkpoint, mapping) pairs in order into `model`; a later one fills only what
+    earlier ones lack. A tensor of the wrong shape is an error; names the model lacks are
+    counted. Returns the names loaded."""
+    sd = model.state_dict()
+    loaded = {}
+    for path, mapping in inits:
+        m = read_mapping(mapping)
+        n_drop = n_unexpected = n_shadow = 0
+        for k, v in read_state_dict(path).items():
+            n = map_name(m, k)
+            if n is None:
+                n_drop += 1
+            elif n in loaded:
+                n_shadow += 1
+            elif n not in sd:
+                n_unexpected += 1
+            elif tuple(sd[n].shape) != tuple(v.shape):
+                raise SystemExit("--init %s: %s has shape %s, the model's is %s"
+                                 % (path, n, tuple(v.shape), tuple(sd[n].shape)))
+            else:
+                loaded[n] = v.to(sd[n].dtype)
+        print("--init %s (map %s): %d tensors loaded so far, %d dropped by the map, %d not in the "
+              "model, %d already loaded" % (path, mapping or "-", len(loaded), n_drop, n_unexpected,
+                                            n_shadow))
+    sd.update(loaded)
+    model.load_state_dict(sd)
+    missing = [k for k in sd if k not in loaded]
+    print("initialised %d of %d tensors; the rest (%d, e.g. %s) start fresh"
+          % (len(loaded), len(sd), len(missing), ", ".join(missing[:3])))
+    return set(loaded)
 
 
 class DisparityInputBoost:
@@ -370,6 +451,8 @@ def train(a):
         ema.load_state_dict(ck["ema"])
         st = ck["state"]
         st.setdefault("wall", st["elapsed"])
+        FROZEN.clear()
+        FROZEN.update(st.get("frozen", []))  # the optimizer was made without them
         opt = make_optimizer(model, st["phase"], a)
         opt.load_state_dict(ck["optimizer"])
         if ck["scheduler"] is not None and st["total_steps"] is not None:
@@ -384,13 +467,33 @@ def train(a):
         raise SystemExit("--resume-from %s: no such file" % a.resume_from)
     elif a.resume and not a.init:
         print("no checkpoint at %s: starting fresh" % ckpt_path)
-    if a.init and st["step"] == 0:
+    inits = a.init or []
+    if a.map and len(a.map) not in (1, len(inits)):
+        raise SystemExit("%d --map for %d --init: one for all, or one per --init ('-' = none)"
+                         % (len(a.map), len(inits)))
+    maps = (a.map * len(inits) if len(a.map or []) == 1 else a.map) or [None] * len(inits)
+    run_ckpt = None
+    if len(inits) == 1 and not a.map and not inits[0].endswith(".safetensors"):
+        ck = torch.load(inits[0], map_location="cpu", weights_only=False)
+        run_ckpt = ck if isinstance(ck, dict) and "ema" in ck and "state" in ck else None
+    if run_ckpt is not None and st["step"] == 0:
         # warm start: the EMA weights of another run, with a fresh optimizer and schedule
-        ck = torch.load(a.init, map_location="cpu", weights_only=False)
-        model.load_state_dict(ck["ema"]["state"])
+        model.load_state_dict(run_ckpt["ema"]["state"])
         ema = EMA(model, a.ema)
-        log(event="init", path=a.init, from_step=ck["state"]["step"])
-        print("initialised from %s (step %d, EMA weights)" % (a.init, ck["state"]["step"]))
+        log(event="init", path=inits[0], from_step=run_ckpt["state"]["step"])
+        print("initialised from %s (step %d, EMA weights)" % (inits[0], run_ckpt["state"]["step"]))
+    elif inits and st["step"] == 0:
+        # published weights (DEFOM-Stereo, Depth-Anything-V2, ...) through weights-spec/mappings
+        loaded = init_from_published(model, list(zip(inits, maps)))
+        ema = EMA(model, a.ema)
+        st["frozen"] = sorted(loaded) if a.freeze_init else []
+        FROZEN.clear()
+        FROZEN.update(st["frozen"])
+        opt = make_optimizer(model, st["phase"], a)  # fresh, without the frozen tensors
+        log(event="init_published", paths=inits, maps=maps, loaded=len(loaded),
+            frozen=len(st["frozen"]))
+        if FROZEN:
+            print("%d initialised tensors frozen (--freeze-init): training the rest" % len(FROZEN))
     if a.init_dit and st["step"] == 0:
         # the StereoDiTs of yet another run (e.g. pretrained on an earlier matcher)
         ck = torch.load(a.init_dit, map_location="cpu", weights_only=False)
@@ -704,8 +807,16 @@ def main(argv=None):
                          "(validation only); empty: none")
     ap.add_argument("--init-dit", metavar="CKPT",
                     help="after --init: the StereoDiT weights of this checkpoint (EMA)")
-    ap.add_argument("--init", metavar="CKPT",
-                    help="warm start from another run's checkpoint (its EMA weights); new schedule")
+    ap.add_argument("--init", metavar="CKPT", action="append",
+                    help="warm start from another run's checkpoint (its EMA weights; new schedule), "
+                         "or from published weights (.pth/.safetensors, e.g. DEFOM-Stereo or "
+                         "Depth-Anything-V2) through --map; repeat to combine, earlier first")
+    ap.add_argument("--map", metavar="TOML", action="append",
+                    help="rename table of each --init in order (weights-spec/mappings/*.toml; "
+                         "'-' = none), or one for all")
+    ap.add_argument("--freeze-init", action="store_true",
+                    help="never train the tensors --init loaded from published weights (their "
+                         "BatchNorms keep their statistics): train only the new modules")
     ap.add_argument("--full-train", choices=["all", "dit"], default="all",
                     help="phase 2 trains every parameter, or only the StereoDiTs on a frozen matcher")
     ap.add_argument("--stage1-fraction", type=float, default=0.4,

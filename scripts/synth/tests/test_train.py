@@ -187,3 +187,32 @@ def test_curve_csv_and_small_checkpoint_resume(tmp_path):
     a = {e["step"]: e["loss"]["total"] for e in read_log(ref) if "loss" in e}
     b = {e["step"]: e["loss"]["total"] for e in log if "loss" in e}
     assert b[5] == pytest.approx(a[5], rel=0.02)
+
+
+def test_init_from_published_layouts_and_freeze(tmp_path):
+    """A DEFOM-layout checkpoint (the matcher under DEFOM's names, plus a module StereoFlow
+    drops, nested under "state_dict" with DataParallel prefixes) warm-starts the matcher
+    through weights-spec/mappings/defom.toml; with --freeze-init those tensors stay exactly
+    as loaded while the new modules (stage1, dit1, dit2) train."""
+    cfg = load_config("stereoflow-tiny")
+    torch.manual_seed(3)
+    donor = train.StereoFlow(cfg)
+    new = ("stage1.", "dit1.", "dit2.")
+    sd = {"module." + k: v for k, v in donor.state_dict().items() if not k.startswith(new)}
+    sd["module.scale_update_block.gru.convz.weight"] = torch.zeros(3)
+    ckpt = str(tmp_path / "defom.pth")
+    torch.save({"state_dict": sd}, ckpt)
+    out = str(tmp_path / "run")
+    mapping = os.path.join(REPO_ROOT, "weights-spec", "mappings", "defom.toml")
+    train.main(["--out", out, "--init", ckpt, "--map", mapping, "--freeze-init", "--max-steps", "3",
+                "--final-eval", "0"] + TINY[:-2])
+    ck = torch.load(os.path.join(out, "ckpt.pt"), map_location="cpu", weights_only=False)
+    got = ck["model"]
+    shared = [k for k in donor.state_dict() if not k.startswith(new)
+              and donor.state_dict()[k].dtype.is_floating_point]
+    assert shared and all(torch.equal(got[k], donor.state_dict()[k]) for k in shared)
+    assert len(ck["state"]["frozen"]) > 0
+    moved = [k for k in got if k.startswith("stage1.") and got[k].dtype.is_floating_point
+             and not torch.equal(got[k], donor.state_dict()[k])]
+    assert moved, "the new modules trained"
+    assert any(e.get("event") == "init_published" for e in read_log(out))
