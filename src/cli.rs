@@ -57,8 +57,11 @@ const EVAL_EXAMPLES: &str = "Examples:
       --right 'data/mine/*/right.png' --gt 'data/mine/*/disp.pfm' --pred-dir out/mine --csv mine.csv
   # run the model (built-in, or --weights FILE) and score it in one pass
   stereoflow eval --dataset middlebury --root data/MiddEval3 --split Q --save-dir out/mbq
-  # split a run over two machines
+  # split a run over two machines, then merge the parts into the unsharded result
   stereoflow eval --dataset eth3d --root data/eth3d --pred-dir out/eth3d --shard 0/2 --json part0.json
+  stereoflow eval --merge part0.json part1.json --json eth3d.json
+  # KITTI devkit error maps and an HTML report, worst images first
+  stereoflow eval --dataset kitti2015 --root data/kitti2015 --pred-dir out/kitti --report report/
 
 Predictions are read from PRED_DIR/<sample id>.{pfm,exr,png,npy}, where the
 sample id is the left image's path relative to --root without extension;
@@ -79,6 +82,12 @@ const INFER_EXAMPLES: &str = "Examples:
   # the paper's ablations
   stereoflow infer im0.png im1.png --no-dit            # matcher priors only
   stereoflow infer im0.png im1.png --stage1-only       # stop after stage 1
+  # depth and a coloured point cloud from the scene's calibration
+  stereoflow infer im0.png im1.png --calib calib.txt --format pfm,depth-pfm,ply --z-far 20
+  # 8 samples: their mean, and their spread as im0.std.pfm
+  stereoflow infer im0.png im1.png --samples 8 --format pfm,color
+  # a test split in the layout the benchmark's server takes
+  stereoflow infer --dataset kitti2015 --root data/kitti2015 --split testing --submission kitti2015 -o sub
 
 Outputs are named by sample id (the left image's path relative to --root, or
 to the glob's folder, without extension), so nothing overwrites. --seed N draws
@@ -322,6 +331,9 @@ const CONVERT_EXAMPLES: &str = "Examples:
   # a DEFOM-Stereo checkpoint fills the shared modules (the rest is reported missing)
   stereoflow convert defom.pth out.safetensors --config stereoflow-l --map weights-spec/mappings/defom.toml
   stereoflow convert ckpt.pth weights/s-f16.safetensors --config stereoflow-s --dtype f16
+  # published weights plus the new modules: later checkpoints fill what earlier ones lack
+  stereoflow convert dav2_vitl.pth defom.pth new_modules.pth sf-l.safetensors --config stereoflow-l \
+      --map weights-spec/mappings/dav2.toml --map weights-spec/mappings/defom.toml --map -
 
 The checkpoint may be a bare state_dict or nested under \"state_dict\" or \"model\";
 DataParallel's \"module.\" prefix is stripped. Every tensor is checked against the
