@@ -27,6 +27,38 @@ fn randn(shape: &[usize]) -> Tensor {
     Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap()
 }
 
+/// Conv3d as the engine did it before `layers::Conv3d`: depth folded into the batch,
+/// one 2D convolution per depth tap over every slice, the used slices gathered and summed.
+fn per_tap_conv3d(x: &Tensor, w: &Tensor, s: usize, p: usize) -> Tensor {
+    let (b, c, d, h, wd) = x.dims5().unwrap();
+    let k = w.dim(2).unwrap();
+    let folded = x.permute((0, 2, 1, 3, 4)).unwrap().contiguous().unwrap().reshape((b * d, c, h, wd)).unwrap();
+    let d_out = (d + 2 * p - k) / s + 1;
+    let mut acc: Option<Tensor> = None;
+    for kz in 0..k {
+        let kernel = w.narrow(2, kz, 1).unwrap().squeeze(2).unwrap().contiguous().unwrap();
+        let y = kernels::conv2d(&folded, &kernel, None, p, s).unwrap();
+        let (_, o, ho, wo) = y.dims4().unwrap();
+        let y = y.reshape((b, d, o, ho, wo)).unwrap();
+        let slices: Vec<Tensor> = (0..d_out)
+            .map(|od| {
+                let id = (od * s + kz) as isize - p as isize;
+                if id >= 0 && (id as usize) < d {
+                    y.narrow(1, id as usize, 1).unwrap()
+                } else {
+                    Tensor::zeros((b, 1, o, ho, wo), y.dtype(), y.device()).unwrap()
+                }
+            })
+            .collect();
+        let y = Tensor::cat(&slices, 1).unwrap();
+        acc = Some(match acc {
+            Some(a) => (a + y).unwrap(),
+            None => y,
+        });
+    }
+    acc.unwrap().permute((0, 2, 1, 3, 4)).unwrap().contiguous().unwrap()
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let threads = args.iter().position(|a| a == "--threads").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(2usize);
@@ -62,6 +94,19 @@ fn main() {
         let gflop = 2.0 * (cout * cin * k * k * h * w) as f64 / 1e9;
         let candle = median_ms(3, || drop(x.conv_transpose2d(&wt, p, 0, s, 1).unwrap()));
         let ours = median_ms(3, || drop(kernels::conv_transpose2d(&x, &wt, None, p, s).unwrap()));
+        rows.push((name.to_string(), gflop, candle, ours));
+    }
+    // (name, cin, cout, d, h, w, stride): the stage-1 hourglass at 960x540 (1/4: D 48).
+    let conv3d = [("conv3d 3x3x3 s2 16->32 @48x136x240 (hourglass down)", 16, 32, 48, 136, 240, 2), ("conv3d 3x3x3 32->32 @24x68x120 (hourglass)", 32, 32, 24, 68, 120, 1)];
+    for (name, cin, cout, d, h, w, s) in conv3d {
+        let x = randn(&[1, cin, d, h, w]);
+        let wt = randn(&[cout, cin, 3, 3, 3]);
+        let out = |n: usize| (n + 2 - 3) / s + 1;
+        let gflop = 2.0 * (cout * cin * 27 * out(d) * out(h) * out(w)) as f64 / 1e9;
+        let conv = stereoflow::model::layers::Conv3d::new(wt.clone(), None, s, 1).unwrap();
+        // "candle" here: the path Conv3d replaced, one conv2d per depth tap over every slice.
+        let candle = median_ms(3, || drop(per_tap_conv3d(&x, &wt, s, 1)));
+        let ours = median_ms(3, || drop(conv.forward(&x).unwrap()));
         rows.push((name.to_string(), gflop, candle, ours));
     }
     {

@@ -170,55 +170,63 @@ impl DepthTaps {
     }
 }
 
-/// Conv3d (out, in, kd, kh, kw), cubic stride and padding, optional bias (or folded BN).
-pub struct Conv3d(DepthTaps);
+/// Conv3d (out, in, kd, kh, kw), cubic stride and padding, optional bias (or folded BN),
+/// as one 2D convolution: each output depth reads the kd input slices it needs, stacked
+/// along channels, against the kernel reshaped to (out, kd * in, kh, kw). One GEMM with
+/// the whole reduction, nothing computed for slices a stride skips, no sums of partial
+/// outputs; the stacked input is kd / stride times the input.
+pub struct Conv3d {
+    /// (out, kd * in, kh, kw), depth tap major.
+    weight: Tensor,
+    bias: Option<Tensor>,
+    depth: usize,
+    stride: usize,
+    padding: usize,
+}
 
 impl Conv3d {
     pub fn load(w: &Weights, prefix: &str, stride: usize, padding: usize) -> Result<Self> {
-        Ok(Self(DepthTaps::load(w, prefix, None, stride, padding)?))
+        let weight = w.get(&format!("{prefix}.weight"))?;
+        let bias = optional(w, &format!("{prefix}.bias"))?;
+        Self::new(weight, bias, stride, padding)
     }
 
     pub fn load_bn(w: &Weights, prefix: &str, bn_prefix: &str, stride: usize, padding: usize) -> Result<Self> {
-        Ok(Self(DepthTaps::load(w, prefix, Some((bn_prefix, 0)), stride, padding)?))
+        let weight = w.get(&format!("{prefix}.weight"))?;
+        let bias = optional(w, &format!("{prefix}.bias"))?;
+        let (weight, bias) = fold_bn(weight, bias, w, bn_prefix, 0)?;
+        Self::new(weight, Some(bias), stride, padding)
+    }
+
+    /// From a (out, in, kd, kh, kw) kernel.
+    pub fn new(weight: Tensor, bias: Option<Tensor>, stride: usize, padding: usize) -> Result<Self> {
+        let (o, c, kd, kh, kw) = weight.dims5()?;
+        let weight = weight.permute((0, 2, 1, 3, 4))?.contiguous()?.reshape((o, kd * c, kh, kw))?;
+        Ok(Self { weight, bias, depth: kd, stride, padding })
     }
 
     /// x (B, C, D, H, W) -> (B, O, D', H', W').
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let DepthTaps { taps, bias, stride, padding } = &self.0;
-        let (folded, b, d) = fold_depth(x)?;
-        let (s, p, k) = (*stride, *padding, taps.len());
-        let d_out = (d + 2 * p - k) / s + 1;
-        let mut acc: Option<Tensor> = None;
-        for (kz, kernel) in taps.iter().enumerate() {
-            // Output depth od reads input depth od*s - p + kz; only valid ones contribute.
-            let src: Vec<(usize, usize)> = (0..d_out)
-                .filter_map(|od| {
-                    let id = (od * s + kz) as isize - p as isize;
-                    (id >= 0 && (id as usize) < d).then_some((od, id as usize))
-                })
-                .collect();
-            if src.is_empty() {
-                continue;
-            }
-            let y = super::kernels::conv2d(&folded, kernel, None, p, s)?;
-            let (_, o, ho, wo) = y.dims4()?;
-            let y = y.reshape((b, d, o, ho, wo))?;
-            // Gather the used input slices into output order, zeros elsewhere.
-            let slices = (0..d_out)
-                .map(|od| match src.iter().find(|(o_, _)| *o_ == od) {
-                    Some((_, id)) => y.narrow(1, *id, 1),
-                    None => Tensor::zeros((b, 1, o, ho, wo), y.dtype(), y.device()),
-                })
-                .collect::<Result<Vec<_>>>()?;
-            let y = Tensor::cat(&slices, 1)?;
-            acc = Some(match acc {
-                Some(a) => (a + y)?,
-                None => y,
-            });
+        let (b, c, d, h, w) = x.dims5()?;
+        let (s, p, k) = (self.stride, self.padding, self.depth);
+        if d + 2 * p < k {
+            candle_core::bail!("conv3d: depth {d} with padding {p} is shorter than the kernel ({k})");
         }
-        let Some(acc) = acc else { candle_core::bail!("conv3d: no depth tap reaches the output") };
-        let out = acc.permute((0, 2, 1, 3, 4))?.contiguous()?;
-        add_channel_bias(&out, bias, 5)
+        let d_out = (d + 2 * p - k) / s + 1;
+        // (B, D + 2p, C, H, W): depth outside the input reads zeros.
+        let by_depth = x.permute((0, 2, 1, 3, 4))?.contiguous()?;
+        let padded = if p > 0 {
+            let zeros = Tensor::zeros((b, p, c, h, w), x.dtype(), x.device())?;
+            Tensor::cat(&[&zeros, &by_depth, &zeros], 1)?
+        } else {
+            by_depth
+        };
+        let index: Vec<u32> = (0..d_out).flat_map(|od| (0..k).map(move |kz| (od * s + kz) as u32)).collect();
+        let index = Tensor::from_vec(index, d_out * k, x.device())?;
+        let stacked = padded.index_select(&index, 1)?.reshape((b * d_out, k * c, h, w))?;
+        let y = super::kernels::conv2d(&stacked, &self.weight, self.bias.as_ref(), p, s)?;
+        let (_, o, ho, wo) = y.dims4()?;
+        y.reshape((b, d_out, o, ho, wo))?.permute((0, 2, 1, 3, 4))?.contiguous()
     }
 }
 
@@ -336,5 +344,77 @@ impl RmsNorm {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
         x.broadcast_div(&(ms + self.eps)?.sqrt()?)?.broadcast_mul(&self.weight)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((state >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// Conv3d by its definition: six nested loops, zero padding, cubic stride.
+    #[allow(clippy::too_many_arguments)]
+    fn naive_conv3d(x: &[f32], (b, c, d, h, w): (usize, usize, usize, usize, usize), k: &[f32], (o, kd, kh, kw): (usize, usize, usize, usize), bias: &[f32], s: usize, p: usize) -> (Vec<f32>, [usize; 3]) {
+        let out = |n: usize, kk: usize| (n + 2 * p - kk) / s + 1;
+        let (dd, hh, ww) = (out(d, kd), out(h, kh), out(w, kw));
+        let mut y = vec![0f32; b * o * dd * hh * ww];
+        for bi in 0..b {
+            for oi in 0..o {
+                for (zo, yo, xo) in (0..dd).flat_map(|z| (0..hh).flat_map(move |yy| (0..ww).map(move |xx| (z, yy, xx)))) {
+                    let mut acc = bias[oi] as f64;
+                    for ci in 0..c {
+                        for (dz, dy, dx) in (0..kd).flat_map(|a| (0..kh).flat_map(move |bb| (0..kw).map(move |cc| (a, bb, cc)))) {
+                            let (zi, yi, xi) = ((zo * s + dz) as isize - p as isize, (yo * s + dy) as isize - p as isize, (xo * s + dx) as isize - p as isize);
+                            if zi < 0 || yi < 0 || xi < 0 || zi as usize >= d || yi as usize >= h || xi as usize >= w {
+                                continue;
+                            }
+                            let xv = x[(((bi * c + ci) * d + zi as usize) * h + yi as usize) * w + xi as usize];
+                            let kv = k[(((oi * c + ci) * kd + dz) * kh + dy) * kw + dx];
+                            acc += (xv * kv) as f64;
+                        }
+                    }
+                    y[(((bi * o + oi) * dd + zo) * hh + yo) * ww + xo] = acc as f32;
+                }
+            }
+        }
+        (y, [dd, hh, ww])
+    }
+
+    #[test]
+    fn conv3d_matches_its_definition_over_random_shapes() {
+        let dev = Device::Cpu;
+        // (b, c, d, h, w, o, k, stride, padding): the hourglass' k3 s1 p1 and k3 s2 p1,
+        // a kernel without padding, odd sizes, one input channel, depth 1.
+        let cases = [(1, 8, 12, 9, 14, 16, 3, 1, 1), (2, 5, 7, 6, 11, 4, 3, 2, 1), (1, 3, 5, 5, 5, 2, 3, 1, 0), (1, 1, 4, 3, 7, 3, 1, 1, 0), (1, 4, 1, 6, 5, 6, 3, 1, 1)];
+        for (seed, &(b, c, d, h, w, o, k, s, p)) in cases.iter().enumerate() {
+            let x = values(b * c * d * h * w, seed as u64 + 1);
+            let kern = values(o * c * k * k * k, seed as u64 + 100);
+            let bias = values(o, seed as u64 + 200);
+            let (want, [dd, hh, ww]) = naive_conv3d(&x, (b, c, d, h, w), &kern, (o, k, k, k), &bias, s, p);
+            let conv = Conv3d::new(
+                Tensor::from_vec(kern, (o, c, k, k, k), &dev).unwrap(),
+                Some(Tensor::from_vec(bias, o, &dev).unwrap()),
+                s,
+                p,
+            )
+            .unwrap();
+            // A non-contiguous input: the transpose of a (B, C, D, W, H) tensor.
+            let xt = Tensor::from_vec(x, (b, c, d, h, w), &dev).unwrap().transpose(3, 4).unwrap().contiguous().unwrap().transpose(3, 4).unwrap();
+            let got = conv.forward(&xt).unwrap();
+            assert_eq!(got.dims(), [b, o, dd, hh, ww]);
+            let got = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
+            assert!(worst <= 1e-4, "case {:?}: max error {worst}", cases[seed]);
+        }
     }
 }
