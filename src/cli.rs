@@ -367,7 +367,8 @@ pub struct DatasetArgs {
     /// Dataset root folder (sample ids are relative to it).
     #[arg(long, value_name = "DIR")]
     pub root: Option<PathBuf>,
-    /// Middlebury resolution: F, H or Q (default: the only one present).
+    /// Which part: Middlebury F, H, Q (training; default: the only one present) or testF,
+    /// testH, testQ; KITTI training (default) or testing; ETH3D training (default) or test.
     #[arg(long, value_name = "F|H|Q")]
     pub split: Option<String>,
     /// Scene Flow TEST subset: full or raft400 (default: raft400 for the raft

@@ -50,41 +50,69 @@ fn log_color(err: f32, gt: f32) -> [u8; 3] {
 
 /// The error image of `pred` (valid where `valid`) against `gt` (all pixels with
 /// ground truth) and `noc` (the non-occluded ground truth, if the dataset has one).
+///
+/// The devkit paints each centre's 3x3 block in scan order, so a pixel shows the last
+/// centre (in scan order) within one pixel of it that has ground truth: this reads
+/// that centre directly, row by row in parallel, instead of painting nine times.
 pub fn error_image(gt: &DisparityMap, noc: Option<&DisparityMap>, pred: &DisparityMap, valid: &[bool]) -> Rgb {
+    use rayon::prelude::*;
     let (w, h) = gt.size();
     let mut data = vec![0u8; w * h * 3];
-    for v in 1..h.saturating_sub(1) {
-        for u in 1..w.saturating_sub(1) {
-            let i = v * w + u;
-            let g = gt.data[i];
-            if !g.is_finite() {
-                continue;
-            }
-            let mut c = if valid[i] { log_color((pred.data[i] - g).abs(), g) } else { NO_PREDICTION };
-            if noc.is_some_and(|n| !n.data[i].is_finite()) {
-                c = c.map(|x| (x as f32 * 0.5) as u8);
-            }
-            for v2 in v - 1..=v + 1 {
-                for u2 in u - 1..=u + 1 {
-                    let j = (v2 * w + u2) * 3;
-                    data[j..j + 3].copy_from_slice(&c);
-                }
+    let centre_colour = |u: usize, v: usize| -> Option<[u8; 3]> {
+        if u == 0 || v == 0 || u + 1 >= w || v + 1 >= h {
+            return None; // the devkit's loops skip the border as centres
+        }
+        let i = v * w + u;
+        let g = gt.data[i];
+        if !g.is_finite() {
+            return None;
+        }
+        let c = if valid[i] { log_color((pred.data[i] - g).abs(), g) } else { NO_PREDICTION };
+        Some(if noc.is_some_and(|n| !n.data[i].is_finite()) { c.map(|x| (x as f32 * 0.5) as u8) } else { c })
+    };
+    data.par_chunks_mut(w * 3).enumerate().for_each(|(v, row)| {
+        for u in 0..w {
+            // Later centres first: rows below, then this row, then above; right to left.
+            let found = (0..3).find_map(|dv| {
+                let cv = (v + 1).checked_sub(dv)?;
+                (0..3).find_map(|du| centre_colour((u + 1).checked_sub(du)?, cv))
+            });
+            if let Some(c) = found {
+                row[u * 3..u * 3 + 3].copy_from_slice(&c);
             }
         }
-    }
+    });
     Rgb { width: w, height: h, data }
 }
 
+/// The Turbo colour map sampled at 4096 points: a picture needs no more, and a
+/// lookup is much cheaper per pixel than evaluating the polynomial.
+fn turbo_table() -> &'static [[u8; 3]; 4096] {
+    static TABLE: std::sync::OnceLock<[[u8; 3]; 4096]> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let mut t = [[0u8; 3]; 4096];
+        for (i, e) in t.iter_mut().enumerate() {
+            let c = colorous::TURBO.eval_continuous(i as f64 / 4095.0);
+            *e = [c.r, c.g, c.b];
+        }
+        t
+    })
+}
+
 /// The prediction in the Turbo colour map over the ground truth's robust range
-/// (2nd-98th percentile), so its colours read like the ground truth's would.
+/// (2nd-98th percentile), so its colours read like the ground truth's would;
+/// invalid pixels black.
 pub fn prediction_image(pred: &DisparityMap, valid: &[bool], gt: &DisparityMap) -> Rgb {
+    use rayon::prelude::*;
     let (lo, hi) = colormap::resolve_range(gt, ColorRange::default());
-    let shown = DisparityMap::new(
-        pred.width,
-        pred.height,
-        pred.data.iter().zip(valid).map(|(&d, &ok)| if ok { d } else { f32::NAN }).collect(),
-    );
-    let data = colormap::colorize(&shown, ColorRange { vmin: Some(lo), vmax: Some(hi) });
+    let table = turbo_table();
+    let mut data = vec![0u8; pred.data.len() * 3];
+    data.par_chunks_mut(3).zip(pred.data.par_iter().zip(valid.par_iter())).for_each(|(px, (&d, &ok))| {
+        if ok && d.is_finite() {
+            let t = ((d - lo) / (hi - lo)).clamp(0.0, 1.0);
+            px.copy_from_slice(&table[(t * 4095.0).round() as usize]);
+        }
+    });
     Rgb { width: pred.width, height: pred.height, data }
 }
 
@@ -167,6 +195,50 @@ mod tests {
         sparse.data.iter_mut().for_each(|g| *g = f32::INFINITY);
         let img = error_image(&sparse, None, &pred, &[true; 15]);
         assert!(img.data.iter().all(|&b| b == 0));
+    }
+
+    /// The devkit's loop as written: paint every centre's 3x3 block in scan order.
+    fn painted(gt: &DisparityMap, noc: Option<&DisparityMap>, pred: &DisparityMap, valid: &[bool]) -> Vec<u8> {
+        let (w, h) = gt.size();
+        let mut data = vec![0u8; w * h * 3];
+        for v in 1..h.saturating_sub(1) {
+            for u in 1..w.saturating_sub(1) {
+                let i = v * w + u;
+                let g = gt.data[i];
+                if !g.is_finite() {
+                    continue;
+                }
+                let mut c = if valid[i] { log_color((pred.data[i] - g).abs(), g) } else { NO_PREDICTION };
+                if noc.is_some_and(|n| !n.data[i].is_finite()) {
+                    c = c.map(|x| (x as f32 * 0.5) as u8);
+                }
+                for v2 in v - 1..=v + 1 {
+                    for u2 in u - 1..=u + 1 {
+                        data[(v2 * w + u2) * 3..(v2 * w + u2) * 3 + 3].copy_from_slice(&c);
+                    }
+                }
+            }
+        }
+        data
+    }
+
+    #[test]
+    fn reading_the_last_centre_equals_painting_in_scan_order() {
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        for (w, h) in [(17, 9), (3, 3), (2, 5), (40, 1), (31, 23)] {
+            let n = w * h;
+            let gt = DisparityMap::new(w, h, (0..n).map(|_| if next() < 0.4 { f32::INFINITY } else { 5.0 + 50.0 * next() }).collect());
+            let noc = DisparityMap::new(w, h, gt.data.iter().map(|&g| if next() < 0.3 { f32::INFINITY } else { g }).collect());
+            let pred = DisparityMap::new(w, h, gt.data.iter().map(|&g| if next() < 0.05 { f32::NAN } else { g.min(60.0) + (next() - 0.5) * 20.0 }).collect());
+            let valid: Vec<bool> = (0..n).map(|_| next() > 0.1).collect();
+            for noc in [None, Some(&noc)] {
+                assert_eq!(error_image(&gt, noc, &pred, &valid).data, painted(&gt, noc, &pred, &valid), "{w}x{h}");
+            }
+        }
     }
 
     #[test]
