@@ -17,6 +17,7 @@ use crate::eval::{self, ImageScore, Pictures, RegionScore, Report, Skipped};
 use crate::metrics::{Accum, MetricSet, Protocol, ProtocolName, Region};
 use anyhow::{bail, Context, Result};
 use serde_json::{json, Map, Value};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Version of the `merge` data; parts of another version are refused.
@@ -91,7 +92,7 @@ fn as_f64(v: &Value, what: &str, path: &Path) -> Result<f64> {
     v.as_f64().with_context(|| format!("{}: {what} is not a number", path.display()))
 }
 
-fn accum_from(v: &Value, path: &Path, what: &str) -> Result<Accum> {
+fn accum_from(v: &Value, path: &Path, what: &str, thresholds: usize) -> Result<Accum> {
     let u = |k: &str| -> Result<u64> { as_u64(field(v, k, path)?, &format!("{what}.{k}"), path) };
     let bad = field(v, "bad", path)?
         .as_array()
@@ -99,7 +100,7 @@ fn accum_from(v: &Value, path: &Path, what: &str) -> Result<Accum> {
         .iter()
         .map(|b| as_u64(b, &format!("{what}.bad"), path))
         .collect::<Result<Vec<u64>>>()?;
-    Ok(Accum {
+    let a = Accum {
         total: u("total")?,
         valid: u("valid")?,
         sum_abs: as_f64(field(v, "sum_abs", path)?, &format!("{what}.sum_abs"), path)?,
@@ -111,7 +112,21 @@ fn accum_from(v: &Value, path: &Path, what: &str) -> Result<Accum> {
         fg_total: u("fg_total")?,
         fg_d1: u("fg_d1")?,
         errors: Vec::new(),
-    })
+    };
+    // Counts a scorer cannot produce would make rates past 100 % or negative counts.
+    let consistent = a.valid <= a.total
+        && a.bad.len() == thresholds
+        && a.bad.iter().all(|&b| b <= a.valid)
+        && a.d1 <= a.valid
+        && a.bg_d1 <= a.bg_total
+        && a.fg_d1 <= a.fg_total
+        && a.bg_total.checked_add(a.fg_total).is_some_and(|t| t <= a.total)
+        && a.sum_abs.is_finite()
+        && a.sum_sq.is_finite();
+    if !consistent {
+        bail!("{}: {what}: inconsistent counts (edited, or not written by eval)", path.display());
+    }
+    Ok(a)
 }
 
 fn metrics_from(v: &Value, path: &Path, what: &str) -> Result<Option<MetricSet>> {
@@ -208,11 +223,11 @@ fn read_part(path: &Path) -> Result<Part> {
             let rc = counts.get(key).with_context(|| format!("{}: {what}: no counts", path.display()))?;
             let est = match field(rc, "est", path)? {
                 Value::Null => None,
-                e => Some(accum_from(e, path, &format!("{what} est"))?),
+                e => Some(accum_from(e, path, &format!("{what} est"), protocol.thresholds.len())?),
             };
             regions.push(RegionScore {
                 region,
-                acc: accum_from(field(rc, "counts", path)?, path, &what)?,
+                acc: accum_from(field(rc, "counts", path)?, path, &what, protocol.thresholds.len())?,
                 est,
                 metrics: metrics_from(value, path, &what)?,
             });
@@ -270,7 +285,7 @@ pub fn merge(paths: &[PathBuf]) -> Result<Report> {
     let parts: Vec<Part> = paths.iter().map(|p| read_part(p)).collect::<Result<_>>()?;
     let first = &parts[0];
     let n = first.shard.1;
-    let mut owner: Vec<Option<&Path>> = vec![None; n];
+    let mut owner: BTreeMap<usize, &Path> = BTreeMap::new();
     for p in &parts {
         let (a, b) = (first.path.display(), p.path.display());
         if p.dataset != first.dataset {
@@ -285,14 +300,15 @@ pub fn merge(paths: &[PathBuf]) -> Result<Report> {
         if p.listed != first.listed || p.split_factor != first.split_factor || p.listing_notes != first.listing_notes {
             bail!("{b} and {a} were made from different listings ({} and {} samples): parts of different datasets", p.listed, first.listed);
         }
-        if let Some(other) = owner[p.shard.0] {
+        if let Some(other) = owner.insert(p.shard.0, &p.path) {
             bail!("{} and {b} are both shard {}/{n}: overlapping parts", other.display(), p.shard.0);
         }
-        owner[p.shard.0] = Some(&p.path);
     }
-    let missing: Vec<String> = (0..n).filter(|&k| owner[k].is_none()).map(|k| format!("{k}/{n}")).collect();
-    if !missing.is_empty() {
-        bail!("shard(s) {} missing: give every part of the run", missing.join(", "));
+    if owner.len() < n {
+        // N comes from the files: name a few missing shards, never list them all.
+        let missing: Vec<String> = (0..n).filter(|k| !owner.contains_key(k)).take(8).map(|k| format!("{k}/{n}")).collect();
+        let more = if n - owner.len() > missing.len() { format!(" and {} more", n - owner.len() - missing.len()) } else { String::new() };
+        bail!("shard(s) {}{more} missing: give every part of the run", missing.join(", "));
     }
     let protocol = first.protocol.clone();
     let (dataset, listed, split_factor, notes) = (first.dataset, first.listed, first.split_factor, first.listing_notes.clone());
@@ -341,7 +357,8 @@ mod tests {
             errors: vec![],
         };
         let text = serde_json::to_string(&accum_json(&a)).unwrap();
-        let back = accum_from(&serde_json::from_str(&text).unwrap(), Path::new("x"), "t").unwrap();
+        let back = accum_from(&serde_json::from_str(&text).unwrap(), Path::new("x"), "t", 2).unwrap();
+        assert!(accum_from(&serde_json::from_str(&text).unwrap(), Path::new("x"), "t", 3).is_err(), "a count per threshold");
         assert_eq!(back, a);
     }
 }

@@ -190,6 +190,22 @@ fn parts_that_do_not_belong_together_are_refused() {
     let not_json = d.path().join("x.json");
     std::fs::write(&not_json, "{}").unwrap();
     refuse(&[&k0, not_json.to_str().unwrap()], "no \"merge\" data");
+    // Crafted parts: one clear error each, never a panic or a huge allocation.
+    let text = std::fs::read_to_string(&k0).unwrap();
+    let crafted = d.path().join("crafted.json");
+    for (from, to) in [("\"bad\": [", "\"bad\": [99999999, "), ("\"shard\": [\n      0,\n      2\n    ]", "\"shard\": [0, 1000000000000000000]")] {
+        assert!(text.contains(from), "{from:?} not in the part");
+        std::fs::write(&crafted, text.replacen(from, to, 1)).unwrap();
+        let out = stereoflow(&["eval", "--merge", crafted.to_str().unwrap(), &k1]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{to}: {err}");
+        assert!(err.contains("crafted.json") || err.contains("missing"), "{err}");
+    }
+    let mut doc: Value = serde_json::from_str(&text).unwrap();
+    doc["merge"]["images"][0]["regions"]["all"]["counts"]["valid"] = serde_json::json!(1u64 << 60);
+    std::fs::write(&crafted, doc.to_string()).unwrap();
+    let out = stereoflow(&["eval", "--merge", crafted.to_str().unwrap(), &k1]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("inconsistent counts"), "{}", String::from_utf8_lossy(&out.stderr));
     // The merge never writes over one of its parts.
     let out = stereoflow(&["eval", "--json", &k0, "--merge", &k0, &k1]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("would replace the input"));
