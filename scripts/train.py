@@ -134,8 +134,9 @@ def read_mapping(path):
 def map_name(m, name):
     """The mapping's new name for `name` (None: dropped), as stereoflow convert applies it:
     drop globs ('*' = any run), then an exact rename, else the longest matching prefix."""
-    import fnmatch
-    if any(fnmatch.fnmatchcase(name, p) for p in m["drop"]):
+    import re
+    # '*' is the only special character, as in stereoflow's matcher (src/convert.rs).
+    if any(re.fullmatch(".*".join(map(re.escape, p.split("*"))), name, re.S) for p in m["drop"]):
         return None
     if name in m["exact"]:
         return m["exact"][name]
@@ -476,6 +477,9 @@ def train(a):
     if len(inits) == 1 and not a.map and not inits[0].endswith(".safetensors"):
         ck = torch.load(inits[0], map_location="cpu", weights_only=False)
         run_ckpt = ck if isinstance(ck, dict) and "ema" in ck and "state" in ck else None
+    if run_ckpt is not None and a.freeze_init:
+        raise SystemExit("--freeze-init applies to published weights (--init with --map), not to "
+                         "another run's checkpoint")
     if run_ckpt is not None and st["step"] == 0:
         # warm start: the EMA weights of another run, with a fresh optimizer and schedule
         model.load_state_dict(run_ckpt["ema"]["state"])

@@ -297,6 +297,7 @@ fn run_infer(args: &InferArgs, quiet: bool) -> Result<()> {
         cloud: parse_cloud(args.z_far, args.flying_pixels)?,
         samples: match args.samples {
             0 => bail!("--samples 0: at least one sample is needed"),
+            n if n > 1024 => bail!("--samples {n}: at most 1024"),
             n => n,
         },
         reduce: args.reduce,
@@ -448,7 +449,7 @@ pub struct EvalArgs {
     pub report: Option<PathBuf>,
     /// Merge the --json results of the shards of one run (every K of N) into the result
     /// the unsharded run gives; takes no dataset or predictions.
-    #[arg(long, value_name = "PART.json", num_args = 1.., conflicts_with_all = ["dataset", "root", "pred_dir", "weights", "shard", "error_maps", "save_dir"])]
+    #[arg(long, value_name = "PART.json", num_args = 1.., conflicts_with_all = ["dataset", "root", "pred_dir", "weights", "shard", "error_maps", "save_dir", "protocol", "thresholds", "split", "subset", "pass", "left", "right", "gt", "mask", "skip_missing"])]
     pub merge: Vec<PathBuf>,
 }
 
@@ -559,6 +560,22 @@ fn finish_eval(result: &eval::Report, args: &EvalArgs, inputs: &[PathBuf], quiet
 fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {
     let spec = crate::manifest::Spec::shipped(&args.config)?;
     let (output, inputs) = args.files.split_last().context("give CHECKPOINT... OUT")?;
+    // The last path is written: a forgotten OUT must not turn a checkpoint into the output.
+    if output.extension().is_none_or(|e| !e.eq_ignore_ascii_case("safetensors")) {
+        bail!("{}: the output (the last path) must be a .safetensors file", output.display());
+    }
+    let mut plan = crate::outputs::OutputPlan::new();
+    inputs.iter().for_each(|p| plan.input(p));
+    plan.output(output)?;
+    plan.check()?;
+    // Only a file this command wrote may be replaced: anything else there may be a checkpoint.
+    if output.exists() {
+        let ours = crate::manifest::read_safetensors_header(output)
+            .is_ok_and(|h| h.metadata.get("format").is_some_and(|f| f == "stereoflow-weights-1"));
+        if !ours {
+            bail!("{}: exists and is not a weights file written by `stereoflow convert`; refusing to replace it (is it a checkpoint meant as an input? the output is the last path)", output.display());
+        }
+    }
     let read = |p: &PathBuf| -> Result<crate::convert::Mapping> {
         if p.as_os_str() == "-" {
             Ok(Default::default())

@@ -32,11 +32,7 @@ fn numbers(s: &str) -> Result<Vec<f64>> {
 impl Camera {
     /// Reads a calibration file in any of the accepted layouts (see [`Camera::parse`]).
     pub fn read(path: &Path) -> Result<Camera> {
-        let len = std::fs::metadata(path).with_context(|| format!("{}: cannot read calibration", path.display()))?.len();
-        if len > 1 << 20 {
-            bail!("{}: {len} bytes is too large for a calibration file", path.display());
-        }
-        let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read calibration", path.display()))?;
+        let text = crate::io::limits::read_text(path, 1 << 20).with_context(|| format!("{}: calibration", path.display()))?;
         Camera::parse(&text).with_context(|| format!("{}: calibration", path.display()))
     }
 

@@ -477,6 +477,7 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     };
     crate::interrupt::counting(if engine.is_some() { "prediction(s)" } else { "result file(s)" });
     let bar = crate::progress::bar(present.len() as u64, if engine.is_some() { "inferring" } else { "scoring" }, job.progress);
+    let stale_spreads = std::sync::atomic::AtomicUsize::new(0);
     let one = |index: usize, s: &Sample| -> Result<ImageScore> {
         let (map, path) = match &engine {
             Some(engine) => {
@@ -497,7 +498,19 @@ pub fn run(job: &EvalJob) -> Result<Report> {
                 (io::read_disparity(&p)?, p)
             }
         };
-        let std_file = std_path(&path).filter(|p| p.is_file());
+        // A spread belongs to stored predictions written with it (infer --samples writes it
+        // after the disparity): none for the model run here, none older than the prediction.
+        let std_file = match &engine {
+            Some(_) => None,
+            None => std_path(&path).filter(|p| p.is_file()).filter(|sp| {
+                let modified = |f: &Path| std::fs::metadata(f).and_then(|m| m.modified()).ok();
+                let fresh = matches!((modified(sp), modified(&path)), (Some(a), Some(b)) if a >= b);
+                if !fresh {
+                    stale_spreads.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+                fresh
+            }),
+        };
         let std = std_file.as_ref().map(|p| io::read_disparity(p).map(|m| (m, p.as_path()))).transpose()?;
         let (mut score, drawn) = score_sample(s, map, &path, &protocol, maps_dir.is_some(), std)?;
         score.index = index;
@@ -518,6 +531,10 @@ pub fn run(job: &EvalJob) -> Result<Report> {
         present.par_iter().map(|(i, s)| (*i, s.id.clone(), one(*i, s))).collect()
     };
     bar.finish_and_clear();
+    let stale = stale_spreads.into_inner();
+    if stale > 0 && job.progress {
+        eprintln!("warning: {stale} spread file(s) (<id>.std.<ext>) older than their prediction were ignored");
+    }
     let mut images = Vec::with_capacity(results.len());
     for (index, id, r) in results {
         match r {

@@ -435,7 +435,9 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
     if let PairSource::List(list) = &job.source {
         plan.input(list);
     }
-    let archive = job.submission.and_then(|sub| sub.archive(&out_dir));
+    // A shard holds part of the pairs: its archive would look complete and not be. The
+    // last run over all pairs (--skip-existing) packs them.
+    let archive = job.submission.filter(|_| job.shard.is_none_or(|(_, n)| n == 1)).and_then(|sub| sub.archive(&out_dir));
     if let Some(a) = &archive {
         plan.output(a)?;
     }
@@ -449,7 +451,7 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
     }
     let created = prepare_output_dir(&out_dir)?;
     let result = run_pairs(job, &mut pairs, &targets, &formats, out_dir.clone()).and_then(|summary| {
-        if let Some(sub) = job.submission {
+        if let (Some(sub), Some(_)) = (job.submission, &archive) {
             sub.pack(&out_dir, &packed)?;
         }
         Ok(summary)
@@ -551,7 +553,11 @@ fn run_pairs(job: &InferJob, pairs: &mut Vec<Pair>, targets: &Targets, formats: 
     for p in pairs.iter() {
         let size = io::image_file::image_size(&p.left)?;
         let run_size = scaled_size(size, job.scale);
-        budget.check(&engine, run_size, &p.left)?;
+        // Several samples keep their noises (two maps at padded size) and outputs.
+        let (hp, wp) = engine.model.padded_size(run_size.1, run_size.0);
+        let per_sample = (2 * hp * wp + size.0 * size.1) as u64 * 4;
+        let extra = if job.samples > 1 { per_sample.saturating_mul(job.samples as u64) } else { 0 };
+        budget.check_with(&engine, run_size, extra, &p.left)?;
         largest_estimate = largest_estimate.max(engine.memory_estimate(run_size));
         let t = Instant::now();
         let (l, r) = io::read_pair(&p.left, &p.right)?;

@@ -148,8 +148,14 @@ impl Budget {
 
     /// Refuses the pair of `left` (of `size` = width x height) if its estimate exceeds the limit.
     pub fn check(&self, engine: &Engine, size: (usize, usize), left: &Path) -> Result<()> {
+        self.check_with(engine, size, 0, left)
+    }
+
+    /// [`Budget::check`] with `extra` bytes the run holds beside the engine's own peak
+    /// (e.g. the noises and maps of several samples).
+    pub fn check_with(&self, engine: &Engine, size: (usize, usize), extra: u64, left: &Path) -> Result<()> {
         let Some(limit) = self.limit else { return Ok(()) };
-        let need = engine.memory_estimate(size);
+        let need = engine.memory_estimate(size).saturating_add(extra);
         if need > limit {
             let gb = |b: u64| b as f64 / (1u64 << 30) as f64;
             let source = if self.given { "--max-memory" } else { "memory available now" };

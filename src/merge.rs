@@ -114,7 +114,9 @@ fn accum_from(v: &Value, path: &Path, what: &str, thresholds: usize) -> Result<A
         errors: Vec::new(),
     };
     // Counts a scorer cannot produce would make rates past 100 % or negative counts.
-    let consistent = a.valid <= a.total
+    // One image has at most MAX_PIXELS pixels, so sums over any number of parts stay far below u64's range.
+    let consistent = a.total <= crate::io::limits::MAX_PIXELS
+        && a.valid <= a.total
         && a.bad.len() == thresholds
         && a.bad.iter().all(|&b| b <= a.valid)
         && a.d1 <= a.valid
@@ -157,7 +159,7 @@ fn read_part(path: &Path) -> Result<Part> {
     if len > MAX_PART_BYTES {
         bail!("{}: {len} bytes is larger than any result part ({} bytes at most)", path.display(), MAX_PART_BYTES);
     }
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let text = crate::io::limits::read_text(path, MAX_PART_BYTES)?;
     let doc: Value = serde_json::from_str(&text).with_context(|| format!("{}: not a JSON result of eval", path.display()))?;
     let m = doc.get("merge").filter(|m| m.is_object()).with_context(|| {
         format!("{}: no \"merge\" data (written by `eval --json` of an older version, or not by eval)", path.display())

@@ -183,7 +183,9 @@ fn published_layouts_merge_with_new_modules_and_run() {
     let d = tempfile::tempdir().unwrap();
     let reference = load(&fixture("stereoflow-tiny-vit.weights.safetensors"));
     let mapping = |name: &str| stereoflow::convert::Mapping::read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("weights-spec/mappings").join(name)).unwrap();
-    let (dav2_map, defom_map) = (mapping("dav2.toml"), mapping("defom.toml"));
+    // DEFOM's table only drops (its shared modules keep their names); DAv2's renames the ViT.
+    let dav2_map = mapping("dav2.toml");
+    assert!(mapping("defom.toml").prefix.is_empty());
     let new_module = |n: &str| ["stage1.", "dit1.", "dit2."].iter().any(|p| n.starts_with(p));
     let (mut dav2, mut defom, mut new) = (HashMap::new(), HashMap::new(), HashMap::new());
     for (name, t) in &reference {
@@ -215,6 +217,13 @@ fn published_layouts_merge_with_new_modules_and_run() {
     let maps = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights-spec/mappings");
     let (ma, mb) = (maps.join("dav2.toml"), maps.join("defom.toml"));
     let s = |p: &Path| p.to_str().unwrap().to_string();
+    // A forgotten OUT would make the last checkpoint the output: refused, nothing touched.
+    let before = std::fs::read(&c).unwrap();
+    let o = stereoflow(&["convert", &s(&a), &s(&b), &s(&c), "--config", "stereoflow-tiny-vit"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("refusing to replace it"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(&c).unwrap(), before);
+    let o = stereoflow(&["convert", &s(&a), &s(&d.path().join("x.pth")), "--config", "stereoflow-tiny-vit"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains(".safetensors"));
     // One checkpoint alone is not a model: the new modules are missing.
     let o = stereoflow(&["convert", &s(&b), &s(&out), "--config", "stereoflow-tiny-vit", "--map", &s(&mb)]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("221 missing"), "{}", String::from_utf8_lossy(&o.stderr));

@@ -37,7 +37,16 @@ fn kitti2015_testing_to_disp_0_and_a_zip() {
     // The _11 frames of the flow benchmark are not stereo pairs to submit.
     write_rgb(&t.join("image_2/000000_11.png"), 40, 24);
     let out = d.path().join("sub");
-    ok(&["--quiet", "infer", "--dataset", "kitti2015", "--root", s(&d.path().join("kitti")), "--split", "testing", "--submission", "kitti2015", "-o", s(&out)]);
+    let kitti = d.path().join("kitti");
+    let base = ["--quiet", "infer", "--dataset", "kitti2015", "--root", s(&kitti), "--split", "testing", "--submission", "kitti2015", "-o", s(&out)];
+    // A shard writes its pairs but no archive (it would look complete); the last run packs.
+    let mut shard = base.to_vec();
+    shard.extend(["--shard", "0/2"]);
+    ok(&shard);
+    assert!(out.join("disp_0/000000_10.png").is_file() && !out.join("submission.zip").exists());
+    let mut rest = base.to_vec();
+    rest.push("--skip-existing");
+    ok(&rest);
     let png = out.join("disp_0/000001_10.png");
     let got = io::read_disparity(&png).unwrap();
     let want = plain(&t.join("image_2/000001_10.png"), &t.join("image_3/000001_10.png"), &d.path().join("plain"));

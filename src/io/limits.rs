@@ -5,7 +5,8 @@
 //! crafted file is refused with an error instead of ending the process in an
 //! allocation failure.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
+use std::path::Path;
 
 /// Largest image or disparity map accepted: 2^28 pixels (16384 x 16384), far
 /// above any stereo benchmark (Middlebury full size is 3000 x 2000 = 6 Mpx).
@@ -45,3 +46,16 @@ pub fn check_pixels(width: u64, height: u64, what: &str) -> Result<()> {
 pub fn checked_product(dims: &[usize]) -> Option<u64> {
     dims.iter().try_fold(1u64, |acc, &d| acc.checked_mul(d as u64))
 }
+
+/// A text file of at most `max` bytes, refused beyond (metadata can lie for special files).
+pub fn read_text(path: &Path, max: u64) -> Result<String> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let mut text = String::new();
+    file.take(max + 1).read_to_string(&mut text).with_context(|| format!("{}: cannot read as text", path.display()))?;
+    if text.len() as u64 > max {
+        bail!("{}: larger than {max} bytes", path.display());
+    }
+    Ok(text)
+}
+

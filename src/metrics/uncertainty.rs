@@ -13,21 +13,44 @@
 /// Removal fractions, in steps of 1 %.
 const STEPS: usize = 100;
 
-/// EPE of what is left after removing the top fractions by `key` (descending).
+/// EPE of what is left after removing the top fractions by `key` (descending). Pixels
+/// with equal keys cannot be told apart: where a cut falls inside such a block, the
+/// block counts with its mean error (the expectation over its orders), so the curve
+/// does not depend on where in the image tied pixels sit.
 fn curve(errors: &[f32], key: &[f32]) -> Vec<f64> {
     let n = errors.len();
     let mut order: Vec<usize> = (0..n).collect();
-    // Most uncertain first; ties by index so the curve is reproducible.
-    order.sort_by(|&a, &b| key[b].total_cmp(&key[a]).then(a.cmp(&b)));
-    // Suffix sums: the error left after removing the first k.
-    let mut left = vec![0f64; n + 1];
-    for i in (0..n).rev() {
-        left[i] = left[i + 1] + errors[order[i]] as f64;
+    order.sort_by(|&a, &b| key[b].total_cmp(&key[a]));
+    // prefix[i]: error of the first i pixels in that order.
+    let mut prefix = vec![0f64; n + 1];
+    for (i, &o) in order.iter().enumerate() {
+        prefix[i + 1] = prefix[i] + errors[o] as f64;
     }
+    // Start of the tie block each position belongs to, and its end.
+    let mut block_start = vec![0usize; n];
+    let mut block_end = vec![0usize; n];
+    let mut i = 0;
+    while i < n {
+        let mut j = i + 1;
+        while j < n && key[order[j]] == key[order[i]] {
+            j += 1;
+        }
+        block_start[i..j].fill(i);
+        block_end[i..j].fill(j);
+        i = j;
+    }
+    let total = prefix[n];
     (0..STEPS)
         .map(|s| {
             let removed = n * s / STEPS;
-            left[removed] / (n - removed) as f64
+            let gone = if removed == 0 {
+                0.0
+            } else {
+                let (b0, b1) = (block_start[removed - 1], block_end[removed - 1]);
+                let mean = (prefix[b1] - prefix[b0]) / (b1 - b0) as f64;
+                prefix[b0] + (removed - b0) as f64 * mean
+            };
+            (total - gone) / (n - removed) as f64
         })
         .collect()
 }
@@ -91,6 +114,17 @@ mod tests {
         let reversed: Vec<f32> = errors.iter().map(|e| -e).collect();
         let (worst, _) = ause(&errors, &reversed);
         assert!(worst > random);
+    }
+
+    #[test]
+    fn tied_uncertainty_counts_as_its_mean() {
+        // One constant spread: every cut removes average pixels, the curve is flat at the
+        // EPE, so AUSE equals the random ranking's wherever the errors sit.
+        let errors: Vec<f32> = (0..100).map(|i| if i < 50 { 0.0 } else { 2.0 }).collect();
+        let (ause_flat, random) = ause(&errors, &[1.0; 100]);
+        assert!((ause_flat - random).abs() < 1e-12);
+        let reversed: Vec<f32> = errors.iter().rev().copied().collect();
+        assert!((ause(&reversed, &[1.0; 100]).0 - ause_flat).abs() < 1e-12, "no dependence on pixel order");
     }
 
     #[test]
