@@ -9,6 +9,7 @@
 use crate::error_map::{self, Rgb};
 use crate::eval::{ImageScore, Report};
 use crate::metrics::Region;
+use crate::report::metric_keys;
 use crate::outputs;
 use anyhow::{Context, Result};
 use rayon::prelude::*;
@@ -123,12 +124,7 @@ fn page(report: &Report, dir: &Path, with_pictures: &[bool]) -> Result<String> {
         let _ = writeln!(h, "</ul>");
     }
     // Summary: one row per mask.
-    let keys: Vec<String> = report.summary.iter().flat_map(|(_, m)| m.iter().flatten().map(|(k, _)| k.clone())).fold(Vec::new(), |mut acc, k| {
-        if !acc.contains(&k) {
-            acc.push(k);
-        }
-        acc
-    });
+    let keys = metric_keys(report.summary.iter().filter_map(|(_, m)| m.as_ref()));
     let _ = writeln!(h, "<h2>Summary</h2><table><tr><th>mask</th>");
     for k in &keys {
         let _ = write!(h, "<th>{}</th>", escape(k));
@@ -164,17 +160,7 @@ fn page(report: &Report, dir: &Path, with_pictures: &[bool]) -> Result<String> {
     };
     let mut order: Vec<usize> = (0..report.images.len()).collect();
     order.sort_by(|&a, &b| headline(&report.images[b]).total_cmp(&headline(&report.images[a])));
-    let image_keys: Vec<String> = report
-        .images
-        .iter()
-        .filter_map(|im| primary_of(im, region).and_then(|r| r.metrics.as_ref()))
-        .flat_map(|m| m.iter().map(|(k, _)| k.clone()))
-        .fold(Vec::new(), |mut acc, k| {
-            if !acc.contains(&k) {
-                acc.push(k);
-            }
-            acc
-        });
+    let image_keys = metric_keys(report.images.iter().filter_map(|im| primary_of(im, region).and_then(|r| r.metrics.as_ref())));
     let mask_name = report.images.first().and_then(|im| primary_of(im, region)).map_or(Region::All, |r| r.region).name();
     let _ = writeln!(
         h,

@@ -50,18 +50,21 @@ pub fn to_json(report: &Report) -> Value {
     })
 }
 
-/// One row per image and region; columns are the union of metric keys.
-pub fn to_csv(report: &Report) -> String {
+/// The metric keys of `sets`, each once, in the order they first appear: the columns
+/// of a table over several metric sets.
+pub fn metric_keys<'a>(sets: impl IntoIterator<Item = &'a MetricSet>) -> Vec<String> {
     let mut keys: Vec<String> = Vec::new();
-    for im in &report.images {
-        for r in &im.regions {
-            for (k, _) in r.metrics.iter().flatten() {
-                if !keys.contains(k) {
-                    keys.push(k.clone());
-                }
-            }
+    for (k, _) in sets.into_iter().flatten() {
+        if !keys.contains(k) {
+            keys.push(k.clone());
         }
     }
+    keys
+}
+
+/// One row per image and region; columns are the union of metric keys.
+pub fn to_csv(report: &Report) -> String {
+    let keys = metric_keys(report.images.iter().flat_map(|im| im.regions.iter().filter_map(|r| r.metrics.as_ref())));
     let mut out = String::from("id,mask");
     for k in &keys {
         out.push(',');
@@ -115,16 +118,7 @@ pub fn to_table(report: &Report) -> String {
     for n in &report.notes {
         out.push_str(&format!("  {n}\n"));
     }
-    let keys: Vec<String> = report
-        .summary
-        .iter()
-        .flat_map(|(_, m)| m.iter().flatten().map(|(k, _)| k.clone()))
-        .fold(Vec::new(), |mut acc, k| {
-            if !acc.contains(&k) {
-                acc.push(k);
-            }
-            acc
-        });
+    let keys = metric_keys(report.summary.iter().filter_map(|(_, m)| m.as_ref()));
     let width = keys.iter().map(|k| k.len().max(8)).collect::<Vec<_>>();
     out.push_str(&format!("{:<5}", "mask"));
     for (k, w) in keys.iter().zip(&width) {

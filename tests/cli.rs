@@ -4,11 +4,6 @@
 mod common;
 use common::*;
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn stereoflow(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_stereoflow")).args(args).output().unwrap()
-}
 
 /// A valid 2-image KITTI 2015 folder with exact predictions.
 fn kitti(root: &Path, pred: &Path) {

@@ -89,19 +89,21 @@ fn kitti2015_paper_protocols() {
     assert_close(metric(all, "epe"), 1.0, 1e-6, "EPE over the valid pixels");
 }
 
+/// One KITTI 2012 training frame `name` under `root` (both views, `gt` as disp_occ and
+/// disp_noc) and its prediction `p` under `pred`.
+fn write_kitti2012_frame(root: &Path, pred: &Path, name: &str, gt: &DisparityMap, p: &DisparityMap) {
+    write_kitti_views_and_gt(root, ["colored_0", "colored_1", "disp_occ", "disp_noc"], name, gt);
+    write_kitti(&pred.join("training/colored_0").join(name), p);
+}
+
 #[test]
 fn kitti2012_layout() {
     let d = tempfile::tempdir().unwrap();
     let (root, pred) = (d.path().join("k12"), d.path().join("pred"));
-    let t = root.join("training");
     let gt = map_from_fn(5, 2, |_, _| 20.0);
     let p = map_from_fn(5, 2, |x, _| if x == 0 { 22.5 } else { 20.0 });
     for name in ["000000_10.png", "000001_10.png", "000002_10.png"] {
-        write_rgb(&t.join("colored_0").join(name), 5, 2);
-        write_rgb(&t.join("colored_1").join(name), 5, 2);
-        write_kitti(&t.join("disp_occ").join(name), &gt);
-        write_kitti(&t.join("disp_noc").join(name), &gt);
-        write_kitti(&pred.join("training/colored_0").join(name), &p);
+        write_kitti2012_frame(&root, &pred, name, &gt, &p);
     }
     let r = eval::run(&job(DatasetKind::Kitti2012, &root, &pred, "official")).unwrap();
     assert_eq!(r.images.len(), 3);
@@ -169,16 +171,11 @@ fn middlebury_sdk_semantics() {
 fn kitti2012_official_empty_frame_scores_zero_est() {
     let d = tempfile::tempdir().unwrap();
     let (root, pred) = (d.path().join("k12"), d.path().join("pred"));
-    let t = root.join("training");
     let gt = map_from_fn(5, 2, |_, _| 20.0);
     let good = map_from_fn(5, 2, |x, _| if x == 0 { 22.5 } else { 20.0 });
     let empty = map_from_fn(5, 2, |_, _| f32::INFINITY); // stored as 0: no prediction
     for (name, p) in [("000000_10.png", &empty), ("000001_10.png", &good), ("000002_10.png", &good)] {
-        write_rgb(&t.join("colored_0").join(name), 5, 2);
-        write_rgb(&t.join("colored_1").join(name), 5, 2);
-        write_kitti(&t.join("disp_occ").join(name), &gt);
-        write_kitti(&t.join("disp_noc").join(name), &gt);
-        write_kitti(&pred.join("training/colored_0").join(name), p);
+        write_kitti2012_frame(&root, &pred, name, &gt, p);
     }
     let r = eval::run(&job(DatasetKind::Kitti2012, &root, &pred, "official")).unwrap();
     let noc = summary(&r, Region::Noc);

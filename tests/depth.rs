@@ -5,7 +5,6 @@
 mod common;
 use common::*;
 use std::path::Path;
-use std::process::Command;
 use stereoflow::depth::{Camera, CloudOptions};
 use stereoflow::infer::{write_outputs, Layer, Made, Scene, Target};
 use stereoflow::io::{disparity::ColorRange, read_disparity, DispFormat, DisparityMap, RgbImage};
@@ -102,10 +101,6 @@ fn invalid_far_and_flying_points_are_left_out() {
     let far = 500.0 * 0.12 / 10.0; // d = 6: z = 6 m
     let (_, near) = write_all(d.path(), &map, CloudOptions { z_far: Some(far as f32 - 0.01), flying_px: 0.0 });
     assert_eq!(near.len(), 14, "--z-far drops the far half");
-}
-
-fn stereoflow(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_stereoflow")).args(args).output().unwrap()
 }
 
 #[test]

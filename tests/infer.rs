@@ -5,7 +5,6 @@
 mod common;
 use common::*;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use stereoflow::io;
 
 /// Final disparity: max |rust - reference| in pixels.
@@ -17,10 +16,6 @@ fn root() -> PathBuf {
 
 fn weights() -> String {
     root().join("tests/fixtures/stereoflow-tiny.weights.safetensors").to_string_lossy().into_owned()
-}
-
-fn stereoflow(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_stereoflow")).args(args).output().unwrap()
 }
 
 fn s(p: &Path) -> &str {

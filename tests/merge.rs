@@ -6,18 +6,7 @@ mod common;
 use common::*;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use stereoflow::io::DisparityMap;
-
-fn stereoflow(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_stereoflow")).args(args).output().unwrap()
-}
-
-fn ok(args: &[&str]) -> Output {
-    let out = stereoflow(args);
-    assert!(out.status.success(), "{args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
-    out
-}
 
 /// A small deterministic generator (values in [0, 1)).
 struct Lcg(u64);
@@ -98,7 +87,7 @@ fn merged_equals_whole(dataset: &str, root: &Path, pred: &Path, out: &Path, extr
     let mut args: Vec<&str> = base.to_vec();
     args.extend(extra);
     args.extend(["--json", whole_json.to_str().unwrap(), "--csv", whole_csv.to_str().unwrap()]);
-    let whole_table = ok(&args).stdout;
+    let whole_table = stereoflow_ok(&args).stdout;
     let whole = read_json(&whole_json);
     assert!(whole["count"].as_u64().unwrap() > 3);
     for n in [1usize, 2, 3, 7] {
@@ -109,7 +98,7 @@ fn merged_equals_whole(dataset: &str, root: &Path, pred: &Path, out: &Path, extr
             let mut args: Vec<&str> = base.to_vec();
             args.extend(extra);
             args.extend(["--shard", &shard, "--json", part.to_str().unwrap()]);
-            ok(&args);
+            stereoflow_ok(&args);
             parts.push(part);
         }
         // Parts in any order.
@@ -117,7 +106,7 @@ fn merged_equals_whole(dataset: &str, root: &Path, pred: &Path, out: &Path, extr
         let (mj, mc) = (out.join(format!("merged{n}.json")), out.join(format!("merged{n}.csv")));
         let mut args = vec!["--quiet", "eval", "--json", mj.to_str().unwrap(), "--csv", mc.to_str().unwrap(), "--merge"];
         args.extend(parts.iter().map(|p| p.to_str().unwrap()));
-        let table = ok(&args).stdout;
+        let table = stereoflow_ok(&args).stdout;
         let merged = read_json(&mj);
         for key in whole.as_object().unwrap().keys() {
             assert_eq!(merged[key], whole[key], "{dataset}, {n} parts: field {key} differs");
@@ -163,7 +152,7 @@ fn parts_that_do_not_belong_together_are_refused() {
         let mut args = vec!["--quiet", "eval", "--dataset", dataset, "--root", root.to_str().unwrap(), "--pred-dir", pred.to_str().unwrap()];
         args.extend(["--skip-missing", "--shard", shard, "--json", p.to_str().unwrap()]);
         args.extend(extra);
-        ok(&args);
+        stereoflow_ok(&args);
         p.to_str().unwrap().to_string()
     };
     let k0 = part("k0.json", "kitti2015", &kroot, &kpred, "0/2", &[]);
@@ -210,7 +199,7 @@ fn parts_that_do_not_belong_together_are_refused() {
     let out = stereoflow(&["eval", "--json", &k0, "--merge", &k0, &k1]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("would replace the input"));
     // And the parts do merge.
-    ok(&["--quiet", "eval", "--json", merged.to_str().unwrap(), "--merge", &k1, &k0]);
+    stereoflow_ok(&["--quiet", "eval", "--json", merged.to_str().unwrap(), "--merge", &k1, &k0]);
 }
 
 #[test]
@@ -226,7 +215,7 @@ fn error_maps_and_report() {
     }
     let (maps, report) = (d.path().join("maps"), d.path().join("report"));
     let (r, p) = (root.to_str().unwrap(), pred.to_str().unwrap());
-    ok(&["--quiet", "eval", "--dataset", "kitti2015", "--root", r, "--pred-dir", p, "--error-maps", maps.to_str().unwrap(), "--report", report.to_str().unwrap()]);
+    stereoflow_ok(&["--quiet", "eval", "--dataset", "kitti2015", "--root", r, "--pred-dir", p, "--error-maps", maps.to_str().unwrap(), "--report", report.to_str().unwrap()]);
     let px = |path: &Path, x: u32, y: u32| image::open(path).unwrap().to_rgb8().get_pixel(x, y).0;
     let exact = maps.join("training/image_2/000000_10.error.png");
     let off = maps.join("training/image_2/000001_10.error.png");

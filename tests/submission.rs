@@ -4,17 +4,7 @@
 mod common;
 use common::*;
 use std::path::Path;
-use std::process::{Command, Output};
 use stereoflow::io::{self, kitti_png};
-
-fn stereoflow(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_stereoflow")).args(args).output().unwrap()
-}
-
-fn ok(args: &[&str]) {
-    let o = stereoflow(args);
-    assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
-}
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -22,7 +12,7 @@ fn s(p: &Path) -> &str {
 
 /// The same pair through a plain run, to compare values with.
 fn plain(left: &Path, right: &Path, dir: &Path) -> io::DisparityMap {
-    ok(&["--quiet", "infer", s(left), s(right), "-o", s(dir), "--format", "pfm"]);
+    stereoflow_ok(&["--quiet", "infer", s(left), s(right), "-o", s(dir), "--format", "pfm"]);
     io::read_disparity(&dir.join(format!("{}.pfm", left.file_stem().unwrap().to_string_lossy()))).unwrap()
 }
 
@@ -42,11 +32,11 @@ fn kitti2015_testing_to_disp_0_and_a_zip() {
     // A shard writes its pairs but no archive (it would look complete); the last run packs.
     let mut shard = base.to_vec();
     shard.extend(["--shard", "0/2"]);
-    ok(&shard);
+    stereoflow_ok(&shard);
     assert!(out.join("disp_0/000000_10.png").is_file() && !out.join("submission.zip").exists());
     let mut rest = base.to_vec();
     rest.push("--skip-existing");
-    ok(&rest);
+    stereoflow_ok(&rest);
     let png = out.join("disp_0/000001_10.png");
     let got = io::read_disparity(&png).unwrap();
     let want = plain(&t.join("image_2/000001_10.png"), &t.join("image_3/000001_10.png"), &d.path().join("plain"));
@@ -83,7 +73,7 @@ fn middlebury_test_split_with_method_and_time() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--method"), "a method name is required");
     let mut args = base.to_vec();
     args.extend(["--method", "SFlow"]);
-    ok(&args);
+    stereoflow_ok(&args);
     let disp = io::read_disparity(&out.join("testQ/Bicycle2/disp0SFlow.pfm")).unwrap();
     let want = plain(&root.join("testQ/Bicycle2/im0.png"), &root.join("testQ/Bicycle2/im1.png"), &d.path().join("plain"));
     let worst = disp.data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
@@ -105,7 +95,7 @@ fn eth3d_two_view_test_layout() {
         write_rgb(&root.join("two_view_test").join(scene).join("im1.png"), 24, 16);
     }
     let out = d.path().join("sub");
-    ok(&["--quiet", "infer", "--dataset", "eth3d", "--root", s(&root), "--split", "test", "--submission", "eth3d", "-o", s(&out)]);
+    stereoflow_ok(&["--quiet", "infer", "--dataset", "eth3d", "--root", s(&root), "--split", "test", "--submission", "eth3d", "-o", s(&out)]);
     let dir = out.join("low_res_two_view");
     assert_eq!(io::read_disparity(&dir.join("sand_box_1l.pfm")).unwrap().size(), (24, 16));
     let text = std::fs::read_to_string(dir.join("lakeside_1l.txt")).unwrap();

@@ -87,13 +87,6 @@ impl DispFormat {
         matches!(self, Self::DepthPfm | Self::DepthExr | Self::DepthNpy | Self::Ply)
     }
 
-    /// By name or alias, as on the command line.
-    pub fn parse(s: &str) -> Result<Self> {
-        <Self as clap::ValueEnum>::from_str(s.trim(), true).map_err(|_| {
-            let names: Vec<&str> = Self::ALL.iter().map(|f| f.name()).collect();
-            anyhow::anyhow!("unknown output format {s:?} (expected one of {})", names.join(", "))
-        })
-    }
 
     /// File suffix written for this format. The colour map gets its own suffix
     /// so it never collides with a KITTI PNG of the same sample.

@@ -350,17 +350,8 @@ impl RmsNorm {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::kernels::tests::values;
     use candle_core::Device;
-
-    fn values(n: usize, seed: u64) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        (0..n)
-            .map(|_| {
-                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((state >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
 
     /// Conv3d by its definition: six nested loops, zero padding, cubic stride.
     #[allow(clippy::too_many_arguments)]

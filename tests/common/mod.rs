@@ -5,7 +5,20 @@ pub mod parity;
 
 use image::{ImageBuffer, Luma, Rgb};
 use std::path::Path;
+use std::process::{Command, Output};
 use stereoflow::io::{pfm, DisparityMap};
+
+/// Runs the built binary with `args`.
+pub fn stereoflow(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_stereoflow")).args(args).output().unwrap()
+}
+
+/// Runs the built binary and asserts it succeeded (its stderr in the message).
+pub fn stereoflow_ok(args: &[&str]) -> Output {
+    let out = stereoflow(args);
+    assert!(out.status.success(), "{args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
 
 pub fn write_rgb(path: &Path, w: u32, h: u32) {
     std::fs::create_dir_all(path.parent().unwrap()).unwrap();
@@ -47,14 +60,21 @@ pub fn metric(set: &[(String, f64)], key: &str) -> f64 {
     set.iter().find(|(k, _)| k == key).unwrap_or_else(|| panic!("no metric {key} in {set:?}")).1
 }
 
-/// One KITTI 2015 training frame `name` (e.g. 000000_10.png) under `root`: both views
-/// (6x3), `gt` as disp_occ_0 and disp_noc_0, and an all-background obj_map.
-pub fn write_kitti_frame(root: &Path, name: &str, gt: &DisparityMap) {
+/// A KITTI training frame `name` under `root`/training in the folders `[left, right,
+/// occ, noc]` of an edition: both views at `gt`'s size, `gt` as both ground truths.
+pub fn write_kitti_views_and_gt(root: &Path, folders: [&str; 4], name: &str, gt: &DisparityMap) {
     let t = root.join("training");
     let (w, h) = (gt.width as u32, gt.height as u32);
-    write_rgb(&t.join("image_2").join(name), w, h);
-    write_rgb(&t.join("image_3").join(name), w, h);
-    write_kitti(&t.join("disp_occ_0").join(name), gt);
-    write_kitti(&t.join("disp_noc_0").join(name), gt);
-    write_gray8(&t.join("obj_map").join(name), w, h, |_, _| 0);
+    write_rgb(&t.join(folders[0]).join(name), w, h);
+    write_rgb(&t.join(folders[1]).join(name), w, h);
+    write_kitti(&t.join(folders[2]).join(name), gt);
+    write_kitti(&t.join(folders[3]).join(name), gt);
+}
+
+/// One KITTI 2015 training frame `name` (e.g. 000000_10.png) under `root`: both views,
+/// `gt` as disp_occ_0 and disp_noc_0, and an all-background obj_map.
+pub fn write_kitti_frame(root: &Path, name: &str, gt: &DisparityMap) {
+    write_kitti_views_and_gt(root, ["image_2", "image_3", "disp_occ_0", "disp_noc_0"], name, gt);
+    let obj = root.join("training/obj_map").join(name);
+    write_gray8(&obj, gt.width as u32, gt.height as u32, |_, _| 0);
 }
