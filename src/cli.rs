@@ -118,6 +118,11 @@ pub struct EngineArgs {
     /// cpu, or cuda (builds with the `cuda` feature).
     #[arg(long, value_enum, default_value_t = DeviceName::Cpu, value_name = "DEVICE")]
     pub device: DeviceName,
+    /// f32, or bf16: convolutions and linear layers with bf16 inputs and f32 sums on the
+    /// CPU's AMX units (Intel Xeon 4th generation or later), about twice as fast; disparities
+    /// differ from f32 by a few hundredths of a pixel.
+    #[arg(long, value_enum, default_value_t = PrecisionName::F32, value_name = "f32|bf16")]
+    pub precision: PrecisionName,
     /// Skip both StereoDiTs: the matcher's priors only (ablation).
     #[arg(long)]
     pub no_dit: bool,
@@ -207,6 +212,13 @@ pub enum DeviceName {
     Cuda,
 }
 
+/// `--precision` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PrecisionName {
+    F32,
+    Bf16,
+}
+
 /// `--dtype` values of `convert`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum StoredDType {
@@ -254,6 +266,10 @@ fn engine_spec(args: &EngineArgs) -> Result<crate::infer::EngineSpec> {
         no_dit: args.no_dit,
         no_final_dit: args.no_final_dit,
         stage1_only: args.stage1_only,
+        precision: match args.precision {
+            PrecisionName::F32 => crate::model::kernels::Precision::F32,
+            PrecisionName::Bf16 => crate::model::kernels::Precision::Bf16,
+        },
     })
 }
 

@@ -6,6 +6,7 @@ use crate::depth::{self, Camera, CloudOptions};
 use crate::submission::Submission;
 use crate::outputs::{self, OutputPlan};
 use crate::io::{self, disparity::ColorRange, DispFormat, DisparityMap, RgbImage};
+use crate::model::kernels::Precision;
 use crate::model::{Noise, RunOptions, StereoFlow, Taps};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
@@ -145,10 +146,16 @@ pub struct EngineSpec {
     pub no_dit: bool,
     pub no_final_dit: bool,
     pub stage1_only: bool,
+    /// Rounding of the CPU kernels' matrix products (`--precision`).
+    pub precision: Precision,
 }
 
 impl EngineSpec {
     pub fn load(&self) -> Result<Engine> {
+        if self.precision == Precision::Bf16 && !matches!(self.device, Device::Cpu) {
+            anyhow::bail!("--precision bf16 is a CPU mode (AMX); on CUDA the engine runs in f32");
+        }
+        crate::model::kernels::set_precision(self.precision).map_err(|e| anyhow::anyhow!("{e}"))?;
         let mut engine = Engine::load(&self.weights, self.device.clone(), self.noise.clone(), self.max_disp)?;
         if let Some(iters) = self.iters {
             engine.opts.iters = iters;

@@ -289,3 +289,32 @@ fn samples_share_work_and_match_separate_runs() {
     let o = stereoflow(&["--quiet", "infer", s(&l), s(&r), "-o", s(&out), "--weights", &weights(), "--samples", "0"]);
     assert_eq!(o.status.code(), Some(1));
 }
+
+/// `--precision bf16` (AMX): the built-in model's disparity on Motorcycle stays within a few
+/// hundredths of a pixel of f32 (measured: EPE 2.9363 -> 2.9369 px). On a CPU without AMX the
+/// flag is one clear error and nothing is written.
+#[test]
+fn bf16_precision_stays_close_to_f32() {
+    let moto = root().join("tests/data/motorcycle");
+    let (l, r) = (moto.join("im0.png"), moto.join("im1.png"));
+    let d = tempfile::tempdir().unwrap();
+    let (f32_dir, bf16_dir) = (d.path().join("f32"), d.path().join("bf16"));
+    let run = |dir: &Path, precision: &str| {
+        stereoflow(&["--quiet", "infer", s(&l), s(&r), "--scale", "0.5", "-o", s(dir), "--format", "pfm", "--precision", precision])
+    };
+    let out = run(&bf16_dir, "bf16");
+    if !stereoflow::model::amx::available() {
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && e.contains("needs a CPU with AMX"), "{e}");
+        assert!(!bf16_dir.join("im0.pfm").exists());
+        return;
+    }
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = run(&f32_dir, "f32");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (a, b) = (io::read_disparity(&f32_dir.join("im0.pfm")).unwrap(), io::read_disparity(&bf16_dir.join("im0.pfm")).unwrap());
+    assert_eq!(a.size(), b.size());
+    let mean = a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs() as f64).sum::<f64>() / a.data.len() as f64;
+    assert!(mean > 0.0, "bf16 ran the same arithmetic as f32: the AMX kernels were not used");
+    assert!(mean < 0.02, "bf16 differs from f32 by {mean} px on average");
+}

@@ -99,6 +99,9 @@ impl DitBlock {
     }
 }
 
+/// Most bytes one per-pixel temporary of the pixel decoder may hold (see StereoDit::forward).
+const DECODER_BLOCK_BYTES: usize = 8 << 20;
+
 /// x + silu(rms(x) @ W1) @ W2 with (W1 | W2) generated from the patch token.
 struct NerfBlock {
     generator: Linear,
@@ -107,21 +110,10 @@ struct NerfBlock {
     ratio: usize,
 }
 
-/// L2-normalises w (N, I, O) over its input axis I (eps 1e-12, as F.normalize).
-fn normalize_inputs(w: &Tensor) -> Result<Tensor> {
-    let norm = w.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
-    w.broadcast_div(&norm)
-}
-
 impl NerfBlock {
     fn forward(&self, x: &Tensor, z: &Tensor) -> Result<Tensor> {
-        let (hx, r) = (self.hx, self.ratio);
-        let n = hx * hx * r;
-        let p = self.generator.forward(z)?; // (N, 2n)
-        let w1 = normalize_inputs(&p.narrow(1, 0, n)?.reshape(((), hx, hx * r))?)?;
-        let w2 = normalize_inputs(&p.narrow(1, n, n)?.reshape(((), hx * r, hx))?)?;
-        let y = self.norm.forward(x)?.matmul(&w1)?.silu()?.matmul(&w2)?;
-        x + y
+        let p = self.generator.forward(z)?; // (N, 2 hx^2 ratio)
+        super::fused::nerf_block(x, &p, self.norm.weight(), self.hx, self.ratio, self.norm.eps())
     }
 }
 
@@ -302,13 +294,25 @@ impl StereoDit {
         let z = modulate(&self.ln.forward(&tok)?, &m[0], &m[1])?; // (B, L, h)
         taps.put(&format!("{prefix}z"), &z);
 
-        // Pixel decoder over each patch's pixels: (B*L, P*P, hx).
-        let mut y = self.dec_embed.forward(&xs, cost, unc, p)?;
+        // Pixel decoder over each patch's pixels: (B*L, P*P, hx), a block of patches at a time.
+        // Patches are independent here, and a block's per-pixel temporaries (hx * ratio channels
+        // at full resolution: 67 MB each for stereoflow-s at 512x256 in one piece) stay a few MB,
+        // reused by the allocator instead of fresh pages, with memory that no longer scales with
+        // the image.
+        let y = self.dec_embed.forward(&xs, cost, unc, p)?;
         let zf = z.reshape((b * l, self.hidden))?;
-        for blk in &self.dec_blocks {
-            y = blk.forward(&y, &zf)?;
+        let widest = self.dec_blocks.iter().map(|blk| blk.hx * blk.ratio).max().unwrap_or(1).max(y.dim(2)?);
+        let per_block = (DECODER_BLOCK_BYTES / (p * p * widest * 4).max(1)).max(1);
+        let mut parts = Vec::with_capacity((b * l).div_ceil(per_block));
+        for start in (0..b * l).step_by(per_block) {
+            let n = per_block.min(b * l - start);
+            let (mut yb, zb) = (y.narrow(0, start, n)?, zf.narrow(0, start, n)?);
+            for blk in &self.dec_blocks {
+                yb = blk.forward(&yb, &zb)?;
+            }
+            parts.push(self.dec_head.forward(&self.dec_norm.forward(&yb)?)?);
         }
-        let v = (self.dec_head.forward(&self.dec_norm.forward(&y)?)? * self.s_d)?; // (B*L, P*P, 1)
+        let v = (Tensor::cat(&parts, 0)? * self.s_d)?; // (B*L, P*P, 1)
         v.reshape((b, gh, gw, p, p))?.permute((0, 1, 3, 2, 4))?.contiguous()?.reshape((b, 1, h, w))
     }
 }

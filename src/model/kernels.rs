@@ -32,6 +32,35 @@
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// How the CPU kernels' matrix products round their inputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    /// f32 throughout (the default; the parity tests' path).
+    F32,
+    /// Convolutions and linear layers take bf16 inputs with f32 sums, on AMX
+    /// (amx.rs); everything else stays f32.
+    Bf16,
+}
+
+/// The process-wide precision, like PyTorch's `set_float32_matmul_precision`:
+/// a property of the run (`--precision`), not of a layer.
+static BF16: AtomicBool = AtomicBool::new(false);
+
+/// Sets the precision of every later convolution and linear layer on the CPU.
+/// bf16 needs AMX (Intel Xeon 4th generation or later): without it, an error.
+pub fn set_precision(precision: Precision) -> Result<()> {
+    if precision == Precision::Bf16 && !super::amx::available() {
+        candle_core::bail!("--precision bf16 needs a CPU with AMX (AMX-BF16 and AMX-TILE, Intel Xeon 4th generation or later), which this one lacks");
+    }
+    BF16.store(precision == Precision::Bf16, Ordering::Relaxed);
+    Ok(())
+}
+
+pub fn precision() -> Precision {
+    if BF16.load(Ordering::Relaxed) { Precision::Bf16 } else { Precision::F32 }
+}
 
 /// conv2d of x (N, Cin, H, W) with w (Cout, Cin, kh, kw), square padding and
 /// stride, dilation 1, one group; `bias` (Cout) is added.
@@ -42,7 +71,52 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, str
     }
     // The bias rides along after the weights: one op, two inputs.
     let packed = weights_and_bias(w, bias, w.dim(0)?)?;
-    x.contiguous()?.apply_op2_no_bwd(&packed, &TapGemmConv { padding, stride, weight_shape: w.dims4()? })
+    let (cout, cin) = (w.dim(0)?, w.dim(1)?);
+    // AMX pads channels to whole tiles (16 / 32): below 16 on either side that waste, and the
+    // bf16 copy of the input, cost more than the f32 GEMMs save.
+    let bf16 = precision() == Precision::Bf16 && cin >= AMX_MIN_CHANNELS && cout >= AMX_MIN_CHANNELS;
+    x.contiguous()?.apply_op2_no_bwd(&packed, &TapGemmConv { padding, stride, weight_shape: w.dims4()?, bf16 })
+}
+
+/// x (..., in) times `wt` (in, out) plus `bias` (out): a linear layer whose
+/// weights are stored transposed. bf16 on AMX when that precision is set.
+pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let bf16 = precision() == Precision::Bf16 && x.device().is_cpu() && x.dtype() == DType::F32 && wt.dtype() == DType::F32;
+    if !bf16 {
+        let y = x.broadcast_matmul(wt)?;
+        return match bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        };
+    }
+    let packed = weights_and_bias(wt, bias, wt.dim(1)?)?;
+    x.contiguous()?.apply_op2_no_bwd(&packed, &AmxLinear { weight_shape: wt.dims2()? })
+}
+
+/// The bf16 linear layer as a CustomOp2 of x and the packed (in, out) weights + bias.
+struct AmxLinear {
+    weight_shape: (usize, usize),
+}
+
+impl CustomOp2 for AmxLinear {
+    fn name(&self) -> &'static str {
+        "stereoflow-linear-bf16"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, wb) = two_f32("stereoflow-linear-bf16", s1, l1, s2, l2)?;
+        let (inner, out) = self.weight_shape;
+        let dims = l1.shape().dims();
+        if dims.last() != Some(&inner) || wb.len() != inner * out + out {
+            candle_core::bail!("stereoflow-linear-bf16: weights {:?} do not fit input {:?}", self.weight_shape, l1.shape());
+        }
+        let rows = l1.shape().elem_count() / inner.max(1);
+        let (wt, bias) = wb.split_at(inner * out);
+        let y = super::amx::linear_bf16(x, wt, bias, rows, inner, out);
+        let mut shape = dims.to_vec();
+        *shape.last_mut().expect("dims checked non-empty") = out;
+        Ok((CpuStorage::F32(y), Shape::from(shape)))
+    }
 }
 
 /// The weights flattened with the bias (zeros if none, `cout` long) after them:
@@ -74,6 +148,9 @@ fn plus_bias(y: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     }
 }
 
+/// Fewest input and output channels a convolution needs to run on AMX in bf16 mode.
+const AMX_MIN_CHANNELS: usize = 16;
+
 /// Fewest output columns one task computes (all taps, all output channels).
 const MIN_COLUMN_BLOCK: usize = 256;
 /// Input floats (Cin x columns) a block aims at: its taps' reads stay in L2.
@@ -98,6 +175,8 @@ struct TapGemmConv {
     stride: usize,
     /// (Cout, Cin, kh, kw) of the weights packed (with the bias after them) in the second input.
     weight_shape: (usize, usize, usize, usize),
+    /// bf16 on AMX (amx::conv2d_bf16) instead of the f32 GEMMs.
+    bf16: bool,
 }
 
 impl CustomOp2 for TapGemmConv {
@@ -113,6 +192,14 @@ impl CustomOp2 for TapGemmConv {
             candle_core::bail!("stereoflow-conv2d: weights {:?} do not fit {cin} input channels", self.weight_shape);
         }
         let (s, p) = (self.stride, self.padding);
+        if self.bf16 {
+            if h + 2 * p < kh || wd + 2 * p < kw {
+                candle_core::bail!("stereoflow-conv2d: kernel {kh}x{kw} larger than the padded input");
+            }
+            let out = super::amx::conv2d_bf16(x, wb, (n, cin, h, wd), (cout, kh, kw), p, s);
+            let (hout, wout) = ((h + 2 * p - kh) / s + 1, (wd + 2 * p - kw) / s + 1);
+            return Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))));
+        }
         if (kh, kw, s, p) == (1, 1, 1, 0) {
             return Ok(conv1x1(x, wb, n, cin, cout, h * wd, Shape::from((n, cout, h, wd))));
         }

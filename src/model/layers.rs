@@ -2,7 +2,7 @@
 //! and linear layers. 3D convolutions are built from candle's conv2d by folding depth into the
 //! batch and summing one conv2d per depth tap (candle has no conv3d).
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor};
 
 use super::weights::Weights;
 
@@ -293,11 +293,7 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.broadcast_matmul(&self.weight_t)?;
-        match &self.bias {
-            Some(b) => y.broadcast_add(b),
-            None => Ok(y),
-        }
+        super::kernels::linear(x, &self.weight_t, self.bias.as_ref())
     }
 }
 
@@ -319,14 +315,7 @@ impl LayerNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centered = x.broadcast_sub(&mean)?;
-        let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
-        let y = centered.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        match &self.affine {
-            Some((w, b)) => y.broadcast_mul(w)?.broadcast_add(b),
-            None => Ok(y),
-        }
+        super::fused::layer_norm(x, self.affine.as_ref().map(|(w, b)| (w, b)), self.eps)
     }
 }
 
@@ -342,8 +331,15 @@ impl RmsNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
-        x.broadcast_div(&(ms + self.eps)?.sqrt()?)?.broadcast_mul(&self.weight)
+        super::fused::rms_norm(x, &self.weight, self.eps)
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn eps(&self) -> f64 {
+        self.eps
     }
 }
 

@@ -13,10 +13,12 @@
 //! # Ok(()) }
 //! ```
 
+pub mod amx;
 pub mod config;
 pub mod dit;
 pub mod dpt;
 pub mod encoders;
+pub mod fused;
 pub mod kernels;
 pub mod layers;
 pub mod lookup;

@@ -24,13 +24,8 @@ pub fn crop(x: &Tensor, pads: [usize; 4]) -> Result<Tensor> {
     x.narrow(rank - 2, t, h - t - b)?.narrow(rank - 1, l, w - l - r)
 }
 
-/// InstanceNorm2d without affine (biased variance over H, W).
-pub fn instance_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
-    let mean = x.mean_keepdim((2, 3))?;
-    let centered = x.broadcast_sub(&mean)?;
-    let var = centered.sqr()?.mean_keepdim((2, 3))?;
-    centered.broadcast_div(&(var + eps)?.sqrt()?)
-}
+// InstanceNorm2d (no affine) and softmax are fused kernels on the CPU.
+pub use super::fused::{instance_norm, softmax};
 
 pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
     candle_nn::ops::sigmoid(x)
@@ -38,11 +33,6 @@ pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
 
 pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
     x.maximum(&(x * slope)?)
-}
-
-/// Softmax along `dim`, max-subtracted.
-pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
-    candle_nn::ops::softmax(x, dim)
 }
 
 /// Most bytes one block of attention scores may hold; larger score matrices

@@ -1,0 +1,337 @@
+//! Fused element-wise work: the normalisations as one pass per group of
+//! values (candle's compositions make six tensors and six passes over
+//! memory), and softmax over the last axis. CPU f32 only; other devices and
+//! dtypes take the candle composition, which the tests compare against.
+
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
+use rayon::prelude::*;
+
+/// What a group is normalised by.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Norm {
+    /// (x - mean) / sqrt(var + eps), biased variance (LayerNorm, InstanceNorm).
+    Standard,
+    /// x / sqrt(mean(x^2) + eps) (RMSNorm).
+    Rms,
+}
+
+/// Normalises each run of `len` contiguous values of x, then scales and
+/// shifts value i of a run by scale[i], shift[i] (packed as the second input:
+/// `len` scales, then `len` shifts).
+struct GroupNorm {
+    len: usize,
+    eps: f64,
+    norm: Norm,
+}
+
+impl CustomOp2 for GroupNorm {
+    fn name(&self) -> &'static str {
+        "stereoflow-group-norm"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(affine)) = (s1, s2) else {
+            candle_core::bail!("stereoflow-group-norm: f32 only");
+        };
+        let (Some((a0, a1)), Some((b0, b1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("stereoflow-group-norm: inputs must be contiguous");
+        };
+        let (x, affine) = (&x[a0..a1], &affine[b0..b1]);
+        let len = self.len;
+        if len == 0 || x.len() % len != 0 || affine.len() != 2 * len {
+            candle_core::bail!("stereoflow-group-norm: {} values do not form groups of {len}", x.len());
+        }
+        let (scale, shift) = affine.split_at(len);
+        let mut out = vec![0f32; x.len()];
+        // Small groups (a token's channels) are batched per task; planes go one per task.
+        let min_groups = (4096 / len).max(1);
+        out.par_chunks_mut(len).with_min_len(min_groups).zip(x.par_chunks(len)).for_each(|(dst, src)| {
+            let n = len as f64;
+            let (mean, denom) = match self.norm {
+                Norm::Standard => {
+                    let mean = lane_sum(src, |v| v) / n;
+                    let m = mean as f32;
+                    (mean, lane_sum(src, |v| (v - m) * (v - m)) / n)
+                }
+                Norm::Rms => (0.0, lane_sum(src, |v| v * v) / n),
+            };
+            let inv = (1.0 / (denom + self.eps).sqrt()) as f32;
+            let mean = mean as f32;
+            for (((d, &v), &a), &b) in dst.iter_mut().zip(src).zip(scale).zip(shift) {
+                *d = (v - mean) * inv * a + b;
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Sum of f(v) over `values`: 16 f32 lanes (the loop vectorizes), each lane's
+/// partial sums over at most 4096 values, added up in f64.
+fn lane_sum(values: &[f32], f: impl Fn(f32) -> f32) -> f64 {
+    let mut total = 0f64;
+    for block in values.chunks(4096) {
+        let mut lanes = [0f32; 16];
+        let mut chunks = block.chunks_exact(16);
+        for c in &mut chunks {
+            for (l, &v) in lanes.iter_mut().zip(c) {
+                *l += f(v);
+            }
+        }
+        total += lanes.iter().map(|&l| l as f64).sum::<f64>() + chunks.remainder().iter().map(|&v| f(v) as f64).sum::<f64>();
+    }
+    total
+}
+
+fn fused_cpu(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == DType::F32
+}
+
+/// The packed (scale, shift) second input; ones and zeros where absent.
+fn affine(len: usize, scale: Option<&Tensor>, shift: Option<&Tensor>, like: &Tensor) -> Result<Tensor> {
+    let scale = match scale {
+        Some(s) => s.to_dtype(DType::F32)?.reshape(len)?,
+        None => Tensor::ones(len, DType::F32, like.device())?,
+    };
+    let shift = match shift {
+        Some(s) => s.to_dtype(DType::F32)?.reshape(len)?,
+        None => Tensor::zeros(len, DType::F32, like.device())?,
+    };
+    Tensor::cat(&[scale, shift], 0)
+}
+
+/// LayerNorm over the last axis, with optional (weight, bias) of that length.
+pub fn layer_norm(x: &Tensor, affine_wb: Option<(&Tensor, &Tensor)>, eps: f64) -> Result<Tensor> {
+    if !fused_cpu(x) {
+        return layer_norm_composed(x, affine_wb, eps);
+    }
+    let len = x.dim(D::Minus1)?;
+    let packed = affine(len, affine_wb.map(|a| a.0), affine_wb.map(|a| a.1), x)?;
+    x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len, eps, norm: Norm::Standard })
+}
+
+fn layer_norm_composed(x: &Tensor, affine_wb: Option<(&Tensor, &Tensor)>, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centered = x.broadcast_sub(&mean)?;
+    let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
+    let y = centered.broadcast_div(&(var + eps)?.sqrt()?)?;
+    match affine_wb {
+        Some((w, b)) => y.broadcast_mul(w)?.broadcast_add(b),
+        None => Ok(y),
+    }
+}
+
+/// RMSNorm over the last axis times `weight`.
+pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
+    if !fused_cpu(x) {
+        return rms_norm_composed(x, weight, eps);
+    }
+    let len = x.dim(D::Minus1)?;
+    let packed = affine(len, Some(weight), None, x)?;
+    x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len, eps, norm: Norm::Rms })
+}
+
+fn rms_norm_composed(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
+    let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+    x.broadcast_div(&(ms + eps)?.sqrt()?)?.broadcast_mul(weight)
+}
+
+/// InstanceNorm2d without affine of (B, C, H, W): biased variance over H, W.
+pub fn instance_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
+    if !fused_cpu(x) {
+        return instance_norm_composed(x, eps);
+    }
+    let (_, _, h, w) = x.dims4()?;
+    let packed = affine(h * w, None, None, x)?;
+    x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len: h * w, eps, norm: Norm::Standard })
+}
+
+fn instance_norm_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim((2, 3))?;
+    let centered = x.broadcast_sub(&mean)?;
+    let var = centered.sqr()?.mean_keepdim((2, 3))?;
+    centered.broadcast_div(&(var + eps)?.sqrt()?)
+}
+
+/// Softmax along `dim`, max-subtracted: candle's one-pass kernel over the
+/// last axis, the composition over any other.
+pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
+    if dim + 1 == x.rank() && fused_cpu(x) {
+        candle_nn::ops::softmax_last_dim(&x.contiguous()?)
+    } else {
+        candle_nn::ops::softmax(x, dim)
+    }
+}
+
+/// The StereoDiT pixel decoder's block, x + silu(rms(x) W1) W2, with per-patch
+/// weights W1 (hx, hx r) and W2 (hx r, hx) taken from `params` (N, 2 hx^2 r)
+/// and L2-normalised over their input axis; x is (N, P*P, hx). One task per
+/// patch does it all in cache: candle's composition writes eight tensors of
+/// up to P*P*hx*r values per patch.
+pub fn nerf_block(x: &Tensor, params: &Tensor, rms_weight: &Tensor, hx: usize, ratio: usize, eps: f64) -> Result<Tensor> {
+    if !fused_cpu(x) || params.dtype() != DType::F32 {
+        return nerf_block_composed(x, params, rms_weight, hx, ratio, eps);
+    }
+    let packed = rms_weight.to_dtype(DType::F32)?.contiguous()?;
+    x.contiguous()?.apply_op3_no_bwd(&params.contiguous()?, &packed, &NerfBlock { hx, ratio, eps })
+}
+
+/// L2-normalises w (N, I, O) over its input axis I (eps 1e-12, as F.normalize).
+fn normalize_inputs(w: &Tensor) -> Result<Tensor> {
+    let norm = w.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
+    w.broadcast_div(&norm)
+}
+
+fn nerf_block_composed(x: &Tensor, params: &Tensor, rms_weight: &Tensor, hx: usize, ratio: usize, eps: f64) -> Result<Tensor> {
+    let n = hx * hx * ratio;
+    let w1 = normalize_inputs(&params.narrow(1, 0, n)?.reshape(((), hx, hx * ratio))?)?;
+    let w2 = normalize_inputs(&params.narrow(1, n, n)?.reshape(((), hx * ratio, hx))?)?;
+    let y = rms_norm_composed(x, rms_weight, eps)?.matmul(&w1)?.silu()?.matmul(&w2)?;
+    x + y
+}
+
+struct NerfBlock {
+    hx: usize,
+    ratio: usize,
+    eps: f64,
+}
+
+impl candle_core::CustomOp3 for NerfBlock {
+    fn name(&self) -> &'static str {
+        "stereoflow-nerf-block"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(params), CpuStorage::F32(g)) = (s1, s2, s3) else {
+            candle_core::bail!("stereoflow-nerf-block: f32 only");
+        };
+        let (Some((a0, a1)), Some((b0, b1)), Some((c0, c1))) = (l1.contiguous_offsets(), l2.contiguous_offsets(), l3.contiguous_offsets()) else {
+            candle_core::bail!("stereoflow-nerf-block: inputs must be contiguous");
+        };
+        let (x, params, g) = (&x[a0..a1], &params[b0..b1], &g[c0..c1]);
+        let (hx, wide) = (self.hx, self.hx * self.ratio);
+        let (patches, pixels, hx_x) = l1.shape().dims3()?;
+        let n = hx * wide;
+        if hx_x != hx || l2.shape().dims2()? != (patches, 2 * n) || g.len() != hx {
+            candle_core::bail!("stereoflow-nerf-block: shapes {:?} {:?} {:?} do not fit hx {hx}, ratio {}", l1.shape(), l2.shape(), l3.shape(), self.ratio);
+        }
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(pixels * hx).zip(x.par_chunks(pixels * hx)).zip(params.par_chunks(2 * n)).for_each(|((dst, src), p)| {
+            // Normalised weights: column o of W (rows = inputs) divided by its L2 norm.
+            let normalized = |w: &[f32], rows: usize, cols: usize| -> Vec<f32> {
+                let mut norms = vec![0f32; cols];
+                for row in w.chunks_exact(cols) {
+                    for (s, &v) in norms.iter_mut().zip(row) {
+                        *s += v * v;
+                    }
+                }
+                for s in &mut norms {
+                    *s = 1.0 / s.sqrt().max(1e-12);
+                }
+                let mut out = w.to_vec();
+                for row in out.chunks_exact_mut(cols).take(rows) {
+                    for (v, &s) in row.iter_mut().zip(&norms) {
+                        *v *= s;
+                    }
+                }
+                out
+            };
+            let w1 = normalized(&p[..n], hx, wide);
+            let w2 = normalized(&p[n..], wide, hx);
+            let mut xn = vec![0f32; pixels * hx];
+            for (d, row) in xn.chunks_exact_mut(hx).zip(src.chunks_exact(hx)) {
+                let ms = row.iter().map(|v| v * v).sum::<f32>() / hx as f32;
+                let inv = 1.0 / (ms as f64 + self.eps).sqrt() as f32;
+                for ((d, &v), &gw) in d.iter_mut().zip(row).zip(g) {
+                    *d = v * inv * gw;
+                }
+            }
+            let mut h = vec![0f32; pixels * wide];
+            dst.copy_from_slice(src);
+            // SAFETY: row-major operands of the stated sizes: h (pixels x wide) = xn (pixels x
+            // hx) w1 (hx x wide); then dst (pixels x hx) += silu(h) w2 (wide x hx).
+            unsafe {
+                gemm::gemm(pixels, wide, hx, h.as_mut_ptr(), 1, wide as isize, false, xn.as_ptr(), 1, hx as isize, w1.as_ptr(), 1, wide as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
+            }
+            for v in &mut h {
+                *v /= 1.0 + (-*v).exp();
+            }
+            unsafe {
+                gemm::gemm(pixels, hx, wide, dst.as_mut_ptr(), 1, hx as isize, true, h.as_ptr(), 1, wide as isize, w2.as_ptr(), 1, hx as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::kernels::tests::values;
+    use candle_core::Device;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(a.dims(), b.dims());
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// Each fused normalisation against its candle composition, over shapes
+    /// with one value per group, odd sizes, offsets far from zero (where a
+    /// one-pass variance would cancel) and non-contiguous inputs.
+    #[test]
+    fn norms_match_their_compositions() {
+        let dev = Device::Cpu;
+        for (i, &(b, c, h, w)) in [(1, 3, 5, 7), (2, 4, 1, 1), (1, 16, 33, 17), (3, 2, 9, 64), (1, 1, 1, 384)].iter().enumerate() {
+            let seed = 70 + 5 * i as u64;
+            let offset = if i % 2 == 0 { 0.0 } else { 100.0 };
+            let data: Vec<f32> = values(b * c * h * w, seed).iter().map(|v| v * 3.0 + offset).collect();
+            let x = Tensor::from_vec(data, (b, c, h, w), &dev).unwrap();
+            let xt = x.transpose(2, 3).unwrap().contiguous().unwrap().transpose(2, 3).unwrap();
+            let weight = Tensor::from_vec(values(w, seed + 1), w, &dev).unwrap();
+            let bias = Tensor::from_vec(values(w, seed + 2), w, &dev).unwrap();
+            for input in [&x, &xt] {
+                let tol = 2e-5 * (1.0 + offset as f32 / 10.0);
+                let d = max_diff(&instance_norm(input, 1e-5).unwrap(), &instance_norm_composed(input, 1e-5).unwrap());
+                assert!(d <= tol, "instance norm case {i}: {d}");
+                let d = max_diff(&layer_norm(input, None, 1e-6).unwrap(), &layer_norm_composed(input, None, 1e-6).unwrap());
+                assert!(d <= tol, "layer norm case {i}: {d}");
+                let d = max_diff(&layer_norm(input, Some((&weight, &bias)), 1e-6).unwrap(), &layer_norm_composed(input, Some((&weight, &bias)), 1e-6).unwrap());
+                assert!(d <= tol, "affine layer norm case {i}: {d}");
+                let d = max_diff(&rms_norm(input, &weight, 1e-6).unwrap(), &rms_norm_composed(input, &weight, 1e-6).unwrap());
+                assert!(d <= 2e-5, "rms norm case {i}: {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn softmax_matches_the_composition() {
+        let dev = Device::Cpu;
+        let x = Tensor::from_vec(values(2 * 3 * 50, 9).iter().map(|v| v * 30.0).collect::<Vec<f32>>(), (2, 3, 50), &dev).unwrap();
+        for dim in 0..3 {
+            let d = max_diff(&softmax(&x, dim).unwrap(), &candle_nn::ops::softmax(&x, dim).unwrap());
+            assert!(d <= 1e-6, "dim {dim}: {d}");
+        }
+        let xt = x.transpose(1, 2).unwrap();
+        let d = max_diff(&softmax(&xt, 2).unwrap(), &candle_nn::ops::softmax(&xt, 2).unwrap());
+        assert!(d <= 1e-6, "non-contiguous: {d}");
+    }
+
+    /// The fused pixel-decoder block against its candle composition, with
+    /// weights generated far from unit norm and a non-contiguous input.
+    #[test]
+    fn nerf_block_matches_the_composition() {
+        let dev = Device::Cpu;
+        for (i, &(patches, pixels, hx, ratio)) in [(3, 16, 8, 2), (2, 256, 32, 4), (5, 9, 4, 3)].iter().enumerate() {
+            let seed = 500 + 7 * i as u64;
+            let x = Tensor::from_vec(values(patches * pixels * hx, seed), (patches, pixels, hx), &dev).unwrap();
+            let params: Vec<f32> = values(patches * 2 * hx * hx * ratio, seed + 1).iter().map(|v| v * 5.0).collect();
+            let params = Tensor::from_vec(params, (patches, 2 * hx * hx * ratio), &dev).unwrap();
+            let g = Tensor::from_vec(values(hx, seed + 2), hx, &dev).unwrap();
+            let want = nerf_block_composed(&x, &params, &g, hx, ratio, 1e-6).unwrap();
+            let d = max_diff(&nerf_block(&x, &params, &g, hx, ratio, 1e-6).unwrap(), &want);
+            assert!(d <= 1e-5, "case {i}: {d}");
+            let xt = x.transpose(0, 1).unwrap().contiguous().unwrap().transpose(0, 1).unwrap();
+            let d = max_diff(&nerf_block(&xt, &params, &g, hx, ratio, 1e-6).unwrap(), &want);
+            assert!(d <= 1e-5, "non-contiguous case {i}: {d}");
+        }
+    }
+}
