@@ -78,8 +78,13 @@ pub fn k_chunk(k: usize) -> usize {
 }
 
 /// The tile registers of the running thread, configured for K chunks of `kc`
-/// bf16 and released again on drop.
-pub struct TileScope(());
+/// bf16 and released again on drop. Bound to its thread (not Send or Sync),
+/// and one at a time per thread: a second would reconfigure the first's tiles.
+pub struct TileScope(std::marker::PhantomData<*const ()>);
+
+thread_local! {
+    static TILES_IN_USE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
 
 #[repr(C, align(64))]
 struct TileConfig {
@@ -93,7 +98,8 @@ struct TileConfig {
 impl TileScope {
     /// Call only when [`available`] is true.
     pub fn new(kc: usize) -> Self {
-        assert!(available() && kc >= 2 && kc <= 32 && kc % 2 == 0, "TileScope: AMX unavailable or bad chunk {kc}");
+        assert!(available() && (2..=32).contains(&kc) && kc % 2 == 0, "TileScope: AMX unavailable or bad chunk {kc}");
+        assert!(!TILES_IN_USE.with(|t| t.replace(true)), "TileScope: this thread's tiles are already in use");
         let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], bytes_per_row: [0; 16], rows: [0; 16] };
         for t in 0..4 {
             cfg.bytes_per_row[t] = 64;
@@ -109,7 +115,7 @@ impl TileScope {
         }
         // SAFETY: AMX is available (asserted); the config is a valid palette-1 layout.
         unsafe { std::arch::asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly)) };
-        TileScope(())
+        TileScope(std::marker::PhantomData)
     }
 
     /// Clears the four accumulators.
@@ -179,6 +185,7 @@ impl Drop for TileScope {
     fn drop(&mut self) {
         // SAFETY: releases the tile state this scope configured.
         unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+        TILES_IN_USE.with(|t| t.set(false));
     }
 }
 
@@ -233,7 +240,7 @@ impl SendPtr {
 }
 
 /// conv2d in bf16 on AMX: x (N, Cin, H, W) f32 with the (Cout, Cin, kh, kw)
-/// weights followed by the bias (Cout) in `wb`; square padding and stride.
+/// weights and the bias (Cout); square padding and stride.
 ///
 /// The same tap decomposition as the f32 kernel (kernels.rs): the input is
 /// copied once into s x s zero-padded phase planes, here in bf16 with channel
@@ -242,7 +249,8 @@ impl SendPtr {
 /// Each 32 x 32 block of the "wide" output (Cout x Hout*Wq) keeps its four
 /// accumulators over all taps and channel chunks and is stored once; the
 /// crop to Wout columns adds the bias.
-pub fn conv2d_bf16(x: &[f32], wb: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), padding: usize, stride: usize) -> Vec<f32> {
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_bf16(x: &[f32], weights: &[f32], bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), padding: usize, stride: usize, relu: bool) -> Vec<f32> {
     use rayon::prelude::*;
     let (s, p) = (stride, padding);
     let (hp, wp) = (h + 2 * p, wd + 2 * p);
@@ -258,7 +266,6 @@ pub fn conv2d_bf16(x: &[f32], wb: &[f32], (n, cin, h, wd): (usize, usize, usize,
     let (cout_pad, taps) = (round_up(cout, 32), kh * kw);
     let wide = hout * wq;
     let wide_pad = round_up(wide, 32);
-    let (weights, bias) = wb.split_at(cout * cin * kh * kw);
     // A per tap: (cout_pad, cin_pad) bf16, zero-padded.
     let mut a = vec![0u16; taps * cout_pad * cin_pad];
     a.par_chunks_mut(cout_pad * cin_pad).enumerate().for_each(|(t, at)| {
@@ -310,7 +317,7 @@ pub fn conv2d_bf16(x: &[f32], wb: &[f32], (n, cin, h, wd): (usize, usize, usize,
         ob.par_chunks_mut(hout * wout).zip(dst.par_chunks(wide_pad)).enumerate().for_each(|(o, (orow, wide_row))| {
             for (out_row, src) in orow.chunks_exact_mut(wout).zip(wide_row.chunks(wq)) {
                 for (d, &v) in out_row.iter_mut().zip(&src[..wout]) {
-                    *d = v + bias[o];
+                    *d = if relu { (v + bias[o]).max(0.0) } else { v + bias[o] };
                 }
             }
         });
@@ -358,6 +365,10 @@ fn fill_pair_plane(dst: &mut [u16], x: &[f32], c0: usize, (cin, h, w): (usize, u
 /// on AMX: A is x rounded to bf16, B the weights repacked into pair rows.
 pub fn linear_bf16(x: &[f32], wt: &[f32], bias: &[f32], rows: usize, inner: usize, out: usize) -> Vec<f32> {
     use rayon::prelude::*;
+    if rows == 0 || out == 0 || inner == 0 {
+        // Nothing to multiply: the bias per row (or nothing).
+        return (0..rows).flat_map(|_| bias.iter().copied()).collect();
+    }
     let kc = k_chunk(inner);
     let (k_pad, rows_pad, out_pad) = (round_up(inner, kc), round_up(rows, 32), round_up(out, 32));
     let mut a = vec![0u16; rows_pad * k_pad];
@@ -481,8 +492,8 @@ mod tests {
             let (hout, wout) = ((h + 2 * p - kh) / s + 1, (w + 2 * p - kw) / s + 1);
             assert_eq!(want.dims(), &[n, cout, hout, wout]);
             let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let wb: Vec<f32> = wv.iter().chain(&bv).copied().collect();
-            let got = conv2d_bf16(&xv, &wb, (n, cin, h, w), (cout, kh, kw), p, s);
+            let got = conv2d_bf16(&xv, &wv, &bv, (n, cin, h, w), (cout, kh, kw), p, s, i % 2 == 1);
+            let want: Vec<f32> = if i % 2 == 1 { want.iter().map(|v| v.max(0.0)).collect() } else { want };
             assert_eq!(got.len(), want.len(), "case {i}");
             let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
             let diff = got.iter().zip(&want).fold(0f32, |m, (g, w)| m.max((g - w).abs()));

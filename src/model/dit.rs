@@ -111,9 +111,13 @@ struct NerfBlock {
 }
 
 impl NerfBlock {
-    fn forward(&self, x: &Tensor, z: &Tensor) -> Result<Tensor> {
-        let p = self.generator.forward(z)?; // (N, 2 hx^2 ratio)
-        super::fused::nerf_block(x, &p, self.norm.weight(), self.hx, self.ratio, self.norm.eps())
+    /// The per-patch weights (N, 2 hx^2 ratio) generated from the patch tokens z (N, hidden).
+    fn params(&self, z: &Tensor) -> Result<Tensor> {
+        self.generator.forward(z)
+    }
+
+    fn forward(&self, x: &Tensor, params: &Tensor) -> Result<Tensor> {
+        super::fused::nerf_block(x, params, self.norm.weight(), self.hx, self.ratio, self.norm.eps())
     }
 }
 
@@ -303,12 +307,14 @@ impl StereoDit {
         let zf = z.reshape((b * l, self.hidden))?;
         let widest = self.dec_blocks.iter().map(|blk| blk.hx * blk.ratio).max().unwrap_or(1).max(y.dim(2)?);
         let per_block = (DECODER_BLOCK_BYTES / (p * p * widest * 4).max(1)).max(1);
+        // Each block's generated weights for every patch at once: one GEMM over the tokens.
+        let params = self.dec_blocks.iter().map(|blk| blk.params(&zf)).collect::<Result<Vec<_>>>()?;
         let mut parts = Vec::with_capacity((b * l).div_ceil(per_block));
         for start in (0..b * l).step_by(per_block) {
             let n = per_block.min(b * l - start);
-            let (mut yb, zb) = (y.narrow(0, start, n)?, zf.narrow(0, start, n)?);
-            for blk in &self.dec_blocks {
-                yb = blk.forward(&yb, &zb)?;
+            let mut yb = y.narrow(0, start, n)?;
+            for (blk, p) in self.dec_blocks.iter().zip(&params) {
+                yb = blk.forward(&yb, &p.narrow(0, start, n)?)?;
             }
             parts.push(self.dec_head.forward(&self.dec_norm.forward(&yb)?)?);
         }

@@ -26,7 +26,7 @@ impl ResidualConvUnit {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.conv2.forward(&self.conv1.forward(&x.relu()?)?.relu()?)? + x
+        self.conv2.forward(&self.conv1.forward_relu(&x.relu()?)?)? + x
     }
 }
 

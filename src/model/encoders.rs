@@ -5,6 +5,7 @@ use candle_core::{Result, Tensor};
 
 use super::config::{Config, NormKind};
 use super::layers::Conv2d;
+use super::fused::instance_norm_act;
 use super::ops::instance_norm;
 use super::weights::Weights;
 
@@ -34,6 +35,15 @@ impl NormConv {
             Ok(y)
         }
     }
+
+    /// relu(forward(x)), the ReLU fused into the last op.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        if self.instance {
+            instance_norm_act(&self.conv.forward(x)?, INSTANCE_EPS, true)
+        } else {
+            self.conv.forward_relu(x)
+        }
+    }
 }
 
 /// relu(x' + relu(n2(c2(relu(n1(c1(x))))))), x' = n(conv1x1 stride s)(x) when the shape changes.
@@ -56,8 +66,8 @@ impl ResidualBlock {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv1.forward(x)?.relu()?;
-        let y = self.conv2.forward(&y)?.relu()?;
+        let y = self.conv1.forward_relu(x)?;
+        let y = self.conv2.forward_relu(&y)?;
         let shortcut = match &self.downsample {
             Some(d) => d.forward(x)?,
             None => x.clone(),
@@ -77,7 +87,7 @@ impl ConvBlock {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.conv.forward(x)?.relu()
+        self.conv.forward_relu(x)
     }
 }
 
@@ -120,7 +130,7 @@ impl Trunk {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut x = self.stem.forward(x)?.relu()?;
+        let mut x = self.stem.forward_relu(x)?;
         for layer in &self.layers {
             x = layer.forward(&x)?;
         }

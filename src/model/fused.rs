@@ -22,6 +22,8 @@ struct GroupNorm {
     len: usize,
     eps: f64,
     norm: Norm,
+    /// ReLU on the output.
+    relu: bool,
 }
 
 impl CustomOp2 for GroupNorm {
@@ -59,6 +61,11 @@ impl CustomOp2 for GroupNorm {
             let mean = mean as f32;
             for (((d, &v), &a), &b) in dst.iter_mut().zip(src).zip(scale).zip(shift) {
                 *d = (v - mean) * inv * a + b;
+            }
+            if self.relu {
+                for d in dst.iter_mut() {
+                    *d = d.max(0.0);
+                }
             }
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
@@ -106,7 +113,7 @@ pub fn layer_norm(x: &Tensor, affine_wb: Option<(&Tensor, &Tensor)>, eps: f64) -
     }
     let len = x.dim(D::Minus1)?;
     let packed = affine(len, affine_wb.map(|a| a.0), affine_wb.map(|a| a.1), x)?;
-    x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len, eps, norm: Norm::Standard })
+    x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len, eps, norm: Norm::Standard, relu: false })
 }
 
 fn layer_norm_composed(x: &Tensor, affine_wb: Option<(&Tensor, &Tensor)>, eps: f64) -> Result<Tensor> {
@@ -127,7 +134,7 @@ pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
     }
     let len = x.dim(D::Minus1)?;
     let packed = affine(len, Some(weight), None, x)?;
-    x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len, eps, norm: Norm::Rms })
+    x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len, eps, norm: Norm::Rms, relu: false })
 }
 
 fn rms_norm_composed(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
@@ -137,12 +144,18 @@ fn rms_norm_composed(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
 
 /// InstanceNorm2d without affine of (B, C, H, W): biased variance over H, W.
 pub fn instance_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
+    instance_norm_act(x, eps, false)
+}
+
+/// InstanceNorm2d, then ReLU when `relu` (in the same pass on the CPU).
+pub fn instance_norm_act(x: &Tensor, eps: f64, relu: bool) -> Result<Tensor> {
     if !fused_cpu(x) {
-        return instance_norm_composed(x, eps);
+        let y = instance_norm_composed(x, eps)?;
+        return if relu { y.relu() } else { Ok(y) };
     }
     let (_, _, h, w) = x.dims4()?;
     let packed = affine(h * w, None, None, x)?;
-    x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len: h * w, eps, norm: Norm::Standard })
+    x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len: h * w, eps, norm: Norm::Standard, relu })
 }
 
 fn instance_norm_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
@@ -292,6 +305,8 @@ mod tests {
                 let tol = 2e-5 * (1.0 + offset as f32 / 10.0);
                 let d = max_diff(&instance_norm(input, 1e-5).unwrap(), &instance_norm_composed(input, 1e-5).unwrap());
                 assert!(d <= tol, "instance norm case {i}: {d}");
+                let d = max_diff(&instance_norm_act(input, 1e-5, true).unwrap(), &instance_norm_composed(input, 1e-5).unwrap().relu().unwrap());
+                assert!(d <= tol, "instance norm + relu case {i}: {d}");
                 let d = max_diff(&layer_norm(input, None, 1e-6).unwrap(), &layer_norm_composed(input, None, 1e-6).unwrap());
                 assert!(d <= tol, "layer norm case {i}: {d}");
                 let d = max_diff(&layer_norm(input, Some((&weight, &bias)), 1e-6).unwrap(), &layer_norm_composed(input, Some((&weight, &bias)), 1e-6).unwrap());

@@ -30,7 +30,7 @@
 //! sample1d: the 1D linear sampling behind every lookup and the warp, in one
 //! pass (candle's composition makes a dozen temporaries and two gathers).
 
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -65,17 +65,22 @@ pub fn precision() -> Precision {
 /// conv2d of x (N, Cin, H, W) with w (Cout, Cin, kh, kw), square padding and
 /// stride, dilation 1, one group; `bias` (Cout) is added.
 pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, stride: usize) -> Result<Tensor> {
+    conv2d_act(x, w, bias, padding, stride, false)
+}
+
+/// conv2d, then ReLU when `relu`: on the CPU applied as the output is written.
+pub fn conv2d_act(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, stride: usize, relu: bool) -> Result<Tensor> {
     let fast = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 && stride > 0;
     if !fast {
-        return plus_bias(x.conv2d(w, padding, stride, 1, 1)?, bias);
+        let y = plus_bias(x.conv2d(w, padding, stride, 1, 1)?, bias)?;
+        return if relu { y.relu() } else { Ok(y) };
     }
-    // The bias rides along after the weights: one op, two inputs.
-    let packed = weights_and_bias(w, bias, w.dim(0)?)?;
     let (cout, cin) = (w.dim(0)?, w.dim(1)?);
     // AMX pads channels to whole tiles (16 / 32): below 16 on either side that waste, and the
     // bf16 copy of the input, cost more than the f32 GEMMs save.
     let bf16 = precision() == Precision::Bf16 && cin >= AMX_MIN_CHANNELS && cout >= AMX_MIN_CHANNELS;
-    x.contiguous()?.apply_op2_no_bwd(&packed, &TapGemmConv { padding, stride, weight_shape: w.dims4()?, bf16 })
+    let bias = bias_or_zeros(bias, cout, w)?;
+    x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: w.dims4()?, bf16, relu })
 }
 
 /// x (..., in) times `wt` (in, out) plus `bias` (out): a linear layer whose
@@ -89,29 +94,28 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> 
             None => Ok(y),
         };
     }
-    let packed = weights_and_bias(wt, bias, wt.dim(1)?)?;
-    x.contiguous()?.apply_op2_no_bwd(&packed, &AmxLinear { weight_shape: wt.dims2()? })
+    let bias = bias_or_zeros(bias, wt.dim(1)?, wt)?;
+    x.contiguous()?.apply_op3_no_bwd(&wt.contiguous()?, &bias, &AmxLinear { weight_shape: wt.dims2()? })
 }
 
-/// The bf16 linear layer as a CustomOp2 of x and the packed (in, out) weights + bias.
+/// The bf16 linear layer as a CustomOp3 of x, the (in, out) weights and the bias.
 struct AmxLinear {
     weight_shape: (usize, usize),
 }
 
-impl CustomOp2 for AmxLinear {
+impl CustomOp3 for AmxLinear {
     fn name(&self) -> &'static str {
         "stereoflow-linear-bf16"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, wb) = two_f32("stereoflow-linear-bf16", s1, l1, s2, l2)?;
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, wt, bias) = three_f32("stereoflow-linear-bf16", (s1, l1), (s2, l2), (s3, l3))?;
         let (inner, out) = self.weight_shape;
         let dims = l1.shape().dims();
-        if dims.last() != Some(&inner) || wb.len() != inner * out + out {
+        if dims.last() != Some(&inner) || wt.len() != inner * out || bias.len() != out {
             candle_core::bail!("stereoflow-linear-bf16: weights {:?} do not fit input {:?}", self.weight_shape, l1.shape());
         }
         let rows = l1.shape().elem_count() / inner.max(1);
-        let (wt, bias) = wb.split_at(inner * out);
         let y = super::amx::linear_bf16(x, wt, bias, rows, inner, out);
         let mut shape = dims.to_vec();
         *shape.last_mut().expect("dims checked non-empty") = out;
@@ -119,14 +123,19 @@ impl CustomOp2 for AmxLinear {
     }
 }
 
-/// The weights flattened with the bias (zeros if none, `cout` long) after them:
-/// the second input of the conv ops.
-fn weights_and_bias(w: &Tensor, bias: Option<&Tensor>, cout: usize) -> Result<Tensor> {
-    let bias = match bias {
-        Some(b) => b.to_dtype(DType::F32)?.reshape(cout)?,
-        None => Tensor::zeros(cout, DType::F32, w.device())?,
-    };
-    Tensor::cat(&[w.flatten_all()?, bias], 0)
+/// The bias as the ops' third input: (cout) f32, zeros if none.
+fn bias_or_zeros(bias: Option<&Tensor>, cout: usize, like: &Tensor) -> Result<Tensor> {
+    match bias {
+        Some(b) => b.to_dtype(DType::F32)?.reshape(cout)?.contiguous(),
+        None => Tensor::zeros(cout, DType::F32, like.device()),
+    }
+}
+
+/// The f32 slices of a CustomOp3's three contiguous inputs.
+fn three_f32<'a>(op: &str, (s1, l1): (&'a CpuStorage, &Layout), (s2, l2): (&'a CpuStorage, &Layout), (s3, l3): (&'a CpuStorage, &Layout)) -> Result<(&'a [f32], &'a [f32], &'a [f32])> {
+    let (a, b) = two_f32(op, s1, l1, s2, l2)?;
+    let (c, _) = two_f32(op, s3, l3, s3, l3)?;
+    Ok((a, b, c))
 }
 
 /// The f32 slices of a CustomOp2's two contiguous inputs.
@@ -173,22 +182,24 @@ impl SendPtr {
 struct TapGemmConv {
     padding: usize,
     stride: usize,
-    /// (Cout, Cin, kh, kw) of the weights packed (with the bias after them) in the second input.
+    /// (Cout, Cin, kh, kw) of the weights, the second input (the bias is the third).
     weight_shape: (usize, usize, usize, usize),
     /// bf16 on AMX (amx::conv2d_bf16) instead of the f32 GEMMs.
     bf16: bool,
+    /// ReLU on the output.
+    relu: bool,
 }
 
-impl CustomOp2 for TapGemmConv {
+impl CustomOp3 for TapGemmConv {
     fn name(&self) -> &'static str {
         "stereoflow-conv2d"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, wb) = two_f32("stereoflow-conv2d", s1, l1, s2, l2)?;
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, weights, bias) = three_f32("stereoflow-conv2d", (s1, l1), (s2, l2), (s3, l3))?;
         let (n, cin, h, wd) = l1.shape().dims4()?;
         let (cout, cin_w, kh, kw) = self.weight_shape;
-        if cin_w != cin || wb.len() != cout * cin * kh * kw + cout {
+        if cin_w != cin || weights.len() != cout * cin * kh * kw || bias.len() != cout {
             candle_core::bail!("stereoflow-conv2d: weights {:?} do not fit {cin} input channels", self.weight_shape);
         }
         let (s, p) = (self.stride, self.padding);
@@ -196,12 +207,12 @@ impl CustomOp2 for TapGemmConv {
             if h + 2 * p < kh || wd + 2 * p < kw {
                 candle_core::bail!("stereoflow-conv2d: kernel {kh}x{kw} larger than the padded input");
             }
-            let out = super::amx::conv2d_bf16(x, wb, (n, cin, h, wd), (cout, kh, kw), p, s);
+            let out = super::amx::conv2d_bf16(x, weights, bias, (n, cin, h, wd), (cout, kh, kw), p, s, self.relu);
             let (hout, wout) = ((h + 2 * p - kh) / s + 1, (wd + 2 * p - kw) / s + 1);
             return Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))));
         }
         if (kh, kw, s, p) == (1, 1, 1, 0) {
-            return Ok(conv1x1(x, wb, n, cin, cout, h * wd, Shape::from((n, cout, h, wd))));
+            return Ok(conv1x1(x, weights, bias, n, cin, cout, h * wd, Shape::from((n, cout, h, wd)), self.relu));
         }
         let (hp, wp) = (h + 2 * p, wd + 2 * p);
         if hp < kh || wp < kw {
@@ -211,7 +222,6 @@ impl CustomOp2 for TapGemmConv {
         // Phase planes: one extra row keeps every tap's shifted view inside its plane.
         let (hq, wq) = (hp.div_ceil(s) + 1, wp.div_ceil(s));
         let plane = hq * wq;
-        let (weights, bias) = wb.split_at(cout * cin * kh * kw);
         // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a copy.
         let taps = kh * kw;
         let mut tap_major = vec![0f32; weights.len()];
@@ -317,7 +327,13 @@ impl CustomOp2 for TapGemmConv {
             let ob = &mut out[b * cout * hout * wout..(b + 1) * cout * hout * wout];
             ob.par_chunks_mut(hout * wout).zip(dst.par_chunks(wide)).for_each(|(orow, wide_row)| {
                 for (out_row, src) in orow.chunks_exact_mut(wout).zip(wide_row.chunks(wq)) {
-                    out_row.copy_from_slice(&src[..wout]);
+                    if self.relu {
+                        for (d, &v) in out_row.iter_mut().zip(src) {
+                            *d = v.max(0.0);
+                        }
+                    } else {
+                        out_row.copy_from_slice(&src[..wout]);
+                    }
                 }
             });
         }
@@ -326,9 +342,9 @@ impl CustomOp2 for TapGemmConv {
 }
 
 /// A 1x1 convolution is one GEMM per image straight from the input into the
-/// output: no planes, no crop. `wb` holds the (cout, cin) weights then the bias.
-fn conv1x1(x: &[f32], wb: &[f32], n: usize, cin: usize, cout: usize, pixels: usize, shape: Shape) -> (CpuStorage, Shape) {
-    let (weights, bias) = wb.split_at(cout * cin);
+/// output: no planes, no crop; ReLU per block while it is in cache.
+#[allow(clippy::too_many_arguments)]
+fn conv1x1(x: &[f32], weights: &[f32], bias: &[f32], n: usize, cin: usize, cout: usize, pixels: usize, shape: Shape, relu: bool) -> (CpuStorage, Shape) {
     let mut out = vec![0f32; n * cout * pixels];
     let block = (BLOCK_FLOATS / cin.max(1)).clamp(MIN_COLUMN_BLOCK, pixels.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(pixels);
     for b in 0..n {
@@ -363,6 +379,15 @@ fn conv1x1(x: &[f32], wb: &[f32], n: usize, cin: usize, cout: usize, pixels: usi
                     false,
                     gemm::Parallelism::None,
                 );
+            }
+            if relu {
+                for o in 0..cout {
+                    // SAFETY: row o's columns c0..c0+cols of this image, written only by this task.
+                    let row = unsafe { std::slice::from_raw_parts_mut(dst_at.get().add(o * pixels + c0), cols) };
+                    for v in row {
+                        *v = v.max(0.0);
+                    }
+                }
             }
         });
     }
@@ -411,27 +436,27 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: 
     if !fast {
         return plus_bias(x.conv_transpose2d(w, padding, 0, stride, 1)?, bias);
     }
-    let packed = weights_and_bias(w, bias, w.dim(1)?)?;
-    x.contiguous()?.apply_op2_no_bwd(&packed, &GemmCol2im { padding, stride, weight_shape: w.dims4()? })
+    let bias = bias_or_zeros(bias, w.dim(1)?, w)?;
+    x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &GemmCol2im { padding, stride, weight_shape: w.dims4()? })
 }
 
 struct GemmCol2im {
     padding: usize,
     stride: usize,
-    /// (Cin, Cout, kh, kw), packed with the bias after it in the second input.
+    /// (Cin, Cout, kh, kw) of the weights, the second input (the bias is the third).
     weight_shape: (usize, usize, usize, usize),
 }
 
-impl CustomOp2 for GemmCol2im {
+impl CustomOp3 for GemmCol2im {
     fn name(&self) -> &'static str {
         "stereoflow-conv-transpose2d"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, wb) = two_f32("stereoflow-conv-transpose2d", s1, l1, s2, l2)?;
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, weights, bias) = three_f32("stereoflow-conv-transpose2d", (s1, l1), (s2, l2), (s3, l3))?;
         let (n, cin, h, wd) = l1.shape().dims4()?;
         let (cin_w, cout, kh, kw) = self.weight_shape;
-        if cin_w != cin || wb.len() != cin * cout * kh * kw + cout {
+        if cin_w != cin || weights.len() != cin * cout * kh * kw || bias.len() != cout {
             candle_core::bail!("stereoflow-conv-transpose2d: weights {:?} do not fit {cin} input channels", self.weight_shape);
         }
         let (s, p) = (self.stride, self.padding);
@@ -440,7 +465,6 @@ impl CustomOp2 for GemmCol2im {
             candle_core::bail!("stereoflow-conv-transpose2d: padding {p} leaves no output");
         }
         let (hout, wout) = (hfull - 2 * p, wfull - 2 * p);
-        let (weights, bias) = wb.split_at(cin * cout * kh * kw);
         let rows = cout * kh * kw;
         let pixels = h * wd;
         let mut cols = vec![0f32; rows * pixels];
@@ -515,7 +539,7 @@ struct CorrSample {
     width: usize,
 }
 
-impl candle_core::CustomOp3 for CorrSample {
+impl CustomOp3 for CorrSample {
     fn name(&self) -> &'static str {
         "stereoflow-corr-sample"
     }
@@ -695,6 +719,10 @@ pub(crate) mod tests {
                 let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
                 assert!(diff <= 1e-5 * scale.max(1.0), "case {:?}: max diff {diff}", (n, cin, cout, h, w, kh, kw, p, s));
             }
+            // The fused ReLU equals ReLU after the convolution.
+            let relu = conv2d_act(&x, &wt, Some(&b), p, s, true).unwrap();
+            let diff = (relu - want.relu().unwrap()).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-4, "relu case {:?}: {diff}", (n, cin, cout, h, w, kh, kw, p, s));
             let no_bias = conv2d(&x, &wt, None, p, s).unwrap();
             let want_nb = x.conv2d(&wt, p, s, 1, 1).unwrap();
             let diff = (no_bias - want_nb).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();

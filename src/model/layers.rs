@@ -110,6 +110,11 @@ impl Conv2d {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         super::kernels::conv2d(x, &self.weight, self.bias.as_ref(), self.padding, self.stride)
     }
+
+    /// relu(conv(x)), the ReLU fused into the convolution's output.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        super::kernels::conv2d_act(x, &self.weight, self.bias.as_ref(), self.padding, self.stride, true)
+    }
 }
 
 /// ConvTranspose2d (in, out, kh, kw) with bias; no output padding.

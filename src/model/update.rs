@@ -87,9 +87,9 @@ impl MotionEncoder {
     }
 
     fn forward(&self, disp: &Tensor, corr: &Tensor) -> Result<Tensor> {
-        let c = self.convc2.forward(&self.convc1.forward(corr)?.relu()?)?.relu()?;
-        let d = self.convd2.forward(&self.convd1.forward(disp)?.relu()?)?.relu()?;
-        let out = self.conv.forward(&Tensor::cat(&[c, d], 1)?)?.relu()?;
+        let c = self.convc2.forward_relu(&self.convc1.forward_relu(corr)?)?;
+        let d = self.convd2.forward_relu(&self.convd1.forward_relu(disp)?)?;
+        let out = self.conv.forward_relu(&Tensor::cat(&[c, d], 1)?)?;
         Tensor::cat(&[&out, disp], 1)
     }
 }
@@ -139,12 +139,12 @@ impl UpdateBlock {
             inputs.push(resize_bilinear(&net[1], h, w)?);
         }
         net[0] = self.grus[0].forward(&net[0], &zqr[0], &inputs)?;
-        self.head2.forward(&self.head1.forward(&net[0])?.relu()?)
+        self.head2.forward(&self.head1.forward_relu(&net[0])?)
     }
 
     /// Convex-upsampling mask of the finest hidden state: 0.25 * mask.2(relu(mask.0(net))).
     fn mask(&self, net0: &Tensor) -> Result<Tensor> {
-        self.mask2.forward(&self.mask1.forward(net0)?.relu()?)? * 0.25
+        self.mask2.forward(&self.mask1.forward_relu(net0)?)? * 0.25
     }
 }
 
