@@ -94,7 +94,7 @@ impl DitBlock {
         let a = self.attn.forward(&modulate(&self.norm.forward(x)?, sh1, sc1)?, cos, sin)?;
         let x = (x + a.broadcast_mul(&g1.unsqueeze(1)?)?)?;
         let h = modulate(&self.norm.forward(&x)?, sh2, sc2)?;
-        let f = self.fc2.forward(&self.fc1.forward(&h)?.gelu_erf()?)?;
+        let f = self.fc2.forward(&super::fused::activation(&self.fc1.forward(&h)?, super::fused::Activation::GeluErf)?)?;
         x + f.broadcast_mul(&g2.unsqueeze(1)?)?
     }
 }

@@ -238,7 +238,7 @@ impl ContextEncoder {
         let mut net = Vec::new();
         let mut inp = Vec::new();
         for (f, heads) in feat.iter().zip(&self.heads) {
-            net.push(heads[0].forward(f)?.tanh()?);
+            net.push(super::fused::activation(&heads[0].forward(f)?, super::fused::Activation::Tanh)?);
             inp.push(heads[1].forward(f)?.relu()?);
         }
         Ok(ContextFeatures { net, inp, feat })

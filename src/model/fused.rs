@@ -3,6 +3,7 @@
 //! memory), and softmax over the last axis. CPU f32 only; other devices and
 //! dtypes take the candle composition, which the tests compare against.
 
+use super::fastmath;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -165,13 +166,94 @@ fn instance_norm_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
     centered.broadcast_div(&(var + eps)?.sqrt()?)
 }
 
-/// Softmax along `dim`, max-subtracted: candle's one-pass kernel over the
-/// last axis, the composition over any other.
+/// Softmax along `dim`, max-subtracted: one pass per row over the last axis
+/// on the CPU (fastmath's exp), candle's composition otherwise.
 pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     if dim + 1 == x.rank() && fused_cpu(x) {
-        candle_nn::ops::softmax_last_dim(&x.contiguous()?)
+        x.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)
     } else {
         candle_nn::ops::softmax(x, dim)
+    }
+}
+
+struct SoftmaxLastDim;
+
+impl candle_core::CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "stereoflow-softmax"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [x] = f32_inputs("stereoflow-softmax", [(s, l)])?;
+        let len = l.shape().dims().last().copied().unwrap_or(1).max(1);
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(len).with_min_len((4096 / len).max(1)).zip(x.par_chunks(len)).for_each(|(dst, src)| {
+            let max = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d = fastmath::exp(v - max);
+            }
+            let inv = 1.0 / lane_sum(dst, |v| v) as f32;
+            for d in dst.iter_mut() {
+                *d *= inv;
+            }
+        });
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
+/// An element-wise activation computed with fastmath.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    GeluErf,
+    Silu,
+    Sigmoid,
+    Tanh,
+}
+
+impl Activation {
+    fn composed(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Activation::GeluErf => x.gelu_erf(),
+            Activation::Silu => x.silu(),
+            Activation::Sigmoid => candle_nn::ops::sigmoid(x),
+            Activation::Tanh => x.tanh(),
+        }
+    }
+}
+
+/// `act` applied to every value of x.
+pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
+    if !fused_cpu(x) {
+        return act.composed(x);
+    }
+    x.contiguous()?.apply_op1_no_bwd(&ActivationOp(act))
+}
+
+struct ActivationOp(Activation);
+
+impl candle_core::CustomOp1 for ActivationOp {
+    fn name(&self) -> &'static str {
+        "stereoflow-activation"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [x] = f32_inputs("stereoflow-activation", [(s, l)])?;
+        let mut out = vec![0f32; x.len()];
+        // One monomorphic loop per activation, so each vectorizes.
+        fn run(dst: &mut [f32], src: &[f32], f: impl Fn(f32) -> f32 + Sync) {
+            dst.par_chunks_mut(1 << 14).zip(src.par_chunks(1 << 14)).for_each(|(d, s)| {
+                for (d, &v) in d.iter_mut().zip(s) {
+                    *d = f(v);
+                }
+            });
+        }
+        match self.0 {
+            Activation::GeluErf => run(&mut out, x, fastmath::gelu_erf),
+            Activation::Silu => run(&mut out, x, fastmath::silu),
+            Activation::Sigmoid => run(&mut out, x, fastmath::sigmoid),
+            Activation::Tanh => run(&mut out, x, fastmath::tanh),
+        }
+        Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 }
 
@@ -266,7 +348,7 @@ impl candle_core::CustomOp3 for NerfBlock {
                 gemm::gemm(pixels, wide, hx, h.as_mut_ptr(), 1, wide as isize, false, xn.as_ptr(), 1, hx as isize, w1.as_ptr(), 1, wide as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
             }
             for v in &mut h {
-                *v /= 1.0 + (-*v).exp();
+                *v = fastmath::silu(*v);
             }
             unsafe {
                 gemm::gemm(pixels, hx, wide, dst.as_mut_ptr(), 1, hx as isize, true, h.as_ptr(), 1, wide as isize, w2.as_ptr(), 1, hx as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
@@ -274,6 +356,130 @@ impl candle_core::CustomOp3 for NerfBlock {
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
+}
+
+/// The ConvGRU's gates. With zr = convzr(cat(h, x)) (B, 2n, H, W), the
+/// context terms c = (cz | cr | cq) (B, 3n, H, W) and hx = cat(h, x), returns
+/// (B, 3n + cx, H, W) holding [r*h | x | z | h], z = sigmoid(zr_z + cz),
+/// r = sigmoid(zr_r + cr): its first n + cx channels are convq's input, and
+/// the rest is what [`gru_update`] needs. One pass instead of six tensors.
+pub fn gru_gates(zr: &Tensor, c: &Tensor, hx: &Tensor) -> Result<Tensor> {
+    let n = zr.dim(1)? / 2;
+    if !fused_cpu(zr) || !fused_cpu(c) || !fused_cpu(hx) {
+        let h = hx.narrow(1, 0, n)?;
+        let z = candle_nn::ops::sigmoid(&(zr.narrow(1, 0, n)? + c.narrow(1, 0, n)?)?)?;
+        let r = candle_nn::ops::sigmoid(&(zr.narrow(1, n, n)? + c.narrow(1, n, n)?)?)?;
+        let x = hx.narrow(1, n, hx.dim(1)? - n)?;
+        return Tensor::cat(&[&(r * &h)?, &x, &z, &h], 1);
+    }
+    zr.contiguous()?.apply_op3_no_bwd(&c.contiguous()?, &hx.contiguous()?, &GruGates { n })
+}
+
+/// h' = (1 - z) h + z tanh(q + cq), with q = convq(...) (B, n, H, W), c the
+/// context terms (B, 3n, H, W) and `gates` the output of [`gru_gates`].
+pub fn gru_update(q: &Tensor, c: &Tensor, gates: &Tensor) -> Result<Tensor> {
+    let n = q.dim(1)?;
+    if !fused_cpu(q) || !fused_cpu(c) || !fused_cpu(gates) {
+        let width = gates.dim(1)?;
+        let (z, h) = (gates.narrow(1, width - 2 * n, n)?, gates.narrow(1, width - n, n)?);
+        let qt = (q + c.narrow(1, 2 * n, n)?)?.tanh()?;
+        return (z.affine(-1.0, 1.0)? * h)? + (z * qt)?;
+    }
+    q.contiguous()?.apply_op3_no_bwd(&c.contiguous()?, &gates.contiguous()?, &GruUpdate)
+}
+
+struct GruGates {
+    n: usize,
+}
+
+impl candle_core::CustomOp3 for GruGates {
+    fn name(&self) -> &'static str {
+        "stereoflow-gru-gates"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [zr, c, hx] = f32_inputs("stereoflow-gru-gates", [(s1, l1), (s2, l2), (s3, l3)])?;
+        let n = self.n;
+        let (b, two_n, h, w) = l1.shape().dims4()?;
+        let (bc, three_n, hc, wc) = l2.shape().dims4()?;
+        let (bh, width, hh, wh) = l3.shape().dims4()?;
+        if two_n != 2 * n || three_n != 3 * n || width < n || (bc, hc, wc) != (b, h, w) || (bh, hh, wh) != (b, h, w) {
+            candle_core::bail!("stereoflow-gru-gates: shapes {:?} {:?} {:?} do not fit", l1.shape(), l2.shape(), l3.shape());
+        }
+        let (cx, px) = (width - n, h * w);
+        let out_c = 3 * n + cx;
+        let mut out = vec![0f32; b * out_c * px];
+        // One task per (image, output channel) plane.
+        out.par_chunks_mut(px).enumerate().for_each(|(i, dst)| {
+            let (bi, ch) = (i / out_c, i % out_c);
+            fn plane(t: &[f32], bi: usize, channels: usize, k: usize, px: usize) -> &[f32] {
+                &t[(bi * channels + k) * px..(bi * channels + k + 1) * px]
+            }
+            if ch < n {
+                // r * h
+                let (zr_r, cr, hp) = (plane(zr, bi, 2 * n, n + ch, px), plane(c, bi, 3 * n, n + ch, px), plane(hx, bi, width, ch, px));
+                for (((d, &a), &b), &hv) in dst.iter_mut().zip(zr_r).zip(cr).zip(hp) {
+                    *d = fastmath::sigmoid(a + b) * hv;
+                }
+            } else if ch < n + cx {
+                dst.copy_from_slice(plane(hx, bi, width, ch, px));
+            } else if ch < 2 * n + cx {
+                let k = ch - n - cx;
+                for ((d, &a), &b) in dst.iter_mut().zip(plane(zr, bi, 2 * n, k, px)).zip(plane(c, bi, 3 * n, k, px)) {
+                    *d = fastmath::sigmoid(a + b);
+                }
+            } else {
+                dst.copy_from_slice(plane(hx, bi, width, ch - 2 * n - cx, px));
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, out_c, h, w))))
+    }
+}
+
+struct GruUpdate;
+
+impl candle_core::CustomOp3 for GruUpdate {
+    fn name(&self) -> &'static str {
+        "stereoflow-gru-update"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [q, c, g] = f32_inputs("stereoflow-gru-update", [(s1, l1), (s2, l2), (s3, l3)])?;
+        let (b, n, h, w) = l1.shape().dims4()?;
+        let (bc, three_n, hc, wc) = l2.shape().dims4()?;
+        let (bg, width, hg, wg) = l3.shape().dims4()?;
+        if three_n != 3 * n || width < 3 * n || (bc, hc, wc) != (b, h, w) || (bg, hg, wg) != (b, h, w) {
+            candle_core::bail!("stereoflow-gru-update: shapes {:?} {:?} {:?} do not fit", l1.shape(), l2.shape(), l3.shape());
+        }
+        let px = h * w;
+        let mut out = vec![0f32; b * n * px];
+        out.par_chunks_mut(px).enumerate().for_each(|(i, dst)| {
+            let (bi, k) = (i / n, i % n);
+            let qp = &q[i * px..(i + 1) * px];
+            let cq = &c[(bi * 3 * n + 2 * n + k) * px..][..px];
+            let z = &g[(bi * width + width - 2 * n + k) * px..][..px];
+            let hp = &g[(bi * width + width - n + k) * px..][..px];
+            for ((((d, &qv), &cv), &zv), &hv) in dst.iter_mut().zip(qp).zip(cq).zip(z).zip(hp) {
+                *d = (1.0 - zv) * hv + zv * fastmath::tanh(qv + cv);
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// The f32 slices of contiguous CPU inputs.
+fn f32_inputs<'a, const K: usize>(op: &str, inputs: [(&'a CpuStorage, &Layout); K]) -> Result<[&'a [f32]; K]> {
+    let mut out = [&[][..]; K];
+    for (slot, (s, l)) in out.iter_mut().zip(inputs) {
+        let CpuStorage::F32(v) = s else {
+            candle_core::bail!("{op}: f32 only");
+        };
+        let Some((a, b)) = l.contiguous_offsets() else {
+            candle_core::bail!("{op}: inputs must be contiguous");
+        };
+        *slot = &v[a..b];
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -347,6 +553,42 @@ mod tests {
             let xt = x.transpose(0, 1).unwrap().contiguous().unwrap().transpose(0, 1).unwrap();
             let d = max_diff(&nerf_block(&xt, &params, &g, hx, ratio, 1e-6).unwrap(), &want);
             assert!(d <= 1e-5, "non-contiguous case {i}: {d}");
+        }
+    }
+
+    /// The fused GRU gates and update against the composition (two images,
+    /// odd sizes, non-contiguous context narrowed from a wider tensor).
+    #[test]
+    fn gru_gates_and_update_match_the_composition() {
+        let dev = Device::Cpu;
+        let (b, n, cx, h, w) = (2, 5, 3, 7, 9);
+        let t = |c: usize, seed: u64| Tensor::from_vec(values(b * c * h * w, seed).iter().map(|v| v * 4.0).collect::<Vec<f32>>(), (b, c, h, w), &dev).unwrap();
+        let (zr, hx, q) = (t(2 * n, 1), t(n + cx, 2), t(n, 3));
+        let c = t(3 * n + 2, 4).narrow(1, 1, 3 * n).unwrap();
+        let hprev = hx.narrow(1, 0, n).unwrap();
+        let x = hx.narrow(1, n, cx).unwrap();
+        // The composition, written out as ConvGru did before the fusion.
+        let z = candle_nn::ops::sigmoid(&(zr.narrow(1, 0, n).unwrap() + c.narrow(1, 0, n).unwrap()).unwrap()).unwrap();
+        let r = candle_nn::ops::sigmoid(&(zr.narrow(1, n, n).unwrap() + c.narrow(1, n, n).unwrap()).unwrap()).unwrap();
+        let rh = (r * &hprev).unwrap();
+        let qt = (&q + c.narrow(1, 2 * n, n).unwrap()).unwrap().tanh().unwrap();
+        let want_h = ((z.affine(-1.0, 1.0).unwrap() * &hprev).unwrap() + (&z * qt).unwrap()).unwrap();
+        let gates = gru_gates(&zr, &c, &hx).unwrap();
+        assert_eq!(gates.dims(), &[b, 3 * n + cx, h, w]);
+        let want_in = Tensor::cat(&[&rh, &x], 1).unwrap();
+        assert!(max_diff(&gates.narrow(1, 0, n + cx).unwrap(), &want_in) <= 1e-6);
+        assert!(max_diff(&gru_update(&q, &c, &gates).unwrap(), &want_h) <= 1e-6);
+    }
+
+    #[test]
+    fn activations_match_candle() {
+        let dev = Device::Cpu;
+        let x = Tensor::from_vec(values(3 * 1000, 3).iter().map(|v| v * 12.0).collect::<Vec<f32>>(), (3, 1000), &dev).unwrap();
+        for act in [Activation::GeluErf, Activation::Silu, Activation::Sigmoid, Activation::Tanh] {
+            let d = max_diff(&activation(&x, act).unwrap(), &act.composed(&x).unwrap());
+            assert!(d <= 6e-6, "{act:?}: {d}");
+            let d = max_diff(&activation(&x.t().unwrap(), act).unwrap(), &act.composed(&x.t().unwrap()).unwrap());
+            assert!(d <= 6e-6, "{act:?} non-contiguous: {d}");
         }
     }
 }

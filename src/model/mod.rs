@@ -18,6 +18,7 @@ pub mod config;
 pub mod dit;
 pub mod dpt;
 pub mod encoders;
+pub mod fastmath;
 pub mod fused;
 pub mod kernels;
 pub mod layers;

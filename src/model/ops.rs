@@ -28,7 +28,7 @@ pub fn crop(x: &Tensor, pads: [usize; 4]) -> Result<Tensor> {
 pub use super::fused::{instance_norm, softmax};
 
 pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
-    candle_nn::ops::sigmoid(x)
+    super::fused::activation(x, super::fused::Activation::Sigmoid)
 }
 
 pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {

@@ -6,15 +6,14 @@ use candle_core::{Result, Tensor};
 use super::config::StageSettings;
 use super::layers::Conv2d;
 use super::lookup::Lookup;
-use super::ops::{convex_upsample, pool2x, resize_bilinear, sigmoid};
+use super::fused::{gru_gates, gru_update};
+use super::ops::{convex_upsample, pool2x, resize_bilinear};
 use super::taps::Taps;
 use super::weights::Weights;
 
-/// z, r, q biases of one GRU level (each (B, hidden, H, W)).
+/// z, r, q context terms of one GRU level: (B, 3 hidden, H, W), z | r | q.
 pub struct Zqr {
-    pub z: Tensor,
-    pub r: Tensor,
-    pub q: Tensor,
+    pub zrq: Tensor,
 }
 
 /// The context -> (cz, cr, cq) convs of one stage.
@@ -33,9 +32,7 @@ impl ZqrConvs {
             .iter()
             .zip(inp)
             .map(|(conv, x)| {
-                let y = conv.forward(x)?;
-                let h = conv.out_channels() / 3;
-                Ok(Zqr { z: y.narrow(1, 0, h)?, r: y.narrow(1, h, h)?, q: y.narrow(1, 2 * h, h)? })
+                Ok(Zqr { zrq: conv.forward(x)? })
             })
             .collect()
     }
@@ -57,12 +54,9 @@ impl ConvGru {
         let x = Tensor::cat(inputs, 1)?;
         let hx = Tensor::cat(&[h, &x], 1)?;
         let zr = self.convzr.forward(&hx)?;
-        let n = h.dim(1)?;
-        let z = sigmoid(&(zr.narrow(1, 0, n)? + &c.z)?)?;
-        let r = sigmoid(&(zr.narrow(1, n, n)? + &c.r)?)?;
-        let rh = (r * h)?;
-        let q = (self.convq.forward(&Tensor::cat(&[&rh, &x], 1)?)? + &c.q)?.tanh()?;
-        (z.affine(-1.0, 1.0)? * h)? + (z * q)?
+        let gates = gru_gates(&zr, &c.zrq, &hx)?; // [r*h | x | z | h]
+        let q = self.convq.forward(&gates.narrow(1, 0, hx.dim(1)?)?)?;
+        gru_update(&q, &c.zrq, &gates)
     }
 }
 

@@ -64,7 +64,7 @@ impl Block {
         };
         let a = scale(self.attention(&self.norm1.forward(x)?)?, &self.ls1)?;
         let x = (x + a)?;
-        let m = self.fc2.forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?)?;
+        let m = self.fc2.forward(&super::fused::activation(&self.fc1.forward(&self.norm2.forward(&x)?)?, super::fused::Activation::GeluErf)?)?;
         x + scale(m, &self.ls2)?
     }
 }

@@ -1,0 +1,129 @@
+//! Branch-free f32 exp, tanh, sigmoid and erf for the fused kernels: plain
+//! arithmetic and bit operations, so loops over them vectorize (libm's expf
+//! is a call per value: 5-8 % of the engine's time in softmax, GELU, SiLU and
+//! the GRU gates before). Errors against f64, tested below over dense sweeps:
+//! exp within 2e-7 relative, tanh and sigmoid within 3e-7 absolute, erf within
+//! 5e-7 absolute.
+
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+// ln 2 split in two so that n * LN2_HI is exact for the n that occur.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+
+/// e^x: x = n ln2 + r with |r| <= ln2 / 2, e^r by its degree-7 Taylor
+/// polynomial, 2^n put into the exponent bits. Saturates below -87.3 (to
+/// about 1e-38) and above 88.3 (to about 2e38); NaN stays NaN.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.3, 88.3);
+    let n = (x * LOG2E + 0.5).floor();
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+}
+
+/// 1 / (1 + e^-x).
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// tanh x = 1 - 2 / (e^2x + 1); near zero by its odd Taylor polynomial,
+/// where the difference would cancel.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    let far = 1.0 - 2.0 / (exp(2.0 * x) + 1.0);
+    let x2 = x * x;
+    let near = x * (1.0 + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0))));
+    if x.abs() < 0.125 { near } else { far }
+}
+
+/// x sigmoid(x).
+#[inline(always)]
+pub fn silu(x: f32) -> f32 {
+    x * sigmoid(x)
+}
+
+/// erf by Abramowitz and Stegun 7.1.26 (|error| < 1.5e-7), odd extension;
+/// below 0.5 by its Taylor series, where 7.1.26's difference would cancel.
+#[inline(always)]
+pub fn erf(x: f32) -> f32 {
+    let a = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * a);
+    let poly = t * (0.254_829_6 + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152_1 + t * 1.061_405_4))));
+    let far = 1.0 - poly * exp(-a * a);
+    let a2 = a * a;
+    let near = std::f32::consts::FRAC_2_SQRT_PI * a * (1.0 + a2 * (-1.0 / 3.0 + a2 * (0.1 + a2 * (-1.0 / 42.0 + a2 * (1.0 / 216.0 + a2 * (-1.0 / 1320.0))))));
+    (if a < 0.5 { near } else { far }).copysign(x)
+}
+
+/// GELU with the exact (erf) form, as torch's default.
+#[inline(always)]
+pub fn gelu_erf(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sweep(lo: f32, hi: f32, n: usize) -> impl Iterator<Item = f32> {
+        (0..=n).map(move |i| lo + (hi - lo) * i as f32 / n as f32)
+    }
+
+    #[test]
+    fn exp_is_within_2e_7_relative() {
+        for x in sweep(-87.0, 88.0, 400_000) {
+            let want = (x as f64).exp();
+            let rel = ((exp(x) as f64 - want) / want).abs();
+            assert!(rel < 2e-7, "exp({x}): {} vs {want} (rel {rel})", exp(x));
+        }
+        assert_eq!(exp(0.0), 1.0);
+        assert!(exp(-1000.0) < 1e-37 && exp(-1000.0) >= 0.0);
+        assert!(exp(1000.0) > 1e38 && exp(1000.0).is_finite());
+        assert!(exp(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn sigmoid_tanh_silu_gelu_erf_are_close_to_f64() {
+        for x in sweep(-30.0, 30.0, 600_001) {
+            let xd = x as f64;
+            let checks = [
+                ("sigmoid", sigmoid(x) as f64, 1.0 / (1.0 + (-xd).exp()), 3e-7),
+                ("tanh", tanh(x) as f64, xd.tanh(), 3e-7),
+                ("erf", erf(x) as f64, erf_f64(xd), 5e-7),
+                // SiLU and GELU scale those errors by |x|.
+                ("silu", silu(x) as f64, xd / (1.0 + (-xd).exp()), 3e-7 * (1.0 + xd.abs())),
+                ("gelu", gelu_erf(x) as f64, 0.5 * xd * (1.0 + erf_f64(xd / 2f64.sqrt())), 5e-7 * (1.0 + xd.abs())),
+            ];
+            for (name, got, want, tol) in checks {
+                assert!((got - want).abs() <= tol, "{name}({x}): {got} vs {want}");
+            }
+        }
+        assert_eq!(tanh(0.0), 0.0);
+        assert_eq!(erf(0.0), 0.0);
+    }
+
+    /// erf in f64 by its Taylor series (|x| < 3) and continued fraction
+    /// beyond: the test's reference (std has no erf).
+    fn erf_f64(x: f64) -> f64 {
+        let a = x.abs();
+        let v = if a < 3.0 {
+            let (mut term, mut sum, mut k) = (a, a, 0.0);
+            while term.abs() > 1e-17 * sum.abs() {
+                k += 1.0;
+                term *= -a * a / k;
+                sum += term / (2.0 * k + 1.0);
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        } else {
+            // erfc(a) = exp(-a^2)/sqrt(pi) * 1/(a + 1/2/(a + 1/(a + 3/2/(a + ...)))).
+            let mut f = 0.0;
+            for k in (1..60).rev() {
+                f = (k as f64 / 2.0) / (a + f);
+            }
+            1.0 - (-a * a).exp() / std::f64::consts::PI.sqrt() / (a + f)
+        };
+        v.copysign(x)
+    }
+}
