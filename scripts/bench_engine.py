@@ -3,7 +3,7 @@
 random weights and the same input, with equal thread counts, in one command.
 
   .venv-ref/bin/python scripts/bench_engine.py [--config stereoflow-s] \
-      [--sizes 512x256,960x540] [--threads 1,2] [--repeats 3]
+      [--sizes 512x256,960x540] [--threads 1,2] [--repeats 3] [--precision f32,bf16]
 
 Per size it prints the time of each stage (encoders = padding, normalisation, ViT/DPT,
 cnet, fnet; stage 1 = volume, hourglass, GRU, upsampling and StereoDiT_1/8 sampling;
@@ -11,7 +11,9 @@ stage 2 = the 1/4 GRU and StereoDiT_1/4 sampling), the total, the Rust/PyTorch r
 each side's peak resident memory (PyTorch: ru_maxrss of its own process; Rust:
 /usr/bin/time -v). Each side runs in a fresh process per size; with --warmup N, N runs
 before the timed ones are not counted (default 0: both sides timed cold, weights
-already loaded). Needs the release binary (built here) and torch.
+already loaded). --precision runs the Rust side once per listed `--precision` (bf16:
+AMX), each against the same PyTorch (f32) run. Needs the release binary (built here)
+and torch.
 """
 import argparse
 import json
@@ -103,7 +105,7 @@ def bench_torch(weights, left, right, threads, repeats, warmup):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def bench_rust(binary, weights, left, right, threads, repeats, warmup):
+def bench_rust(binary, weights, left, right, threads, repeats, warmup, precision="f32"):
     """`repeats` timed runs, each a fresh process running `warmup` + 1 pairs (a list file);
     the warm-up pairs' times are measured alone and subtracted. Medians per stage; peak RSS
     the largest of the runs' (/usr/bin/time -v)."""
@@ -113,7 +115,8 @@ def bench_rust(binary, weights, left, right, threads, repeats, warmup):
             for i in range(pairs):
                 f.write(f"{left} {right} p{i}\n")
         c = ["/usr/bin/time", "-v", binary, "--threads", str(threads), "--quiet", "infer", "--list", lst,
-             "-o", os.path.join(OUT, "rust-out"), "--format", "pfm", "--weights", weights, "--seed", "0", "--timings"]
+             "-o", os.path.join(OUT, "rust-out"), "--format", "pfm", "--weights", weights, "--seed", "0", "--timings",
+             "--precision", precision]
         p = subprocess.run(c, capture_output=True, text=True)
         if p.returncode != 0:
             raise SystemExit(p.stderr)
@@ -142,6 +145,7 @@ def main():
     ap.add_argument("--threads", default="2", help="thread counts to compare, e.g. 1,2")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per side; medians are reported")
     ap.add_argument("--warmup", type=int, default=0)
+    ap.add_argument("--precision", default="f32", help="Rust --precision values to run, e.g. f32,bf16")
     a = ap.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in a.sizes.split(",")]
     subprocess.run(["cargo", "build", "--release", "--quiet", "--bin", "stereoflow"], cwd=ROOT, check=True)
@@ -153,18 +157,20 @@ def main():
     print(f"{a.config}, random weights, iters and steps of the config; "
           f"{a.warmup} warm-up and {a.repeats} timed run(s) per side, medians; "
           f"{os.cpu_count()} cores ({cpu}); torch {torch.__version__}")
-    print(f"{'threads':>7} {'size':>9} {'stage':>9} {'torch s':>9} {'rust s':>9} {'rust/torch':>10}", flush=True)
+    print(f"{'threads':>7} {'size':>9} {'rust':>5} {'stage':>9} {'torch s':>9} {'rust s':>9} {'rust/torch':>10}", flush=True)
     results = {}
     for threads in [int(t) for t in str(a.threads).split(",")]:
         for size in sizes:
             l, r = pairs[size]
             t = bench_torch(weights, l, r, threads, a.repeats, a.warmup)
-            rs = bench_rust(binary, weights, l, r, threads, a.repeats, a.warmup)
-            results[f"{threads}t-{size[0]}x{size[1]}"] = {"torch": t, "rust": rs}
-            for k in ("encoders", "stage1", "stage2", "total"):
-                print(f"{threads:>7} {size[0]}x{size[1]:<5} {k:>9} {t[k]:9.2f} {rs[k]:9.2f} {rs[k] / t[k]:10.2f}")
-            print(f"{threads:>7} {size[0]}x{size[1]:<5} {'peak MB':>9} {t['peak_mb']:9.0f} {rs['peak_mb']:9.0f} "
-                  f"{rs['peak_mb'] / t['peak_mb']:10.2f}", flush=True)
+            results[f"{threads}t-{size[0]}x{size[1]}"] = {"torch": t}
+            for precision in a.precision.split(","):
+                rs = bench_rust(binary, weights, l, r, threads, a.repeats, a.warmup, precision)
+                results[f"{threads}t-{size[0]}x{size[1]}"][f"rust-{precision}"] = rs
+                for k in ("encoders", "stage1", "stage2", "total"):
+                    print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {k:>9} {t[k]:9.2f} {rs[k]:9.2f} {rs[k] / t[k]:10.2f}")
+                print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {'peak MB':>9} {t['peak_mb']:9.0f} {rs['peak_mb']:9.0f} "
+                      f"{rs['peak_mb'] / t['peak_mb']:10.2f}", flush=True)
     with open(os.path.join(OUT, "results.json"), "w") as f:
         json.dump(results, f, indent=1)
 

@@ -9,6 +9,7 @@ const LOG2E: f32 = std::f32::consts::LOG2_E;
 // ln 2 split in two so that n * LN2_HI is exact for the n that occur.
 const LN2_HI: f32 = 0.693_359_4;
 const LN2_LO: f32 = -2.121_944_4e-4;
+const ROUNDER: f32 = 12_582_912.0;
 
 /// e^x: x = n ln2 + r with |r| <= ln2 / 2, e^r by its degree-7 Taylor
 /// polynomial, 2^n put into the exponent bits. Saturates below -87.3 (to
@@ -16,7 +17,9 @@ const LN2_LO: f32 = -2.121_944_4e-4;
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.3, 88.3);
-    let n = (x * LOG2E + 0.5).floor();
+    // Round to nearest by the 1.5 * 2^23 trick: plain adds, where floor() is a libm call
+    // without SSE4.1 (the baseline x86-64 target).
+    let n = (x * LOG2E + ROUNDER) - ROUNDER;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
     p * f32::from_bits(((n as i32 + 127) << 23) as u32)
@@ -62,6 +65,52 @@ pub fn erf(x: f32) -> f32 {
 pub fn gelu_erf(x: f32) -> f32 {
     0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
+
+/// Defines `$name(dst, inputs..., f)`: dst[i] = f(inputs[i]...), the loop compiled for
+/// AVX-512 or AVX2+FMA when this CPU has them (picked at run time; the binary
+/// itself targets baseline x86-64), so the inlined fastmath vectorizes 16 or
+/// 8 wide.
+macro_rules! multiversioned_map {
+    ($name:ident, $($input:ident),+) => {
+        #[allow(clippy::too_many_arguments)]
+        pub fn $name(dst: &mut [f32], $($input: &[f32],)+ f: impl Fn($(multiversioned_map!(@f32 $input)),+) -> f32 + Copy) {
+            #[inline(always)]
+            fn body(dst: &mut [f32], $($input: &[f32],)+ f: impl Fn($(multiversioned_map!(@f32 $input)),+) -> f32) {
+                let n = dst.len();
+                $(let $input = &$input[..n];)+
+                for i in 0..n {
+                    dst[i] = f($($input[i]),+);
+                }
+            }
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn wide(dst: &mut [f32], $($input: &[f32],)+ f: impl Fn($(multiversioned_map!(@f32 $input)),+) -> f32) {
+                    body(dst, $($input,)+ f)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2(dst: &mut [f32], $($input: &[f32],)+ f: impl Fn($(multiversioned_map!(@f32 $input)),+) -> f32) {
+                    body(dst, $($input,)+ f)
+                }
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F (checked just now).
+                    return unsafe { wide(dst, $($input,)+ f) };
+                }
+                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                    // SAFETY: the CPU has AVX2 and FMA (checked just now).
+                    return unsafe { avx2(dst, $($input,)+ f) };
+                }
+            }
+            body(dst, $($input,)+ f)
+        }
+    };
+    (@f32 $input:ident) => { f32 };
+}
+
+multiversioned_map!(map1, a);
+multiversioned_map!(map2, a, b);
+multiversioned_map!(map3, a, b, c);
+multiversioned_map!(map4, a, b, c, d);
 
 #[cfg(test)]
 mod tests {
@@ -125,5 +174,16 @@ mod tests {
             1.0 - (-a * a).exp() / std::f64::consts::PI.sqrt() / (a + f)
         };
         v.copysign(x)
+    }
+
+    #[test]
+    fn maps_apply_the_function_elementwise() {
+        let a: Vec<f32> = (0..1000).map(|i| i as f32 * 0.01 - 5.0).collect();
+        let b: Vec<f32> = a.iter().map(|v| v * 0.5).collect();
+        let mut d = vec![0f32; a.len()];
+        map4(&mut d, &a, &b, &a, &b, |w, x, y, z| w + 2.0 * x + 3.0 * y + 4.0 * z);
+        assert!(d.iter().zip(&a).all(|(d, a)| (d - 7.0 * a).abs() <= 1e-5 * (1.0 + a.abs())));
+        map1(&mut d, &a, exp);
+        assert!(d.iter().zip(&a).all(|(d, a)| (*d as f64 - (*a as f64).exp()).abs() <= 2e-7 * (*a as f64).exp()));
     }
 }

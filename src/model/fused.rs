@@ -189,9 +189,7 @@ impl candle_core::CustomOp1 for SoftmaxLastDim {
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(len).with_min_len((4096 / len).max(1)).zip(x.par_chunks(len)).for_each(|(dst, src)| {
             let max = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            for (d, &v) in dst.iter_mut().zip(src) {
-                *d = fastmath::exp(v - max);
-            }
+            fastmath::map1(dst, src, move |v| fastmath::exp(v - max));
             let inv = 1.0 / lane_sum(dst, |v| v) as f32;
             for d in dst.iter_mut() {
                 *d *= inv;
@@ -239,13 +237,9 @@ impl candle_core::CustomOp1 for ActivationOp {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let [x] = f32_inputs("stereoflow-activation", [(s, l)])?;
         let mut out = vec![0f32; x.len()];
-        // One monomorphic loop per activation, so each vectorizes.
-        fn run(dst: &mut [f32], src: &[f32], f: impl Fn(f32) -> f32 + Sync) {
-            dst.par_chunks_mut(1 << 14).zip(src.par_chunks(1 << 14)).for_each(|(d, s)| {
-                for (d, &v) in d.iter_mut().zip(s) {
-                    *d = f(v);
-                }
-            });
+        // One monomorphic loop per activation, each compiled for the CPU's vector width.
+        fn run(dst: &mut [f32], src: &[f32], f: impl Fn(f32) -> f32 + Copy + Sync) {
+            dst.par_chunks_mut(1 << 14).zip(src.par_chunks(1 << 14)).for_each(|(d, s)| fastmath::map1(d, s, f));
         }
         match self.0 {
             Activation::GeluErf => run(&mut out, x, fastmath::gelu_erf),
@@ -347,11 +341,10 @@ impl candle_core::CustomOp3 for NerfBlock {
             unsafe {
                 gemm::gemm(pixels, wide, hx, h.as_mut_ptr(), 1, wide as isize, false, xn.as_ptr(), 1, hx as isize, w1.as_ptr(), 1, wide as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
             }
-            for v in &mut h {
-                *v = fastmath::silu(*v);
-            }
+            let mut hs = vec![0f32; pixels * wide];
+            fastmath::map1(&mut hs, &h, fastmath::silu);
             unsafe {
-                gemm::gemm(pixels, hx, wide, dst.as_mut_ptr(), 1, hx as isize, true, h.as_ptr(), 1, wide as isize, w2.as_ptr(), 1, hx as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+                gemm::gemm(pixels, hx, wide, dst.as_mut_ptr(), 1, hx as isize, true, hs.as_ptr(), 1, wide as isize, w2.as_ptr(), 1, hx as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
             }
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
@@ -418,16 +411,12 @@ impl candle_core::CustomOp3 for GruGates {
             if ch < n {
                 // r * h
                 let (zr_r, cr, hp) = (plane(zr, bi, 2 * n, n + ch, px), plane(c, bi, 3 * n, n + ch, px), plane(hx, bi, width, ch, px));
-                for (((d, &a), &b), &hv) in dst.iter_mut().zip(zr_r).zip(cr).zip(hp) {
-                    *d = fastmath::sigmoid(a + b) * hv;
-                }
+                fastmath::map3(dst, zr_r, cr, hp, |a, b, hv| fastmath::sigmoid(a + b) * hv);
             } else if ch < n + cx {
                 dst.copy_from_slice(plane(hx, bi, width, ch, px));
             } else if ch < 2 * n + cx {
                 let k = ch - n - cx;
-                for ((d, &a), &b) in dst.iter_mut().zip(plane(zr, bi, 2 * n, k, px)).zip(plane(c, bi, 3 * n, k, px)) {
-                    *d = fastmath::sigmoid(a + b);
-                }
+                fastmath::map2(dst, plane(zr, bi, 2 * n, k, px), plane(c, bi, 3 * n, k, px), |a, b| fastmath::sigmoid(a + b));
             } else {
                 dst.copy_from_slice(plane(hx, bi, width, ch - 2 * n - cx, px));
             }
@@ -459,9 +448,7 @@ impl candle_core::CustomOp3 for GruUpdate {
             let cq = &c[(bi * 3 * n + 2 * n + k) * px..][..px];
             let z = &g[(bi * width + width - 2 * n + k) * px..][..px];
             let hp = &g[(bi * width + width - n + k) * px..][..px];
-            for ((((d, &qv), &cv), &zv), &hv) in dst.iter_mut().zip(qp).zip(cq).zip(z).zip(hp) {
-                *d = (1.0 - zv) * hv + zv * fastmath::tanh(qv + cv);
-            }
+            fastmath::map4(dst, qp, cq, z, hp, |qv, cv, zv, hv| (1.0 - zv) * hv + zv * fastmath::tanh(qv + cv));
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
