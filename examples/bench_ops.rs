@@ -66,6 +66,9 @@ fn main() {
     std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
     rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().unwrap();
     let mut rows: Vec<(String, f64, f64, f64)> = Vec::new(); // name, gflop, candle ms, ours ms
+    // The convolutions again with `--precision bf16` (AMX), where this CPU has it.
+    let mut bf16_ms: Vec<Option<f64>> = Vec::new();
+    let amx = stereoflow::model::amx::available();
 
     // (name, cin, cout, h, w, k, padding, stride)
     let convs = [
@@ -85,6 +88,12 @@ fn main() {
         let candle = median_ms(5, || drop(x.conv2d(&wt, p, s, 1, 1).unwrap()));
         let ours = median_ms(5, || drop(kernels::conv2d(&x, &wt, None, p, s).unwrap()));
         rows.push((name.to_string(), gflop, candle, ours));
+        bf16_ms.push(amx.then(|| {
+            kernels::set_precision(kernels::Precision::Bf16).unwrap();
+            let t = median_ms(5, || drop(kernels::conv2d(&x, &wt, None, p, s).unwrap()));
+            kernels::set_precision(kernels::Precision::F32).unwrap();
+            t
+        }));
     }
     // (name, cin, cout, h, w, k, padding, stride)
     let transposed = [("conv_transpose 4x4 s4 384->48 @36x60 (DPT)", 384, 48, 36, 60, 4, 0, 4), ("conv_transpose 4x4 s2 p1 48->32 @18x30x(24) (hourglass)", 48, 32, 18 * 6, 30 * 4, 4, 1, 2)];
@@ -122,18 +131,24 @@ fn main() {
     let mm = median_ms(5, || drop(a.matmul(&b).unwrap()));
     let peak = 2.0 * 2048f64.powi(3) / 1e9 / (mm / 1e3);
 
+    bf16_ms.resize(rows.len(), None);
     if json {
         let items: Vec<String> = rows
             .iter()
-            .map(|(n, g, c, o)| format!("{{\"op\": {n:?}, \"gflop\": {g}, \"candle_ms\": {c:.3}, \"ours_ms\": {o:.3}}}"))
+            .zip(&bf16_ms)
+            .map(|((n, g, c, o), b)| {
+                let b = b.map_or("null".to_string(), |b| format!("{b:.3}"));
+                format!("{{\"op\": {n:?}, \"gflop\": {g}, \"candle_ms\": {c:.3}, \"ours_ms\": {o:.3}, \"bf16_ms\": {b}}}")
+            })
             .collect();
         println!("{{\"threads\": {threads}, \"matmul_2048_gflops\": {peak:.1}, \"ops\": [{}]}}", items.join(", "));
         return;
     }
     println!("{threads} thread(s); f32 matmul 2048^3: {mm:.1} ms = {peak:.0} GFLOP/s (the machine's measured peak)");
-    println!("{:<58} {:>10} {:>10} {:>9} {:>10}", "op", "candle ms", "ours ms", "speed-up", "GFLOP/s");
-    for (n, g, c, o) in rows {
+    println!("{:<58} {:>10} {:>10} {:>9} {:>10} {:>10}", "op", "candle ms", "ours ms", "speed-up", "GFLOP/s", "bf16 ms");
+    for ((n, g, c, o), b) in rows.into_iter().zip(bf16_ms) {
         let rate = if g > 0.0 { format!("{:.0} ({:.0}%)", g / (o / 1e3), 100.0 * g / (o / 1e3) / peak) } else { "-".into() };
-        println!("{n:<58} {c:>10.2} {o:>10.2} {:>8.2}x {rate:>10}", c / o);
+        let b = b.map_or("-".to_string(), |b| format!("{b:.2}"));
+        println!("{n:<58} {c:>10.2} {o:>10.2} {:>8.2}x {rate:>10} {b:>10}", c / o);
     }
 }

@@ -77,8 +77,11 @@ pub fn conv2d_act(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize,
     }
     let (cout, cin) = (w.dim(0)?, w.dim(1)?);
     // AMX pads channels to whole tiles (16 / 32): below 16 on either side that waste, and the
-    // bf16 copy of the input, cost more than the f32 GEMMs save.
-    let bf16 = precision() == Precision::Bf16 && cin >= AMX_MIN_CHANNELS && cout >= AMX_MIN_CHANNELS;
+    // bf16 copy of the input, cost more than the f32 GEMMs save. A 1x1 convolution reads
+    // each input value once: the copy into bf16 planes costs what AMX saves (bench_ops: 40 vs
+    // 34 ms for 256->256 at 144x240), so it stays one f32 GEMM.
+    let (kh, kw) = (w.dim(2)?, w.dim(3)?);
+    let bf16 = precision() == Precision::Bf16 && cin >= AMX_MIN_CHANNELS && cout >= AMX_MIN_CHANNELS && kh * kw > 1;
     let bias = bias_or_zeros(bias, cout, w)?;
     x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: w.dims4()?, bf16, relu })
 }
