@@ -72,7 +72,7 @@ impl ResidualBlock {
             Some(d) => d.forward(x)?,
             None => x.clone(),
         };
-        (shortcut + y)?.relu()
+        super::fused::add_relu(&shortcut, &y)
     }
 }
 

@@ -199,6 +199,32 @@ impl candle_core::CustomOp1 for SoftmaxLastDim {
     }
 }
 
+/// relu(a + b) of two tensors of one shape in one pass (a residual block's
+/// end): one output instead of the sum and its ReLU.
+pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if !fused_cpu(a) || !fused_cpu(b) || a.dims() != b.dims() {
+        return (a + b)?.relu();
+    }
+    a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &AddRelu)
+}
+
+struct AddRelu;
+
+impl CustomOp2 for AddRelu {
+    fn name(&self) -> &'static str {
+        "stereoflow-add-relu"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [a, b] = f32_inputs("stereoflow-add-relu", [(s1, l1), (s2, l2)])?;
+        let mut out = vec![0f32; a.len()];
+        out.par_chunks_mut(1 << 14).zip(a.par_chunks(1 << 14)).zip(b.par_chunks(1 << 14)).for_each(|((d, a), b)| {
+            fastmath::map2(d, a, b, |x, y| (x + y).max(0.0));
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
 /// An element-wise activation computed with fastmath.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Activation {
@@ -577,5 +603,16 @@ mod tests {
             let d = max_diff(&activation(&x.t().unwrap(), act).unwrap(), &act.composed(&x.t().unwrap()).unwrap());
             assert!(d <= 6e-6, "{act:?} non-contiguous: {d}");
         }
+    }
+
+    #[test]
+    fn add_relu_matches_the_composition() {
+        let dev = Device::Cpu;
+        let a = Tensor::from_vec(values(2 * 3 * 40 * 50, 11), (2, 3, 40, 50), &dev).unwrap();
+        let b = Tensor::from_vec(values(2 * 3 * 40 * 50, 12), (2, 3, 40, 50), &dev).unwrap();
+        let bt = b.transpose(2, 3).unwrap().contiguous().unwrap().transpose(2, 3).unwrap();
+        let want = (&a + &b).unwrap().relu().unwrap();
+        assert_eq!(max_diff(&add_relu(&a, &b).unwrap(), &want), 0.0);
+        assert_eq!(max_diff(&add_relu(&a, &bt).unwrap(), &want), 0.0);
     }
 }
