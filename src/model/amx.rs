@@ -404,6 +404,91 @@ pub fn linear_bf16(x: &[f32], wt: &[f32], bias: &[f32], rows: usize, inner: usiz
     y
 }
 
+/// softmax(q k^T) v per head in bf16 on AMX: q (heads, l, d) already scaled,
+/// k and v (heads, lk, d), all f32, d a multiple of 32. Per head, k is packed
+/// as B of the scores (k^T in pair rows) and v as B of the output; each task
+/// takes 32 query rows: their scores (32 x lk, f32), the softmax in f32
+/// rounded to bf16 as A, then 32 x d outputs. Memory is linear in lk.
+pub fn attention_bf16(q: &[f32], k: &[f32], v: &[f32], heads: usize, l: usize, lk: usize, d: usize) -> Vec<f32> {
+    use rayon::prelude::*;
+    assert!(d % 32 == 0 && d > 0 && lk > 0 && q.len() == heads * l * d && k.len() == heads * lk * d && v.len() == heads * lk * d);
+    let lk_pad = round_up(lk, 32);
+    // Per head: kp (d/2 pair rows of lk_pad pairs) = B of q k^T; vp (lk_pad/2 pair rows of d
+    // pairs) = B of p v. Padded keys are zero in both.
+    let (kp_len, vp_len) = (d / 2 * 2 * lk_pad, lk_pad / 2 * 2 * d);
+    let mut kp = vec![0u16; heads * kp_len];
+    let mut vp = vec![0u16; heads * vp_len];
+    kp.par_chunks_mut(kp_len).zip(k.par_chunks(lk * d)).for_each(|(dst, kh)| {
+        for (n, row) in kh.chunks_exact(d).enumerate() {
+            for (c, &x) in row.iter().enumerate() {
+                dst[(c / 2) * 2 * lk_pad + 2 * n + c % 2] = to_bf16(x);
+            }
+        }
+    });
+    vp.par_chunks_mut(vp_len).zip(v.par_chunks(lk * d)).for_each(|(dst, vh)| {
+        for (key, row) in vh.chunks_exact(d).enumerate() {
+            let base = (key / 2) * 2 * d + key % 2;
+            for (c, &x) in row.iter().enumerate() {
+                dst[base + 2 * c] = to_bf16(x);
+            }
+        }
+    });
+    let mut out = vec![0f32; heads * l * d];
+    // One task per head and block of 32 query rows (the tile scope lives inside the leaf).
+    let tasks: Vec<(usize, usize, &mut [f32])> =
+        out.chunks_mut(l * d).enumerate().flat_map(|(h, oh)| oh.chunks_mut(32 * d).enumerate().map(move |(blk, dst)| (h, blk, dst))).collect();
+    tasks.into_par_iter().for_each(|(h, blk, dst)| {
+        let (kp, vp) = (&kp[h * kp_len..(h + 1) * kp_len], &vp[h * vp_len..(h + 1) * vp_len]);
+        let q0 = blk * 32;
+        let n_rows = 32.min(l - q0);
+        let mut qa = vec![0u16; 32 * d];
+        for r in 0..n_rows {
+            let src = &q[(h * l + q0 + r) * d..][..d];
+            for (a, &x) in qa[r * d..(r + 1) * d].iter_mut().zip(src) {
+                *a = to_bf16(x);
+            }
+        }
+        let mut scores = vec![0f32; 32 * lk_pad];
+        let tiles = TileScope::new(32);
+        for j in (0..lk_pad).step_by(32) {
+            tiles.zero();
+            for kk in (0..d).step_by(32) {
+                // SAFETY: qa is 32 x d (kk + 32 <= d); kp has d/2 pair rows of 2*lk_pad, the 32
+                // columns j.. inside.
+                unsafe { tiles.chunk(qa.as_ptr().add(kk), d, kp.as_ptr().add(kk / 2 * 2 * lk_pad + 2 * j), 2 * lk_pad) };
+            }
+            // SAFETY: scores is 32 x lk_pad, columns j..j+32.
+            unsafe { tiles.store(scores.as_mut_ptr().add(j), lk_pad) };
+        }
+        let mut pa = vec![0u16; 32 * lk_pad];
+        for r in 0..n_rows {
+            let row = &mut scores[r * lk_pad..r * lk_pad + lk];
+            let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+            let mut sum = 0f64;
+            for x in row.iter_mut() {
+                *x = super::fastmath::exp(*x - max);
+                sum += *x as f64;
+            }
+            let inv = (1.0 / sum) as f32;
+            for (p, &x) in pa[r * lk_pad..r * lk_pad + lk].iter_mut().zip(row.iter()) {
+                *p = to_bf16(x * inv);
+            }
+        }
+        let mut o = vec![0f32; 32 * d];
+        for jd in (0..d).step_by(32) {
+            tiles.zero();
+            for kk in (0..lk_pad).step_by(32) {
+                // SAFETY: pa is 32 x lk_pad; vp has lk_pad/2 pair rows of 2*d, columns jd.. inside.
+                unsafe { tiles.chunk(pa.as_ptr().add(kk), lk_pad, vp.as_ptr().add(kk / 2 * 2 * d + 2 * jd), 2 * d) };
+            }
+            // SAFETY: o is 32 x d, columns jd..jd+32.
+            unsafe { tiles.store(o.as_mut_ptr().add(jd), d) };
+        }
+        dst.copy_from_slice(&o[..n_rows * d]);
+    });
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -519,6 +604,39 @@ mod tests {
                     let want: f64 = bias[o] as f64 + (0..inner).map(|k| xr[r * inner + k] as f64 * wr[k * out + o] as f64).sum::<f64>();
                     let g = got[r * out + o] as f64;
                     assert!((g - want).abs() <= 1e-5 * (1.0 + want.abs()), "case {i} ({r},{o}): {g} vs {want}");
+                }
+            }
+        }
+    }
+
+    /// attention_bf16 against the same arithmetic in f64: scores of the
+    /// bf16-rounded q and k, softmax, probabilities rounded to bf16, times the
+    /// bf16-rounded v. Several heads, query counts off the 32-row blocks, key
+    /// counts off the 32-key tiles.
+    #[test]
+    fn attention_matches_f64_on_bf16_operands() {
+        use crate::model::kernels::tests::values;
+        if !available() {
+            eprintln!("skipped: this CPU has no AMX");
+            return;
+        }
+        for (i, &(heads, l, lk, d)) in [(2, 37, 45, 32), (1, 64, 64, 64), (3, 5, 100, 64)].iter().enumerate() {
+            let seed = 600 + 3 * i as u64;
+            let (q, k, v) = (values(heads * l * d, seed), values(heads * lk * d, seed + 1), values(heads * lk * d, seed + 2));
+            let q: Vec<f32> = q.iter().map(|x| x * 2.0).collect();
+            let got = attention_bf16(&q, &k, &v, heads, l, lk, d);
+            let r = |x: f32| from_bf16(to_bf16(x)) as f64;
+            for h in 0..heads {
+                for qi in 0..l {
+                    let s: Vec<f64> = (0..lk).map(|n| (0..d).map(|c| r(q[(h * l + qi) * d + c]) * r(k[(h * lk + n) * d + c])).sum()).collect();
+                    let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for c in 0..d {
+                        let want: f64 = (0..lk).map(|n| r((e[n] / z) as f32) * r(v[(h * lk + n) * d + c])).sum();
+                        let g = got[(h * l + qi) * d + c] as f64;
+                        assert!((g - want).abs() <= 2e-3 * (1.0 + want.abs()) / 64.0, "case {i} head {h} q {qi} c {c}: {g} vs {want}");
+                    }
                 }
             }
         }

@@ -101,6 +101,37 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> 
     x.contiguous()?.apply_op3_no_bwd(&wt.contiguous()?, &bias, &AmxLinear { weight_shape: wt.dims2()? })
 }
 
+/// softmax(q k^T) v of (B, H, L, D) f32 inputs (q already scaled) in bf16 on AMX
+/// (amx::attention_bf16), when bf16 precision is set, on the CPU, for D a multiple
+/// of 32; None otherwise (the caller's f32 path).
+pub fn attention_bf16(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Option<Tensor>> {
+    let d = q.dim(3)?;
+    let usable = precision() == Precision::Bf16 && q.device().is_cpu() && [q, k, v].iter().all(|t| t.dtype() == DType::F32) && d % 32 == 0 && k.dim(2)? > 0;
+    if !usable {
+        return Ok(None);
+    }
+    Ok(Some(q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v.contiguous()?, &AmxAttention)?))
+}
+
+struct AmxAttention;
+
+impl CustomOp3 for AmxAttention {
+    fn name(&self) -> &'static str {
+        "stereoflow-attention-bf16"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (q, k, v) = three_f32("stereoflow-attention-bf16", (s1, l1), (s2, l2), (s3, l3))?;
+        let (b, h, l, d) = l1.shape().dims4()?;
+        let (kb, kh, lk, kd) = l2.shape().dims4()?;
+        if (kb, kh, kd) != (b, h, d) || l3.shape().dims4()? != (b, h, lk, d) {
+            candle_core::bail!("stereoflow-attention-bf16: shapes {:?} {:?} {:?} do not fit", l1.shape(), l2.shape(), l3.shape());
+        }
+        let out = super::amx::attention_bf16(q, k, v, b * h, l, lk, d);
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
 /// The bf16 linear layer as a CustomOp3 of x, the (in, out) weights and the bias.
 struct AmxLinear {
     weight_shape: (usize, usize),
