@@ -327,10 +327,10 @@ pub fn conv2d_bf16(x: &[f32], weights: &[f32], bias: &[f32], (n, cin, h, wd): (u
 
 /// Fills one channel pair's phase plane (py, px): pixel q holds channels c0
 /// and c0 + 1 (zero past cin) of padded pixel (y, x) = (s (q / wq) + py,
-/// s (q % wq) + px), as bf16 pairs.
+/// s (q % wq) + px), as bf16 pairs. `dst` must start zeroed: every image writes
+/// the same positions, so the padding stays zero.
 #[allow(clippy::too_many_arguments)]
 fn fill_pair_plane(dst: &mut [u16], x: &[f32], c0: usize, (cin, h, w): (usize, usize, usize), p: usize, s: usize, (py, px): (usize, usize), wq: usize) {
-    dst.fill(0);
     // Input columns ix with (ix + p) % s == px land at column (ix + p) / s.
     let first = (px + s - p % s) % s;
     if first >= w || c0 >= cin {

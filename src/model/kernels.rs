@@ -430,6 +430,8 @@ fn conv1x1(x: &[f32], weights: &[f32], bias: &[f32], n: usize, cin: usize, cout:
 
 /// Copies one image (cin, h, w) into the s x s zero-padded phase planes
 /// (each cin x hq x wq): padded pixel (y, x) goes to plane (y % s, x % s) at (y / s, x / s).
+/// `planes` must start zeroed: every image writes the same positions, so the padding
+/// stays zero without clearing it again per image.
 #[allow(clippy::too_many_arguments)]
 fn fill_planes(planes: &mut [f32], x: &[f32], cin: usize, h: usize, w: usize, p: usize, s: usize, hq: usize, wq: usize) {
     let plane = hq * wq;
@@ -438,7 +440,6 @@ fn fill_planes(planes: &mut [f32], x: &[f32], cin: usize, h: usize, w: usize, p:
     planes.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
         let (phase, c) = (i / cin, i % cin);
         let (py, px) = (phase / s, phase % s);
-        dst.fill(0.0);
         // Input columns ix with (ix + p) % s == px land at column (ix + p) / s.
         let first = (px + s - p % s) % s;
         if first >= w {
