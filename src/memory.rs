@@ -25,28 +25,36 @@ use std::path::Path;
 /// Fixed cost of the process: binary, thread stacks, allocator arenas.
 const BASE_BYTES: f64 = 32.8e6;
 /// Measured bytes per byte of [`width_per_pixel`]'s count.
-const LINEAR_COEF: f64 = 1.07;
+const LINEAR_COEF: f64 = 0.555;
 /// Bytes held per byte of a stored stage-2 correlation pyramid (wide images compute
 /// it on the fly instead: model::lookup::CORR_STORE_BYTES).
-const CORR2_COPIES: f64 = 0.26;
+const CORR2_COPIES: f64 = 1.11;
 /// Bytes held per byte of the stage-1 correlation pyramid (1/8 scale, always stored).
 /// Fitted: larger than one copy, it also stands for stage 1's other costs that grow
 /// with P * Wp.
-const CORR1_COPIES: f64 = 4.1;
+const CORR1_COPIES: f64 = 3.69;
 /// Bytes held per byte of one block of attention scores (model::ops::attention).
 const ATTENTION_COPIES: f64 = 1.0;
 
 /// Peak memory in bytes the engine needs for one pair at `padded` = (Hp, Wp);
 /// `weight_bytes` is the parameters in f32, as the engine holds them.
 ///
-/// Fitted on 8 runs of `infer --timings` at 2 threads (built-in model at
-/// 320x240, 741x500, 1024x704, 1482x1000, 2000x1350, 2964x1988; stereoflow-s
-/// at 512x256 and 960x540): every estimate within 0.94-1.04 of the measured peak.
+/// Fitted (relative least squares of [`estimate_with`]'s three coefficients) on 8
+/// runs of `infer --timings` at 2 threads (built-in model at 320x240, 741x500,
+/// 1024x704, 1482x1000, 2000x1350, 2964x1988; stereoflow-s at 512x256 and
+/// 960x540), session 5, after the per-view encoder trunk and the block-wise
+/// pixel decoder: every estimate within 0.94-1.04 of the measured peak.
 pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 {
+    estimate_with(cfg, weight_bytes, padded, [LINEAR_COEF, CORR2_COPIES, CORR1_COPIES])
+}
+
+/// [`estimate`] with the three fitted coefficients given: the linear term's, the
+/// stored stage-2 pyramid's and the stage-1 pyramid's (for refitting them).
+pub fn estimate_with(cfg: &Config, weight_bytes: u64, padded: (usize, usize), [linear_coef, corr2_copies, corr1_copies]: [f64; 3]) -> u64 {
     let (hp, wp) = (padded.0 as f64, padded.1 as f64);
     let p = hp * wp;
     let f32b = 4.0;
-    let linear = LINEAR_COEF * width_per_pixel(cfg) * p;
+    let linear = linear_coef * width_per_pixel(cfg) * p;
     // A correlation pyramid at 1/s: (Hp/s) x (Wp/s) x (Wp/s) at level 0, halved along x' per level.
     let pyramid = |scale: f64, levels: usize| -> f64 {
         let sum: f64 = (0..levels.max(1)).map(|l| 0.5f64.powi(l as i32)).sum();
@@ -54,7 +62,7 @@ pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 
     };
     let corr2 = pyramid(4.0, cfg.stage2.corr_levels);
     let stored2 = (hp / 4.0) * (wp / 4.0) * (wp / 4.0) * f32b * 1.5 <= crate::model::lookup::CORR_STORE_BYTES as f64;
-    let corr = if stored2 { CORR2_COPIES * corr2 } else { 0.0 } + CORR1_COPIES * pyramid(8.0, cfg.stage1.corr_levels);
+    let corr = if stored2 { corr2_copies * corr2 } else { 0.0 } + corr1_copies * pyramid(8.0, cfg.stage1.corr_levels);
     let dit_tokens = p / (cfg.dit.patch_size * cfg.dit.patch_size) as f64;
     let dit_attention = cfg.dit.num_heads as f64 * dit_tokens * dit_tokens * f32b;
     let vit_attention = cfg.depth_model.as_ref().map_or(0.0, |d| {

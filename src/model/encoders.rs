@@ -265,7 +265,9 @@ impl MatchingEncoder {
     /// Returns (fmap_l, fmap_r) at 1/4.
     pub fn forward(&self, left: &Tensor, right: &Tensor, path1: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
         let b = left.dim(0)?;
-        let x = self.trunk.forward(&Tensor::cat(&[left, right], 0)?)?;
+        // One view at a time through the trunk: its full-resolution maps are the engine's
+        // largest, and per-image norms make this the same as running the pair as a batch.
+        let x = Tensor::cat(&[self.trunk.forward(left)?, self.trunk.forward(right)?], 0)?;
         let x = match (&self.inject, path1) {
             (Some(inj), Some(p)) => (x + inj.forward(p)?)?,
             (None, _) => x,
