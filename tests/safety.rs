@@ -559,7 +559,7 @@ fn a_pair_too_large_for_the_memory_limit_is_refused_up_front() {
     write_rgb(&r, 2964, 1988);
     let out = d.path().join("out");
     let t = std::time::Instant::now();
-    let o = stereoflow(&["infer", s(&l), s(&r), "-o", s(&out), "--max-memory", "3G"]);
+    let o = stereoflow(&["infer", s(&l), s(&r), "-o", s(&out), "--max-memory", "1G"]);
     assert_one_error(&o, &["l.png", "2964x1988", "GiB", "--max-memory", "--scale"]);
     assert!(t.elapsed().as_secs() < 30, "refused before model work");
     assert!(!out.exists());
