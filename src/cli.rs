@@ -118,9 +118,9 @@ pub struct EngineArgs {
     /// cpu, or cuda (builds with the `cuda` feature).
     #[arg(long, value_enum, default_value_t = DeviceName::Cpu, value_name = "DEVICE")]
     pub device: DeviceName,
-    /// f32, or bf16: convolutions and linear layers with bf16 inputs and f32 sums on the
-    /// CPU's AMX units (Intel Xeon 4th generation or later), about twice as fast; disparities
-    /// differ from f32 by a few hundredths of a pixel.
+    /// f32, or bf16: convolutions, linear layers and attention with bf16 inputs and f32 sums
+    /// on the CPU's AMX units (Intel Xeon 4th generation or later), 1.3-1.6x faster than f32
+    /// on stereoflow-s here; the built-in model's Motorcycle EPE changes by 0.0006 px.
     #[arg(long, value_enum, default_value_t = PrecisionName::F32, value_name = "f32|bf16")]
     pub precision: PrecisionName,
     /// Skip both StereoDiTs: the matcher's priors only (ablation).

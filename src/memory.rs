@@ -50,7 +50,7 @@ pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 
 
 /// [`estimate`] with the three fitted coefficients given: the linear term's, the
 /// stored stage-2 pyramid's and the stage-1 pyramid's (for refitting them).
-pub fn estimate_with(cfg: &Config, weight_bytes: u64, padded: (usize, usize), [linear_coef, corr2_copies, corr1_copies]: [f64; 3]) -> u64 {
+fn estimate_with(cfg: &Config, weight_bytes: u64, padded: (usize, usize), [linear_coef, corr2_copies, corr1_copies]: [f64; 3]) -> u64 {
     let (hp, wp) = (padded.0 as f64, padded.1 as f64);
     let p = hp * wp;
     let f32b = 4.0;

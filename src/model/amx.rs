@@ -213,30 +213,8 @@ pub fn gemm_bf16(c: &mut [f32], ldc: usize, a: &[u16], lda: usize, b: &[u16], ld
     });
 }
 
-/// Rounds `src` to bf16 into `dst`, in parallel (a vectorizable loop per chunk).
-fn round_into(dst: &mut [u16], src: &[f32]) {
-    use rayon::prelude::*;
-    dst.par_chunks_mut(1 << 14).zip(src.par_chunks(1 << 14)).for_each(|(d, s)| {
-        for (d, &v) in d.iter_mut().zip(s) {
-            *d = to_bf16(v);
-        }
-    });
-}
-
 fn round_up(x: usize, to: usize) -> usize {
     x.div_ceil(to) * to
-}
-
-/// dst's address, shared by tasks that write disjoint blocks of it.
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 /// conv2d in bf16 on AMX: x (N, Cin, H, W) f32 with the (Cout, Cin, kh, kw)
@@ -286,7 +264,7 @@ pub fn conv2d_bf16(x: &[f32], weights: &[f32], bias: &[f32], (n, cin, h, wd): (u
             let (phase, pair) = (i / pairs, i % pairs);
             fill_pair_plane(dstp, xb, 2 * pair, (cin, h, wd), p, s, (phase / s, phase % s), wq);
         });
-        let dst_at = SendPtr(dst.as_mut_ptr());
+        let dst_at = super::kernels::SendPtr(dst.as_mut_ptr());
         let (planes, a) = (&planes, &a);
         (0..blocks.div_ceil(per_task)).into_par_iter().for_each(|task| {
             let tiles = TileScope::new(kc);
@@ -371,16 +349,13 @@ pub fn linear_bf16(x: &[f32], wt: &[f32], bias: &[f32], rows: usize, inner: usiz
     }
     let kc = k_chunk(inner);
     let (k_pad, rows_pad, out_pad) = (round_up(inner, kc), round_up(rows, 32), round_up(out, 32));
+    // A: each row of x rounded to bf16, zero-padded to k_pad.
     let mut a = vec![0u16; rows_pad * k_pad];
-    if k_pad == inner {
-        round_into(&mut a[..rows * inner], x);
-    } else {
-        a.par_chunks_mut(k_pad).zip(x.par_chunks(inner)).for_each(|(d, s)| {
-            for (d, &v) in d.iter_mut().zip(s) {
-                *d = to_bf16(v);
-            }
-        });
-    }
+    a.par_chunks_mut(k_pad).zip(x.par_chunks(inner)).for_each(|(d, s)| {
+        for (d, &v) in d.iter_mut().zip(s) {
+            *d = to_bf16(v);
+        }
+    });
     let ldb = 2 * out_pad;
     let mut b = vec![0u16; k_pad / 2 * ldb];
     b.par_chunks_mut(ldb).enumerate().for_each(|(r, row)| {
@@ -550,23 +525,9 @@ mod tests {
             return;
         }
         let dev = Device::Cpu;
-        // (n, cin, cout, h, w, kh, kw, padding, stride)
-        let cases = [
-            (1, 3, 8, 17, 23, 7, 7, 3, 2),
-            (2, 5, 4, 9, 11, 3, 3, 1, 1),
-            (1, 8, 16, 13, 6, 3, 3, 1, 2),
-            (1, 4, 6, 7, 9, 1, 1, 0, 1),
-            (2, 40, 24, 33, 41, 1, 1, 0, 1),
-            (1, 6, 3, 10, 12, 1, 5, 2, 1),
-            (1, 6, 3, 12, 10, 5, 1, 2, 1),
-            (3, 2, 2, 5, 5, 3, 3, 0, 1),
-            (1, 7, 5, 8, 8, 4, 4, 1, 2),
-            (1, 3, 2, 9, 14, 3, 3, 2, 3),
-            (1, 130, 70, 20, 30, 3, 3, 1, 1),
-            (1, 64, 96, 37, 45, 3, 3, 1, 1),
-            (1, 33, 40, 19, 21, 3, 3, 1, 2),
-            (1, 17, 33, 11, 13, 1, 1, 0, 1),
-        ];
+        // The f32 kernel's cases, plus channel counts around the AMX chunk and tile sizes.
+        let tiles = [(1, 64, 96, 37, 45, 3, 3, 1, 1), (1, 33, 40, 19, 21, 3, 3, 1, 2), (1, 17, 33, 11, 13, 1, 1, 0, 1)];
+        let cases: Vec<_> = crate::model::kernels::tests::CONV_CASES.iter().chain(&tiles).copied().collect();
         for (i, &(n, cin, cout, h, w, kh, kw, p, s)) in cases.iter().enumerate() {
             let seed = 900 + 3 * i as u64;
             let (xv, wv, bv) = (values(n * cin * h * w, seed), values(cout * cin * kh * kw, seed + 1), values(cout, seed + 2));

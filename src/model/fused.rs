@@ -4,6 +4,7 @@
 //! dtypes take the candle composition, which the tests compare against.
 
 use super::fastmath;
+use super::kernels::f32_inputs;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -33,13 +34,7 @@ impl CustomOp2 for GroupNorm {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(affine)) = (s1, s2) else {
-            candle_core::bail!("stereoflow-group-norm: f32 only");
-        };
-        let (Some((a0, a1)), Some((b0, b1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            candle_core::bail!("stereoflow-group-norm: inputs must be contiguous");
-        };
-        let (x, affine) = (&x[a0..a1], &affine[b0..b1]);
+        let [x, affine] = f32_inputs("stereoflow-group-norm", [(s1, l1), (s2, l2)])?;
         let len = self.len;
         if len == 0 || x.len() % len != 0 || affine.len() != 2 * len {
             candle_core::bail!("stereoflow-group-norm: {} values do not form groups of {len}", x.len());
@@ -316,13 +311,7 @@ impl candle_core::CustomOp3 for NerfBlock {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(params), CpuStorage::F32(g)) = (s1, s2, s3) else {
-            candle_core::bail!("stereoflow-nerf-block: f32 only");
-        };
-        let (Some((a0, a1)), Some((b0, b1)), Some((c0, c1))) = (l1.contiguous_offsets(), l2.contiguous_offsets(), l3.contiguous_offsets()) else {
-            candle_core::bail!("stereoflow-nerf-block: inputs must be contiguous");
-        };
-        let (x, params, g) = (&x[a0..a1], &params[b0..b1], &g[c0..c1]);
+        let [x, params, g] = f32_inputs("stereoflow-nerf-block", [(s1, l1), (s2, l2), (s3, l3)])?;
         let (hx, wide) = (self.hx, self.hx * self.ratio);
         let (patches, pixels, hx_x) = l1.shape().dims3()?;
         let n = hx * wide;
@@ -478,21 +467,6 @@ impl candle_core::CustomOp3 for GruUpdate {
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
-}
-
-/// The f32 slices of contiguous CPU inputs.
-fn f32_inputs<'a, const K: usize>(op: &str, inputs: [(&'a CpuStorage, &Layout); K]) -> Result<[&'a [f32]; K]> {
-    let mut out = [&[][..]; K];
-    for (slot, (s, l)) in out.iter_mut().zip(inputs) {
-        let CpuStorage::F32(v) = s else {
-            candle_core::bail!("{op}: f32 only");
-        };
-        let Some((a, b)) = l.contiguous_offsets() else {
-            candle_core::bail!("{op}: inputs must be contiguous");
-        };
-        *slot = &v[a..b];
-    }
-    Ok(out)
 }
 
 #[cfg(test)]

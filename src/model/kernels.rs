@@ -121,7 +121,7 @@ impl CustomOp3 for AmxAttention {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (q, k, v) = three_f32("stereoflow-attention-bf16", (s1, l1), (s2, l2), (s3, l3))?;
+        let [q, k, v] = f32_inputs("stereoflow-attention-bf16", [(s1, l1), (s2, l2), (s3, l3)])?;
         let (b, h, l, d) = l1.shape().dims4()?;
         let (kb, kh, lk, kd) = l2.shape().dims4()?;
         if (kb, kh, kd) != (b, h, d) || l3.shape().dims4()? != (b, h, lk, d) {
@@ -143,7 +143,7 @@ impl CustomOp3 for AmxLinear {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, wt, bias) = three_f32("stereoflow-linear-bf16", (s1, l1), (s2, l2), (s3, l3))?;
+        let [x, wt, bias] = f32_inputs("stereoflow-linear-bf16", [(s1, l1), (s2, l2), (s3, l3)])?;
         let (inner, out) = self.weight_shape;
         let dims = l1.shape().dims();
         if dims.last() != Some(&inner) || wt.len() != inner * out || bias.len() != out {
@@ -165,22 +165,19 @@ fn bias_or_zeros(bias: Option<&Tensor>, cout: usize, like: &Tensor) -> Result<Te
     }
 }
 
-/// The f32 slices of a CustomOp3's three contiguous inputs.
-fn three_f32<'a>(op: &str, (s1, l1): (&'a CpuStorage, &Layout), (s2, l2): (&'a CpuStorage, &Layout), (s3, l3): (&'a CpuStorage, &Layout)) -> Result<(&'a [f32], &'a [f32], &'a [f32])> {
-    let (a, b) = two_f32(op, s1, l1, s2, l2)?;
-    let (c, _) = two_f32(op, s3, l3, s3, l3)?;
-    Ok((a, b, c))
-}
-
-/// The f32 slices of a CustomOp2's two contiguous inputs.
-fn two_f32<'a>(op: &str, s1: &'a CpuStorage, l1: &Layout, s2: &'a CpuStorage, l2: &Layout) -> Result<(&'a [f32], &'a [f32])> {
-    let (CpuStorage::F32(a), CpuStorage::F32(b)) = (s1, s2) else {
-        candle_core::bail!("{op}: f32 only");
-    };
-    let (Some((a0, a1)), Some((b0, b1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-        candle_core::bail!("{op}: inputs must be contiguous");
-    };
-    Ok((&a[a0..a1], &b[b0..b1]))
+/// The f32 slices of a custom op's contiguous CPU inputs (one error naming the op otherwise).
+pub(super) fn f32_inputs<'a, const K: usize>(op: &str, inputs: [(&'a CpuStorage, &Layout); K]) -> Result<[&'a [f32]; K]> {
+    let mut out = [&[][..]; K];
+    for (slot, (s, l)) in out.iter_mut().zip(inputs) {
+        let CpuStorage::F32(v) = s else {
+            candle_core::bail!("{op}: f32 only");
+        };
+        let Some((a, b)) = l.contiguous_offsets() else {
+            candle_core::bail!("{op}: inputs must be contiguous");
+        };
+        *slot = &v[a..b];
+    }
+    Ok(out)
 }
 
 /// Output (N, O, H', W') of x (N, C, H, W) plus `bias`, as the conv ops' fallback returns it.
@@ -201,14 +198,14 @@ const BLOCK_FLOATS: usize = 96 * 1024;
 /// Below this many input channels the taps are gathered into one GEMM per block.
 const GATHER_BELOW_CIN: usize = 16;
 
-/// dst's address, shared by tasks that write disjoint column blocks.
+/// dst's address, shared by tasks that write disjoint blocks of it.
 #[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
+pub(super) struct SendPtr(pub(super) *mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
 impl SendPtr {
-    fn get(self) -> *mut f32 {
+    pub(super) fn get(self) -> *mut f32 {
         self.0
     }
 }
@@ -230,7 +227,7 @@ impl CustomOp3 for TapGemmConv {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, weights, bias) = three_f32("stereoflow-conv2d", (s1, l1), (s2, l2), (s3, l3))?;
+        let [x, weights, bias] = f32_inputs("stereoflow-conv2d", [(s1, l1), (s2, l2), (s3, l3)])?;
         let (n, cin, h, wd) = l1.shape().dims4()?;
         let (cout, cin_w, kh, kw) = self.weight_shape;
         if cin_w != cin || weights.len() != cout * cin * kh * kw || bias.len() != cout {
@@ -488,7 +485,7 @@ impl CustomOp3 for GemmCol2im {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, weights, bias) = three_f32("stereoflow-conv-transpose2d", (s1, l1), (s2, l2), (s3, l3))?;
+        let [x, weights, bias] = f32_inputs("stereoflow-conv-transpose2d", [(s1, l1), (s2, l2), (s3, l3)])?;
         let (n, cin, h, wd) = l1.shape().dims4()?;
         let (cin_w, cout, kh, kw) = self.weight_shape;
         if cin_w != cin || weights.len() != cin * cout * kh * kw || bias.len() != cout {
@@ -580,13 +577,7 @@ impl CustomOp3 for CorrSample {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(fl), CpuStorage::F32(fr), CpuStorage::F32(xs)) = (s1, s2, s3) else {
-            candle_core::bail!("stereoflow-corr-sample: f32 only");
-        };
-        let (Some((a0, a1)), Some((b0, b1)), Some((c0, c1))) = (l1.contiguous_offsets(), l2.contiguous_offsets(), l3.contiguous_offsets()) else {
-            candle_core::bail!("stereoflow-corr-sample: inputs must be contiguous");
-        };
-        let (fl, fr, xs) = (&fl[a0..a1], &fr[b0..b1], &xs[c0..c1]);
+        let [fl, fr, xs] = f32_inputs("stereoflow-corr-sample", [(s1, l1), (s2, l2), (s3, l3)])?;
         let (m, c) = l1.shape().dims2()?;
         let (rows, l, c2) = l2.shape().dims3()?;
         let (mx, k) = l3.shape().dims2()?;
@@ -632,7 +623,7 @@ impl CustomOp2 for Sample1d {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (v, x) = two_f32("stereoflow-sample1d", s1, l1, s2, l2)?;
+        let [v, x] = f32_inputs("stereoflow-sample1d", [(s1, l1), (s2, l2)])?;
         let (m, c, l) = l1.shape().dims3()?;
         let (mx, k) = l2.shape().dims2()?;
         if mx != m || l == 0 {
@@ -718,28 +709,29 @@ pub(crate) mod tests {
         }
     }
 
+    /// (n, cin, cout, h, w, kh, kw, padding, stride): the model's shapes and odd ones, shared
+    /// by the f32 and the bf16 (amx.rs) convolution tests.
+    pub(crate) const CONV_CASES: [(usize, usize, usize, usize, usize, usize, usize, usize, usize); 11] = [
+        (1, 3, 8, 17, 23, 7, 7, 3, 2),
+        (2, 5, 4, 9, 11, 3, 3, 1, 1),
+        (1, 8, 16, 13, 6, 3, 3, 1, 2),
+        (1, 4, 6, 7, 9, 1, 1, 0, 1),
+        (2, 40, 24, 33, 41, 1, 1, 0, 1),
+        (1, 6, 3, 10, 12, 1, 5, 2, 1),
+        (1, 6, 3, 12, 10, 5, 1, 2, 1),
+        (3, 2, 2, 5, 5, 3, 3, 0, 1),
+        (1, 7, 5, 8, 8, 4, 4, 1, 2),
+        (1, 3, 2, 9, 14, 3, 3, 2, 3),
+        (1, 130, 70, 20, 30, 3, 3, 1, 1),
+    ];
+
     #[test]
     fn matches_candle_conv2d_over_random_shapes() {
         let dev = Device::Cpu;
         let mut seed = 1;
-        // (n, cin, cout, h, w, kh, kw, padding, stride): the model's shapes and odd ones.
-        let cases = [
-            (1, 3, 8, 17, 23, 7, 7, 3, 2),
-            (2, 5, 4, 9, 11, 3, 3, 1, 1),
-            (1, 8, 16, 13, 6, 3, 3, 1, 2),
-            (1, 4, 6, 7, 9, 1, 1, 0, 1),
-            (2, 40, 24, 33, 41, 1, 1, 0, 1),
-            (1, 6, 3, 10, 12, 1, 5, 2, 1),
-            (1, 6, 3, 12, 10, 5, 1, 2, 1),
-            (3, 2, 2, 5, 5, 3, 3, 0, 1),
-            (1, 7, 5, 8, 8, 4, 4, 1, 2),
-            (1, 3, 2, 9, 14, 3, 3, 2, 3),
-            (1, 130, 70, 20, 30, 3, 3, 1, 1),
-            // Several column blocks, on the gathered (few channels) and the per-tap path.
-            (1, 4, 8, 70, 90, 3, 3, 1, 1),
-            (2, 32, 16, 60, 80, 3, 3, 1, 2),
-        ];
-        for &(n, cin, cout, h, w, kh, kw, p, s) in &cases {
+        // Several column blocks, on the gathered (few channels) and the per-tap path.
+        let blocks = [(1, 4, 8, 70, 90, 3, 3, 1, 1), (2, 32, 16, 60, 80, 3, 3, 1, 2)];
+        for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&blocks) {
             seed += 1;
             let x = Tensor::from_vec(values(n * cin * h * w, seed), (n, cin, h, w), &dev).unwrap();
             let wt = Tensor::from_vec(values(cout * cin * kh * kw, seed + 100), (cout, cin, kh, kw), &dev).unwrap();
