@@ -5,8 +5,7 @@ use candle_core::{Result, Tensor};
 
 use super::config::{Config, NormKind};
 use super::layers::Conv2d;
-use super::fused::instance_norm_act;
-use super::ops::instance_norm;
+use super::fused::{add_relu_in_place, instance_norm_act_in_place};
 use super::weights::Weights;
 
 const INSTANCE_EPS: f64 = 1e-5;
@@ -30,7 +29,8 @@ impl NormConv {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = self.conv.forward(x)?;
         if self.instance {
-            instance_norm(&y, INSTANCE_EPS)
+            // The conv's output is ours alone: normalised where it lies.
+            instance_norm_act_in_place(y, INSTANCE_EPS, false)
         } else {
             Ok(y)
         }
@@ -39,7 +39,7 @@ impl NormConv {
     /// relu(forward(x)), the ReLU fused into the last op.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
         if self.instance {
-            instance_norm_act(&self.conv.forward(x)?, INSTANCE_EPS, true)
+            instance_norm_act_in_place(self.conv.forward(x)?, INSTANCE_EPS, true)
         } else {
             self.conv.forward_relu(x)
         }
@@ -65,14 +65,16 @@ impl ResidualBlock {
         Ok(Self { conv1, conv2, downsample })
     }
 
+    /// At full resolution these maps are the engine's largest: conv1's output is dropped as
+    /// soon as conv2 has read it, and the sum is written over conv2's output, so a block
+    /// holds at most its input and two maps.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv1.forward_relu(x)?;
-        let y = self.conv2.forward_relu(&y)?;
+        let y = self.conv2.forward_relu(&self.conv1.forward_relu(x)?)?;
         let shortcut = match &self.downsample {
             Some(d) => d.forward(x)?,
             None => x.clone(),
         };
-        super::fused::add_relu(&shortcut, &y)
+        add_relu_in_place(y, &shortcut)
     }
 }
 
@@ -106,8 +108,11 @@ impl Layer {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.blocks[1].forward(&self.blocks[0].forward(x)?)
+    /// Takes the input by value so that it is freed once the first block has read it.
+    fn forward(&self, x: Tensor) -> Result<Tensor> {
+        let y = self.blocks[0].forward(&x)?;
+        drop(x);
+        self.blocks[1].forward(&y)
     }
 }
 
@@ -132,7 +137,7 @@ impl Trunk {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut x = self.stem.forward_relu(x)?;
         for layer in &self.layers {
-            x = layer.forward(&x)?;
+            x = layer.forward(x)?;
         }
         Ok(x)
     }
@@ -226,8 +231,8 @@ impl ContextEncoder {
     pub fn forward(&self, x: &Tensor, depth: Option<&DepthFeatures>) -> Result<ContextFeatures> {
         let x = self.trunk.forward(x)?;
         // Level 1/8 is computed from the trunk output before the injection (as in DEFOM).
-        let y = self.layer4.forward(&x)?;
-        let z = self.layer5.forward(&y)?;
+        let y = self.layer4.forward(x.clone())?;
+        let z = self.layer5.forward(y.clone())?;
         let feat = match (&self.inject, depth) {
             (Some(inj), Some(d)) => {
                 vec![(x + inj[0].forward(&d.l1)?)?, (y + inj[1].forward(&d.l2)?)?, (z + inj[2].forward(&d.l3)?)?]

@@ -5,7 +5,7 @@
 
 use super::fastmath;
 use super::kernels::f32_inputs;
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
+use candle_core::{CpuStorage, CustomOp2, DType, InplaceOp2, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
 /// What a group is normalised by.
@@ -36,36 +36,73 @@ impl CustomOp2 for GroupNorm {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let [x, affine] = f32_inputs("stereoflow-group-norm", [(s1, l1), (s2, l2)])?;
         let len = self.len;
-        if len == 0 || x.len() % len != 0 || affine.len() != 2 * len {
-            candle_core::bail!("stereoflow-group-norm: {} values do not form groups of {len}", x.len());
-        }
-        let (scale, shift) = affine.split_at(len);
+        self.check(x.len(), affine.len())?;
         let mut out = vec![0f32; x.len()];
         // Small groups (a token's channels) are batched per task; planes go one per task.
-        let min_groups = (4096 / len).max(1);
-        out.par_chunks_mut(len).with_min_len(min_groups).zip(x.par_chunks(len)).for_each(|(dst, src)| {
-            let n = len as f64;
-            let (mean, denom) = match self.norm {
-                Norm::Standard => {
-                    let mean = lane_sum(src, |v| v) / n;
-                    let m = mean as f32;
-                    (mean, lane_sum(src, |v| (v - m) * (v - m)) / n)
-                }
-                Norm::Rms => (0.0, lane_sum(src, |v| v * v) / n),
-            };
-            let inv = (1.0 / (denom + self.eps).sqrt()) as f32;
-            let mean = mean as f32;
-            for (((d, &v), &a), &b) in dst.iter_mut().zip(src).zip(scale).zip(shift) {
-                *d = (v - mean) * inv * a + b;
-            }
-            if self.relu {
-                for d in dst.iter_mut() {
-                    *d = d.max(0.0);
-                }
-            }
+        out.par_chunks_mut(len).with_min_len((4096 / len).max(1)).zip(x.par_chunks(len)).for_each(|(dst, src)| {
+            dst.copy_from_slice(src);
+            self.normalise(dst, affine);
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
+}
+
+impl GroupNorm {
+    /// Normalises one group in place, then scales, shifts and (when `relu`) rectifies it.
+    fn normalise(&self, group: &mut [f32], affine: &[f32]) {
+        let (scale, shift) = affine.split_at(group.len());
+        let n = group.len() as f64;
+        let (mean, denom) = match self.norm {
+            Norm::Standard => {
+                let mean = lane_sum(group, |v| v) / n;
+                let m = mean as f32;
+                (mean, lane_sum(group, |v| (v - m) * (v - m)) / n)
+            }
+            Norm::Rms => (0.0, lane_sum(group, |v| v * v) / n),
+        };
+        let inv = (1.0 / (denom + self.eps).sqrt()) as f32;
+        let mean = mean as f32;
+        for ((d, &a), &b) in group.iter_mut().zip(scale).zip(shift) {
+            *d = (*d - mean) * inv * a + b;
+        }
+        if self.relu {
+            for d in group.iter_mut() {
+                *d = d.max(0.0);
+            }
+        }
+    }
+
+    fn check(&self, values: usize, affine: usize) -> Result<()> {
+        if self.len == 0 || values % self.len != 0 || affine != 2 * self.len {
+            candle_core::bail!("stereoflow-group-norm: {values} values do not form groups of {}", self.len);
+        }
+        Ok(())
+    }
+}
+
+impl InplaceOp2 for GroupNorm {
+    fn name(&self) -> &'static str {
+        "stereoflow-group-norm-in-place"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
+        let [affine] = f32_inputs("stereoflow-group-norm-in-place", [(s2, l2)])?;
+        let x = f32_slice_mut("stereoflow-group-norm-in-place", s1, l1)?;
+        self.check(x.len(), affine.len())?;
+        x.par_chunks_mut(self.len).with_min_len((4096 / self.len).max(1)).for_each(|group| self.normalise(group, affine));
+        Ok(())
+    }
+}
+
+/// The contiguous f32 values of a storage an in-place op writes.
+fn f32_slice_mut<'a>(op: &str, s: &'a mut CpuStorage, l: &Layout) -> Result<&'a mut [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        candle_core::bail!("{op}: the tensor must be contiguous");
+    };
+    Ok(&mut v[a..b])
 }
 
 /// Sum of f(v) over `values`: 16 f32 lanes (the loop vectorizes), each lane's
@@ -154,6 +191,19 @@ pub fn instance_norm_act(x: &Tensor, eps: f64, relu: bool) -> Result<Tensor> {
     x.contiguous()?.apply_op2_no_bwd(&packed, &GroupNorm { len: h * w, eps, norm: Norm::Standard, relu })
 }
 
+/// [`instance_norm_act`] written over x's own values on the CPU. x must be a tensor no one
+/// else holds (a convolution's fresh output): its storage is overwritten. Saves the
+/// full-resolution copy that the encoders' trunks would otherwise hold beside it.
+pub fn instance_norm_act_in_place(x: Tensor, eps: f64, relu: bool) -> Result<Tensor> {
+    if !fused_cpu(&x) || !x.is_contiguous() {
+        return instance_norm_act(&x, eps, relu);
+    }
+    let (_, _, h, w) = x.dims4()?;
+    let packed = affine(h * w, None, None, &x)?;
+    x.inplace_op2(&packed, &GroupNorm { len: h * w, eps, norm: Norm::Standard, relu })?;
+    Ok(x)
+}
+
 fn instance_norm_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
     let mean = x.mean_keepdim((2, 3))?;
     let centered = x.broadcast_sub(&mean)?;
@@ -203,7 +253,37 @@ pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &AddRelu)
 }
 
+/// relu(y + shortcut) written over y's own values on the CPU. y must be a tensor no one
+/// else holds (a residual branch's fresh output): its storage is overwritten.
+pub fn add_relu_in_place(y: Tensor, shortcut: &Tensor) -> Result<Tensor> {
+    if !fused_cpu(&y) || !fused_cpu(shortcut) || y.dims() != shortcut.dims() || !y.is_contiguous() {
+        return add_relu(shortcut, &y);
+    }
+    y.inplace_op2(&shortcut.contiguous()?, &AddRelu)?;
+    Ok(y)
+}
+
 struct AddRelu;
+
+impl InplaceOp2 for AddRelu {
+    fn name(&self) -> &'static str {
+        "stereoflow-add-relu-in-place"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
+        let [shortcut] = f32_inputs("stereoflow-add-relu-in-place", [(s2, l2)])?;
+        let y = f32_slice_mut("stereoflow-add-relu-in-place", s1, l1)?;
+        if y.len() != shortcut.len() {
+            candle_core::bail!("stereoflow-add-relu-in-place: {} and {} values", y.len(), shortcut.len());
+        }
+        y.par_chunks_mut(1 << 14).zip(shortcut.par_chunks(1 << 14)).for_each(|(d, a)| {
+            for (d, &a) in d.iter_mut().zip(a) {
+                *d = (a + *d).max(0.0);
+            }
+        });
+        Ok(())
+    }
+}
 
 impl CustomOp2 for AddRelu {
     fn name(&self) -> &'static str {
@@ -588,5 +668,26 @@ mod tests {
         let want = (&a + &b).unwrap().relu().unwrap();
         assert_eq!(max_diff(&add_relu(&a, &b).unwrap(), &want), 0.0);
         assert_eq!(max_diff(&add_relu(&a, &bt).unwrap(), &want), 0.0);
+        // In place: y's own storage gets relu(y + shortcut), for a strided shortcut too.
+        for shortcut in [&b, &bt] {
+            let y = a.copy().unwrap();
+            assert_eq!(max_diff(&add_relu_in_place(y, shortcut).unwrap(), &want), 0.0);
+        }
+    }
+
+    /// The in-place instance norm writes exactly what the out-of-place one returns.
+    #[test]
+    fn instance_norm_in_place_matches() {
+        let dev = Device::Cpu;
+        let x = Tensor::from_vec(values(2 * 5 * 30 * 70, 21), (2, 5, 30, 70), &dev).unwrap();
+        let x = x.affine(3.0, 7.0).unwrap();
+        for relu in [false, true] {
+            let want = instance_norm_act(&x, 1e-5, relu).unwrap();
+            let got = instance_norm_act_in_place(x.copy().unwrap(), 1e-5, relu).unwrap();
+            assert_eq!(max_diff(&got, &want), 0.0, "relu {relu}");
+            let composed = instance_norm_composed(&x, 1e-5).unwrap();
+            let composed = if relu { composed.relu().unwrap() } else { composed };
+            assert!(max_diff(&got, &composed) < 1e-5, "relu {relu}");
+        }
     }
 }

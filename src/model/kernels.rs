@@ -13,8 +13,12 @@
 //!   whose rows have the plane's width Wq, so each tap's input is a plain
 //!   (Cin x Hout*Wq) matrix with unit column stride inside the plane: the
 //!   GEMM reads it in place;
-//! - dst (Cout x Hout*Wq) starts as the bias and each tap adds W[:, :, ky, kx] x
-//!   that matrix; the Wq - Wout extra columns per row are dropped at the end.
+//! - a block of those columns accumulates in a buffer of its own that starts as
+//!   the bias, each tap adding W[:, :, ky, kx] x its slice of that matrix; the
+//!   block then writes its valid columns (not the Wq - Wout extra ones per row)
+//!   to the output, ReLU applied when asked;
+//! - large maps go a band of output rows at a time, each band's planes copied
+//!   from the input rows it reads: nothing image-sized is held but the output.
 //!
 //! conv_transpose2d: candle's is a direct loop, one dot product per output.
 //! Here it is one GEMM, W^T (Cout*kh*kw x Cin) x X (Cin x H*W), then each
@@ -249,42 +253,80 @@ impl CustomOp3 for TapGemmConv {
         if hp < kh || wp < kw {
             candle_core::bail!("stereoflow-conv2d: kernel {kh}x{kw} larger than the padded input {hp}x{wp}");
         }
+        let out = conv_taps(x, weights, bias, (n, cin, h, wd), (cout, kh, kw), p, s, self.relu, BAND_FLOATS);
         let (hout, wout) = ((hp - kh) / s + 1, (wp - kw) / s + 1);
-        // Phase planes: one extra row keeps every tap's shifted view inside its plane.
-        let (hq, wq) = (hp.div_ceil(s) + 1, wp.div_ceil(s));
-        let plane = hq * wq;
-        // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a copy.
-        let taps = kh * kw;
-        let mut tap_major = vec![0f32; weights.len()];
-        for (i, v) in weights.iter().enumerate() {
-            let (oc, t) = (i / taps, i % taps);
-            tap_major[t * cout * cin + oc] = *v;
-        }
-        let (raw_weights, weights) = (weights, &tap_major);
-        let wide = hout * wq;
-        let mut out = vec![0f32; n * cout * hout * wout];
-        let mut planes = vec![0f32; s * s * cin * plane];
-        let mut dst = vec![0f32; cout * wide];
-        for b in 0..n {
-            let xb = &x[b * cin * h * wd..(b + 1) * cin * h * wd];
-            fill_planes(&mut planes, xb, cin, h, wd, p, s, hq, wq);
-            dst.par_chunks_mut(wide).enumerate().for_each(|(o, row)| row.fill(bias[o]));
-            // Column blocks of dst in parallel, each running every tap on its block with a
+        Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))))
+    }
+}
+
+/// Phase-plane floats a band of output rows aims at: large maps are convolved a band
+/// at a time, so the planes (a padded copy of the input) never hold the whole image.
+const BAND_FLOATS: usize = 4 << 20;
+
+/// conv2d in f32 by tap GEMMs (the module's notes), a band of output rows at a time:
+/// each band's phase planes are filled from the input (with the rows its taps reach
+/// beyond it), and each column block of the band accumulates its taps in a buffer of
+/// its own, then writes its valid columns (bias added, ReLU when `relu`) to the output.
+/// Nothing image-sized is held besides the output. Bands hold about `band_floats` floats
+/// of planes (at least one output row).
+#[allow(clippy::too_many_arguments)]
+fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
+    let (hp, wp) = (h + 2 * p, wd + 2 * p);
+    let (hout, wout) = ((hp - kh) / s + 1, (wp - kw) / s + 1);
+    let wq = wp.div_ceil(s);
+    // Plane rows a band of r output rows reads: r, the taps' reach below it, and one extra
+    // row that keeps every tap's shifted view of r * wq columns inside its plane.
+    let reach = (kh - 1) / s;
+    let band_rows = (band_floats / (s * s * cin * wq).max(1)).saturating_sub(reach + 1).clamp(1, hout.max(1));
+    let hq = band_rows + reach + 1;
+    let plane = hq * wq;
+    // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a copy.
+    let taps = kh * kw;
+    let mut weights = vec![0f32; raw_weights.len()];
+    for (i, v) in raw_weights.iter().enumerate() {
+        let (oc, t) = (i / taps, i % taps);
+        weights[t * cout * cin + oc] = *v;
+    }
+    let mut out = vec![0f32; n * cout * hout * wout];
+    let out_at = SendPtr(out.as_mut_ptr());
+    let mut planes = vec![0f32; s * s * cin * plane];
+    let gather = cin < GATHER_BELOW_CIN;
+    // Rows of input a block reads per GEMM: cin, or all taps' cin x kh x kw when gathered.
+    let k_rows = if gather { cin * kh * kw } else { cin };
+    for b in 0..n {
+        let xb = &x[b * cin * h * wd..(b + 1) * cin * h * wd];
+        for r0 in (0..hout).step_by(band_rows) {
+            let rows = band_rows.min(hout - r0);
+            fill_planes(&mut planes, xb, cin, h, wd, p, s, r0, hq, wq);
+            let wide = rows * wq;
+            // Column blocks in parallel, each running every tap on its block with a
             // single-threaded GEMM: the block's input stays in cache across the taps, and the
             // threads never wait on each other inside a GEMM.
-            let gather = cin < GATHER_BELOW_CIN;
-            // Rows of input a block reads per GEMM: cin, or all taps' cin x kh x kw when gathered.
-            let k_rows = if gather { cin * kh * kw } else { cin };
             let block = (BLOCK_FLOATS / k_rows.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(wide);
-            let dst_at = SendPtr(dst.as_mut_ptr());
-            (0..wide.div_ceil(block)).into_par_iter().for_each(|blk| {
+            let planes = &planes;
+            (0..wide.div_ceil(block)).into_par_iter().for_each_init(Vec::new, |buffers: &mut Vec<f32>, blk| {
                 let c0 = blk * block;
                 let cols = block.min(wide - c0);
                 let tap_offset = |ky: usize, kx: usize| ((ky % s) * s + kx % s) * cin * plane + (ky / s) * wq + kx / s + c0;
+                let im2col_len = if gather { k_rows * cols } else { 0 };
+                buffers.resize(cout * cols + im2col_len, 0.0);
+                let (dst, im2col) = buffers.split_at_mut(cout * cols);
+                for (row, &bv) in dst.chunks_exact_mut(cols).zip(bias) {
+                    row.fill(bv);
+                }
+                // (lhs, lhs column stride, rhs, rhs row stride, k) of each GEMM into dst.
+                let mut run = |lhs: *const f32, rhs: *const f32, rhs_rs: usize, k: usize| {
+                    // SAFETY: dst is this task's cout x cols buffer; lhs a row-major cout x k
+                    // matrix inside the weights; rhs a k x cols matrix with row stride rhs_rs
+                    // inside the planes or im2col (the extra plane row keeps every tap's view
+                    // inside its plane).
+                    unsafe {
+                        gemm::gemm(cout, cols, k, dst.as_mut_ptr(), 1, cols as isize, true, lhs, 1, k as isize, rhs, 1, rhs_rs as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+                    }
+                };
                 if gather {
                     // Few input channels: one GEMM with K = cin x taps over this block's gathered
                     // columns, instead of taps GEMMs with a tiny K each.
-                    let mut im2col = vec![0f32; cin * kh * kw * cols];
                     for c in 0..cin {
                         for ky in 0..kh {
                             for kx in 0..kw {
@@ -294,82 +336,43 @@ impl CustomOp3 for TapGemmConv {
                             }
                         }
                     }
-                    // SAFETY: this task writes only columns c0..c0+cols of dst (cout x wide, row
-                    // stride wide); lhs is the (cout, cin*kh*kw) weights as stored, rhs the block.
-                    unsafe {
-                        gemm::gemm(
-                            cout,
-                            cols,
-                            cin * kh * kw,
-                            dst_at.get().add(c0),
-                            1,
-                            wide as isize,
-                            true,
-                            raw_weights.as_ptr(),
-                            1,
-                            (cin * kh * kw) as isize,
-                            im2col.as_ptr(),
-                            1,
-                            cols as isize,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
-                        );
-                    }
-                    return;
-                }
-                for ky in 0..kh {
-                    for kx in 0..kw {
-                        let offset = tap_offset(ky, kx);
-                        // SAFETY: this task writes only columns c0..c0+cols of dst (cout x wide,
-                        // row stride wide), disjoint from every other task's; lhs reads
-                        // tap (ky, kx)'s cout x cin matrix; rhs reads
-                        // planes[offset + c * plane + q] for q < cols, inside the phase's planes
-                        // (see the extra row above).
-                        unsafe {
-                            gemm::gemm(
-                                cout,
-                                cols,
-                                cin,
-                                dst_at.get().add(c0),
-                                1,
-                                wide as isize,
-                                true,
-                                weights.as_ptr().add((ky * kw + kx) * cout * cin),
-                                1,
-                                cin as isize,
-                                planes.as_ptr().add(offset),
-                                1,
-                                plane as isize,
-                                1.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                gemm::Parallelism::None,
-                            );
+                    run(raw_weights.as_ptr(), im2col.as_ptr(), cols, k_rows);
+                } else {
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let lhs = weights[(ky * kw + kx) * cout * cin..].as_ptr();
+                            run(lhs, planes[tap_offset(ky, kx)..].as_ptr(), plane, cin);
                         }
                     }
                 }
-            });
-            let ob = &mut out[b * cout * hout * wout..(b + 1) * cout * hout * wout];
-            ob.par_chunks_mut(hout * wout).zip(dst.par_chunks(wide)).for_each(|(orow, wide_row)| {
-                for (out_row, src) in orow.chunks_exact_mut(wout).zip(wide_row.chunks(wq)) {
-                    if self.relu {
-                        for (d, &v) in out_row.iter_mut().zip(src) {
-                            *d = v.max(0.0);
+                // Column q of the band's wide map is output (r0 + q / wq, q % wq): keep q % wq < wout.
+                for (o, src) in dst.chunks_exact(cols).enumerate() {
+                    let mut q = c0;
+                    while q < c0 + cols {
+                        let (row, col) = (q / wq, q % wq);
+                        let run_end = (c0 + cols).min(row * wq + wq);
+                        if col < wout {
+                            let len = (row * wq + wout).min(run_end) - q;
+                            let at = ((b * cout + o) * hout + r0 + row) * wout + col;
+                            // SAFETY: output row r0 + row of channel o, columns col..col+len:
+                            // only this block maps to them (its columns q are its own).
+                            let dst_row = unsafe { std::slice::from_raw_parts_mut(out_at.get().add(at), len) };
+                            let src_run = &src[q - c0..q - c0 + len];
+                            if relu {
+                                for (d, &v) in dst_row.iter_mut().zip(src_run) {
+                                    *d = v.max(0.0);
+                                }
+                            } else {
+                                dst_row.copy_from_slice(src_run);
+                            }
                         }
-                    } else {
-                        out_row.copy_from_slice(&src[..wout]);
+                        q = run_end;
                     }
                 }
             });
         }
-        Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))))
     }
+    out
 }
 
 /// A 1x1 convolution is one GEMM per image straight from the input into the
@@ -425,12 +428,12 @@ fn conv1x1(x: &[f32], weights: &[f32], bias: &[f32], n: usize, cin: usize, cout:
     (CpuStorage::F32(out), shape)
 }
 
-/// Copies one image (cin, h, w) into the s x s zero-padded phase planes
-/// (each cin x hq x wq): padded pixel (y, x) goes to plane (y % s, x % s) at (y / s, x / s).
-/// `planes` must start zeroed: every image writes the same positions, so the padding
-/// stays zero without clearing it again per image.
+/// Copies the rows of one image (cin, h, w) that a band of output rows from `r0` reads
+/// into the s x s zero-padded phase planes (each cin x hq x wq): padded pixel (y, x)
+/// goes to plane (y % s, x % s) at (y / s - r0, x / s). Plane rows outside the image are
+/// zeroed; the padding columns are never written, so `planes` must start zeroed.
 #[allow(clippy::too_many_arguments)]
-fn fill_planes(planes: &mut [f32], x: &[f32], cin: usize, h: usize, w: usize, p: usize, s: usize, hq: usize, wq: usize) {
+fn fill_planes(planes: &mut [f32], x: &[f32], cin: usize, h: usize, w: usize, p: usize, s: usize, r0: usize, hq: usize, wq: usize) {
     let plane = hq * wq;
     // Phase (py, px) of channel c is planes[((py * s + px) * cin + c) * plane ..]: split by phase
     // and channel so channels fill in parallel.
@@ -439,21 +442,19 @@ fn fill_planes(planes: &mut [f32], x: &[f32], cin: usize, h: usize, w: usize, p:
         let (py, px) = (phase / s, phase % s);
         // Input columns ix with (ix + p) % s == px land at column (ix + p) / s.
         let first = (px + s - p % s) % s;
-        if first >= w {
-            return;
-        }
         let col = (first + p) / s;
-        let src_rows = x[c * h * w..(c + 1) * h * w].chunks_exact(w);
-        for (iy, row) in src_rows.enumerate() {
-            let y = iy + p;
-            if y % s != py {
+        let image = &x[c * h * w..(c + 1) * h * w];
+        for (rr, out) in dst.chunks_exact_mut(wq).enumerate() {
+            let y = (r0 + rr) * s + py;
+            let Some(iy) = y.checked_sub(p).filter(|&iy| iy < h && first < w) else {
+                out.fill(0.0);
                 continue;
-            }
-            let out = &mut dst[(y / s) * wq + col..];
+            };
+            let row = &image[iy * w..(iy + 1) * w];
             if s == 1 {
-                out[..w].copy_from_slice(row);
+                out[col..col + w].copy_from_slice(row);
             } else {
-                for (d, &v) in out.iter_mut().zip(row[first..].iter().step_by(s)) {
+                for (d, &v) in out[col..].iter_mut().zip(row[first..].iter().step_by(s)) {
                     *d = v;
                 }
             }
@@ -754,6 +755,30 @@ pub(crate) mod tests {
             let want_nb = x.conv2d(&wt, p, s, 1, 1).unwrap();
             let diff = (no_bias - want_nb).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
             assert!(diff <= 1e-4, "no-bias case: {diff}");
+        }
+    }
+
+    /// Convolving a band of output rows at a time (down to one row per band, where every
+    /// band's planes start mid-image and reach past its end) gives the whole image's result.
+    #[test]
+    fn bands_of_rows_match_the_whole_image() {
+        let mut seed = 500;
+        let tall = [(1, 20, 8, 45, 13, 3, 3, 1, 1), (2, 3, 5, 31, 9, 7, 7, 3, 2), (1, 16, 4, 26, 7, 1, 5, 2, 1), (1, 16, 4, 26, 7, 5, 1, 2, 1)];
+        for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&tall) {
+            seed += 1;
+            let x = values(n * cin * h * w, seed);
+            let wt = values(cout * cin * kh * kw, seed + 100);
+            let b = values(cout, seed + 200);
+            let whole = conv_taps(&x, &wt, &b, (n, cin, h, w), (cout, kh, kw), p, s, true, usize::MAX);
+            let hout = (h + 2 * p - kh) / s + 1;
+            let wq = (w + 2 * p).div_ceil(s);
+            // One row, two rows and a third of the rows per band.
+            for rows in [1, 2, hout.div_ceil(3)] {
+                let band_floats = (rows + (kh - 1) / s + 1) * s * s * cin * wq;
+                let banded = conv_taps(&x, &wt, &b, (n, cin, h, w), (cout, kh, kw), p, s, true, band_floats);
+                let diff = whole.iter().zip(&banded).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                assert!(diff <= 1e-5, "case {:?}, {rows} rows per band: max diff {diff}", (n, cin, cout, h, w, kh, kw, p, s));
+            }
         }
     }
 }
