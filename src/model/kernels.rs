@@ -384,11 +384,15 @@ fn conv1x1(x: &[f32], weights: &[f32], bias: &[f32], n: usize, cin: usize, cout:
     for b in 0..n {
         let xb = &x[b * cin * pixels..(b + 1) * cin * pixels];
         let ob = &mut out[b * cout * pixels..(b + 1) * cout * pixels];
-        ob.par_chunks_mut(pixels).enumerate().for_each(|(o, row)| row.fill(bias[o]));
         let dst_at = SendPtr(ob.as_mut_ptr());
         (0..pixels.div_ceil(block)).into_par_iter().for_each(|blk| {
             let c0 = blk * block;
             let cols = block.min(pixels - c0);
+            // The bias first, by this block while its columns are about to be used.
+            for (o, &bv) in bias.iter().enumerate() {
+                // SAFETY: row o's columns c0..c0+cols of this image, written only by this task.
+                unsafe { std::slice::from_raw_parts_mut(dst_at.get().add(o * pixels + c0), cols) }.fill(bv);
+            }
             // SAFETY: this task writes only columns c0..c0+cols of the image's output (cout x
             // pixels); lhs is the cout x cin weights, rhs columns c0.. of the cin x pixels input.
             unsafe {
