@@ -249,6 +249,12 @@ impl Engine {
         crate::memory::estimate(self.model.config(), self.weight_bytes, padded)
     }
 
+    /// The terms of [`Engine::memory_estimate`] before its coefficients (for refitting them).
+    pub fn memory_terms(&self, size: (usize, usize)) -> crate::memory::Terms {
+        let padded = self.model.padded_size(size.1, size.0);
+        crate::memory::terms(self.model.config(), self.weight_bytes, padded)
+    }
+
     /// Runs one pair; `times` accumulates the stage times.
     pub fn predict(&self, left: &RgbImage, right: &RgbImage, times: &mut StageTimes) -> Result<DisparityMap> {
         Ok(self.predict_samples(left, right, 1, times)?.remove(0))

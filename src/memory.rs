@@ -15,7 +15,8 @@
 //! Coefficients were fitted to peak RSS measured with `infer --timings`
 //! (which prints both figures) on the built-in model and stereoflow-s;
 //! tests/memory_guard.rs checks the estimate within 25% at three sizes.
-//! Refit the coefficients when the engine's memory changes.
+//! Refit them when the engine's memory changes: examples/fit_memory.rs
+//! measures the peaks and prints the fitted values.
 
 use crate::infer::Engine;
 use crate::model::config::Config;
@@ -25,44 +26,62 @@ use std::path::Path;
 /// Fixed cost of the process: binary, thread stacks, allocator arenas.
 const BASE_BYTES: f64 = 32.8e6;
 /// Measured bytes per byte of [`width_per_pixel`]'s count.
-const LINEAR_COEF: f64 = 0.555;
+const LINEAR_COEF: f64 = 0.400;
 /// Bytes held per byte of a stored stage-2 correlation pyramid (wide images compute
 /// it on the fly instead: model::lookup::CORR_STORE_BYTES).
-const CORR2_COPIES: f64 = 1.11;
+const CORR2_COPIES: f64 = 1.332;
 /// Bytes held per byte of the stage-1 correlation pyramid (1/8 scale, always stored).
 /// Fitted: larger than one copy, it also stands for stage 1's other costs that grow
 /// with P * Wp.
-const CORR1_COPIES: f64 = 3.69;
+const CORR1_COPIES: f64 = 5.563;
 /// Bytes held per byte of one block of attention scores (model::ops::attention).
 const ATTENTION_COPIES: f64 = 1.0;
 
 /// Peak memory in bytes the engine needs for one pair at `padded` = (Hp, Wp);
 /// `weight_bytes` is the parameters in f32, as the engine holds them.
 ///
-/// Fitted (relative least squares of [`estimate_with`]'s three coefficients) on 8
-/// runs of `infer --timings` at 2 threads (built-in model at 320x240, 741x500,
-/// 1024x704, 1482x1000, 2000x1350, 2964x1988; stereoflow-s at 512x256 and
-/// 960x540), session 5, after the per-view encoder trunk and the block-wise
-/// pixel decoder: every estimate within 0.94-1.04 of the measured peak.
+/// [`COEFFICIENTS`] were fitted by examples/fit_memory.rs (relative least squares) on 9
+/// runs at 2 threads, session 6, after the banded convolutions and the in-place trunk
+/// blocks: the built-in model at 320x240, 741x500, 1024x704, 1482x1000, 2000x1350 and
+/// 2964x1988, stereoflow-s at 512x256, 960x540 and 1482x1000. Every estimate is within
+/// 0.86-1.10 of the measured peak (below 1 only at the small sizes, by at most 80 MB).
 pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 {
-    estimate_with(cfg, weight_bytes, padded, [LINEAR_COEF, CORR2_COPIES, CORR1_COPIES])
+    terms(cfg, weight_bytes, padded).total(COEFFICIENTS) as u64
 }
 
-/// [`estimate`] with the three fitted coefficients given: the linear term's, the
-/// stored stage-2 pyramid's and the stage-1 pyramid's (for refitting them).
-fn estimate_with(cfg: &Config, weight_bytes: u64, padded: (usize, usize), [linear_coef, corr2_copies, corr1_copies]: [f64; 3]) -> u64 {
+/// The linear term's, the stored stage-2 pyramid's and the stage-1 pyramid's coefficients.
+pub const COEFFICIENTS: [f64; 3] = [LINEAR_COEF, CORR2_COPIES, CORR1_COPIES];
+
+/// The estimate of one pair before its coefficients: a fixed part (process, weights, one
+/// block of attention scores) and the three parts the coefficients scale, in bytes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Terms {
+    pub fixed: f64,
+    /// Activations linear in the pixels, the stored stage-2 pyramid (0 when it is computed
+    /// on the fly), the stage-1 pyramid.
+    pub scaled: [f64; 3],
+}
+
+impl Terms {
+    pub fn total(&self, coefficients: [f64; 3]) -> f64 {
+        self.fixed + self.scaled.iter().zip(coefficients).map(|(t, c)| t * c).sum::<f64>()
+    }
+}
+
+/// The estimate's terms for one pair at `padded` = (Hp, Wp).
+pub fn terms(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> Terms {
     let (hp, wp) = (padded.0 as f64, padded.1 as f64);
     let p = hp * wp;
     let f32b = 4.0;
-    let linear = linear_coef * width_per_pixel(cfg) * p;
+    let linear = width_per_pixel(cfg) * p;
     // A correlation pyramid at 1/s: (Hp/s) x (Wp/s) x (Wp/s) at level 0, halved along x' per level.
     let pyramid = |scale: f64, levels: usize| -> f64 {
         let sum: f64 = (0..levels.max(1)).map(|l| 0.5f64.powi(l as i32)).sum();
         (hp / scale) * (wp / scale) * (wp / scale) * sum * f32b
     };
-    let corr2 = pyramid(4.0, cfg.stage2.corr_levels);
     let stored2 = (hp / 4.0) * (wp / 4.0) * (wp / 4.0) * f32b * 1.5 <= crate::model::lookup::CORR_STORE_BYTES as f64;
-    let corr = if stored2 { corr2_copies * corr2 } else { 0.0 } + corr1_copies * pyramid(8.0, cfg.stage1.corr_levels);
+    let corr2 = if stored2 { pyramid(4.0, cfg.stage2.corr_levels) } else { 0.0 };
+    let corr1 = pyramid(8.0, cfg.stage1.corr_levels);
     let dit_tokens = p / (cfg.dit.patch_size * cfg.dit.patch_size) as f64;
     let dit_attention = cfg.dit.num_heads as f64 * dit_tokens * dit_tokens * f32b;
     let vit_attention = cfg.depth_model.as_ref().map_or(0.0, |d| {
@@ -72,7 +91,48 @@ fn estimate_with(cfg: &Config, weight_bytes: u64, padded: (usize, usize), [linea
     // Scores are computed a block of query rows at a time (model::ops::attention).
     let block = crate::model::ops::ATTENTION_BLOCK_BYTES as f64;
     let attention = ATTENTION_COPIES * dit_attention.max(vit_attention).min(block);
-    (BASE_BYTES + weight_bytes as f64 + linear + corr + attention) as u64
+    Terms { fixed: BASE_BYTES + weight_bytes as f64 + attention, scaled: [linear, corr2, corr1] }
+}
+
+/// Coefficients minimising the squared relative error of [`Terms::total`] against the
+/// measured peaks (bytes). A term no sample has keeps its coefficient from `fallback`.
+pub fn fit(samples: &[(Terms, f64)], fallback: [f64; 3]) -> [f64; 3] {
+    // Normal equations of rows s_i / m_i against targets (m_i - fixed_i) / m_i, over the
+    // terms some sample has.
+    let used: Vec<usize> = (0..3).filter(|&k| samples.iter().any(|(t, _)| t.scaled[k] > 0.0)).collect();
+    let n = used.len();
+    let mut a = vec![vec![0f64; n + 1]; n];
+    for (t, m) in samples {
+        let row: Vec<f64> = used.iter().map(|&k| t.scaled[k] / m).collect();
+        let target = (m - t.fixed) / m;
+        for i in 0..n {
+            for j in 0..n {
+                a[i][j] += row[i] * row[j];
+            }
+            a[i][n] += row[i] * target;
+        }
+    }
+    // Gaussian elimination with partial pivoting; a singular system keeps the fallback.
+    for col in 0..n {
+        let pivot = (col..n).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs())).unwrap_or(col);
+        a.swap(col, pivot);
+        if a[col][col].abs() < 1e-12 {
+            return fallback;
+        }
+        for r in 0..n {
+            if r != col {
+                let f = a[r][col] / a[col][col];
+                for c in col..=n {
+                    a[r][c] -= f * a[col][c];
+                }
+            }
+        }
+    }
+    let mut out = fallback;
+    for (i, &k) in used.iter().enumerate() {
+        out[k] = a[i][n] / a[i][i];
+    }
+    out
 }
 
 /// Bytes per padded pixel of the activations that scale with the image: the
@@ -195,5 +255,21 @@ mod tests {
         for bad in ["", "G", "-1G", "8X", "nan"] {
             assert!(parse_size(bad).is_err(), "{bad:?} accepted");
         }
+    }
+
+    /// Peaks made from known coefficients are fitted back to them; a term no sample has
+    /// keeps the fallback.
+    #[test]
+    fn fit_recovers_known_coefficients() {
+        let truth = [0.6, 1.2, 3.5];
+        let t = |fixed: f64, a: f64, b: f64, c: f64| Terms { fixed, scaled: [a, b, c] };
+        let terms = [t(5e7, 1e8, 2e7, 1e6), t(5e7, 4e8, 0.0, 8e6), t(6e7, 9e8, 1e8, 2.7e7), t(4e7, 2e9, 0.0, 1e8)];
+        let samples: Vec<(Terms, f64)> = terms.iter().map(|t| (*t, t.total(truth))).collect();
+        let got = fit(&samples, [9.0; 3]);
+        for (g, w) in got.iter().zip(truth) {
+            assert!((g - w).abs() < 1e-9, "{got:?}");
+        }
+        let no_corr2: Vec<(Terms, f64)> = samples.iter().map(|(t, m)| (Terms { scaled: [t.scaled[0], 0.0, t.scaled[2]], ..*t }, *m)).collect();
+        assert_eq!(fit(&no_corr2, [9.0; 3])[1], 9.0);
     }
 }
