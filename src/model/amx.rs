@@ -436,17 +436,12 @@ pub fn attention_bf16(q: &[f32], k: &[f32], v: &[f32], heads: usize, l: usize, l
             unsafe { tiles.store(scores.as_mut_ptr().add(j), lk_pad) };
         }
         let mut pa = vec![0u16; 32 * lk_pad];
+        let mut prob = vec![0f32; lk];
         for r in 0..n_rows {
-            let row = &mut scores[r * lk_pad..r * lk_pad + lk];
-            let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-            let mut sum = 0f64;
-            for x in row.iter_mut() {
-                *x = super::fastmath::exp(*x - max);
-                sum += *x as f64;
-            }
-            let inv = (1.0 / sum) as f32;
-            for (p, &x) in pa[r * lk_pad..r * lk_pad + lk].iter_mut().zip(row.iter()) {
-                *p = to_bf16(x * inv);
+            // The softmax in f32 vector loops (a scalar exp here took most of the kernel's time).
+            super::fused::softmax_row(&mut prob, &scores[r * lk_pad..r * lk_pad + lk]);
+            for (p, &x) in pa[r * lk_pad..r * lk_pad + lk].iter_mut().zip(&prob) {
+                *p = to_bf16(x);
             }
         }
         let mut o = vec![0f32; 32 * d];

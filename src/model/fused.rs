@@ -221,6 +221,17 @@ pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     }
 }
 
+/// dst = softmax(src) of one row: max-subtracted, fastmath's exp in vector loops, the sum
+/// over f32 lanes added in f64. Shared by softmax and the attention kernels.
+pub(super) fn softmax_row(dst: &mut [f32], src: &[f32]) {
+    let max = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    fastmath::map1(dst, src, move |v| fastmath::exp(v - max));
+    let inv = 1.0 / lane_sum(dst, |v| v) as f32;
+    for d in dst.iter_mut() {
+        *d *= inv;
+    }
+}
+
 struct SoftmaxLastDim;
 
 impl candle_core::CustomOp1 for SoftmaxLastDim {
@@ -232,14 +243,7 @@ impl candle_core::CustomOp1 for SoftmaxLastDim {
         let [x] = f32_inputs("stereoflow-softmax", [(s, l)])?;
         let len = l.shape().dims().last().copied().unwrap_or(1).max(1);
         let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(len).with_min_len((4096 / len).max(1)).zip(x.par_chunks(len)).for_each(|(dst, src)| {
-            let max = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            fastmath::map1(dst, src, move |v| fastmath::exp(v - max));
-            let inv = 1.0 / lane_sum(dst, |v| v) as f32;
-            for d in dst.iter_mut() {
-                *d *= inv;
-            }
-        });
+        out.par_chunks_mut(len).with_min_len((4096 / len).max(1)).zip(x.par_chunks(len)).for_each(|(dst, src)| softmax_row(dst, src));
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 }

@@ -33,6 +33,11 @@
 //!
 //! sample1d: the 1D linear sampling behind every lookup and the warp, in one
 //! pass (candle's composition makes a dozen temporaries and two gathers).
+//!
+//! attention: per head and block of query rows, the scores, their softmax and
+//! the product with the values in one task, the scores never leaving the cache
+//! (the composition wrote and reread an L x L matrix per head: 35 GFLOP/s on
+//! the StereoDiTs' 32-wide heads at 960x540).
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -105,16 +110,75 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> 
     x.contiguous()?.apply_op3_no_bwd(&wt.contiguous()?, &bias, &AmxLinear { weight_shape: wt.dims2()? })
 }
 
-/// softmax(q k^T) v of (B, H, L, D) f32 inputs (q already scaled) in bf16 on AMX
-/// (amx::attention_bf16), when bf16 precision is set, on the CPU, for D a multiple
-/// of 32; None otherwise (the caller's f32 path).
-pub fn attention_bf16(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Option<Tensor>> {
+/// softmax(q k^T) v of (B, H, L, D) and (B, H, Lk, D) f32 inputs (q already scaled) on the
+/// CPU, a block of query rows per task with its scores kept in cache: in bf16 on AMX when
+/// that precision is set and D is a multiple of 32 (amx::attention_bf16), else in f32
+/// (FusedAttention). None elsewhere (the caller's candle path).
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Option<Tensor>> {
     let d = q.dim(3)?;
-    let usable = precision() == Precision::Bf16 && q.device().is_cpu() && [q, k, v].iter().all(|t| t.dtype() == DType::F32) && d % 32 == 0 && k.dim(2)? > 0;
-    if !usable {
+    if !q.device().is_cpu() || [q, k, v].iter().any(|t| t.dtype() != DType::F32) || k.dim(2)? == 0 {
         return Ok(None);
     }
-    Ok(Some(q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v.contiguous()?, &AmxAttention)?))
+    let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
+    let out = if precision() == Precision::Bf16 && d % 32 == 0 {
+        q.apply_op3_no_bwd(&k, &v, &AmxAttention)?
+    } else {
+        q.apply_op3_no_bwd(&k, &v, &FusedAttention)?
+    };
+    Ok(Some(out))
+}
+
+/// Scores a task of the f32 attention holds (query rows x keys): about 1 MB, in L2.
+const ATTENTION_SCORE_FLOATS: usize = 256 * 1024;
+
+/// The f32 attention: per head and block of query rows, S = q k^T into a buffer of the
+/// task's own, softmax of each row in place, then S v into the output rows. Scores never
+/// leave the cache, where the candle composition writes and rereads an (L x Lk) matrix
+/// per head.
+struct FusedAttention;
+
+impl CustomOp3 for FusedAttention {
+    fn name(&self) -> &'static str {
+        "stereoflow-attention"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [q, k, v] = f32_inputs("stereoflow-attention", [(s1, l1), (s2, l2), (s3, l3)])?;
+        let (b, h, l, d) = l1.shape().dims4()?;
+        let (kb, kh, lk, kd) = l2.shape().dims4()?;
+        let (vb, vh, vk, dv) = l3.shape().dims4()?;
+        if (kb, kh, kd) != (b, h, d) || (vb, vh, vk) != (b, h, lk) {
+            candle_core::bail!("stereoflow-attention: shapes {:?} {:?} {:?} do not fit", l1.shape(), l2.shape(), l3.shape());
+        }
+        let mut out = vec![0f32; b * h * l * dv];
+        let rows = (ATTENTION_SCORE_FLOATS / lk.max(1)).clamp(16, 128).min(l.max(1));
+        // One task per head and block of query rows.
+        let tasks: Vec<(usize, usize, &mut [f32])> = out
+            .chunks_mut(l * dv)
+            .enumerate()
+            .flat_map(|(head, oh)| oh.chunks_mut(rows * dv).enumerate().map(move |(blk, dst)| (head, blk * rows, dst)))
+            .collect();
+        tasks.into_par_iter().for_each_init(Vec::new, |scores: &mut Vec<f32>, (head, r0, dst)| {
+            let n = dst.len() / dv.max(1);
+            scores.resize(2 * n * lk, 0.0);
+            let (s, p) = scores.split_at_mut(n * lk);
+            let (qh, kh, vh) = (&q[(head * l + r0) * d..], &k[head * lk * d..], &v[head * lk * dv..]);
+            // SAFETY: s is n x lk (row stride lk); lhs the n x d query rows (row stride d);
+            // rhs k^T, d x lk read from the lk x d keys (column stride d, row stride 1).
+            unsafe {
+                gemm::gemm(n, lk, d, s.as_mut_ptr(), 1, lk as isize, false, qh.as_ptr(), 1, d as isize, kh.as_ptr(), d as isize, 1, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
+            }
+            for (prow, srow) in p.chunks_exact_mut(lk).zip(s.chunks_exact(lk)) {
+                super::fused::softmax_row(prow, srow);
+            }
+            // SAFETY: dst is n x dv (row stride dv); lhs the n x lk probabilities; rhs the
+            // lk x dv values (row stride dv).
+            unsafe {
+                gemm::gemm(n, dv, lk, dst.as_mut_ptr(), 1, dv as isize, false, p.as_ptr(), 1, lk as isize, vh.as_ptr(), 1, dv as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, h, l, dv))))
+    }
 }
 
 struct AmxAttention;
@@ -759,6 +823,34 @@ pub(crate) mod tests {
             let want_nb = x.conv2d(&wt, p, s, 1, 1).unwrap();
             let diff = (no_bias - want_nb).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
             assert!(diff <= 1e-4, "no-bias case: {diff}");
+        }
+    }
+
+    /// The f32 attention kernel against candle's softmax(q k^T) v, with several row blocks
+    /// per head (long keys), keys and values of other lengths and widths than the queries,
+    /// a single query row, and a strided query view.
+    #[test]
+    fn attention_matches_the_composition() {
+        let dev = Device::Cpu;
+        let mut seed = 900;
+        // (b, heads, l, d, lk, dv)
+        for &(b, h, l, d, lk, dv) in &[(1, 2, 37, 16, 37, 16), (2, 3, 150, 32, 4000, 32), (1, 1, 1, 8, 5, 8), (1, 2, 200, 24, 130, 20)] {
+            seed += 1;
+            let q = Tensor::from_vec(values(b * h * l * d, seed), (b, h, l, d), &dev).unwrap();
+            let k = Tensor::from_vec(values(b * h * lk * d, seed + 1), (b, h, lk, d), &dev).unwrap();
+            let v = Tensor::from_vec(values(b * h * lk * dv, seed + 2), (b, h, lk, dv), &dev).unwrap();
+            let q = (q * 3.0).unwrap(); // peaked rows, where the max-subtraction matters
+            let want = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap().matmul(&v).unwrap();
+            let qt = q.transpose(2, 3).unwrap().contiguous().unwrap().transpose(2, 3).unwrap();
+            for input in [&q, &qt] {
+                let got = q.apply_op3_no_bwd(&k, &v, &FusedAttention).unwrap();
+                let via_entry = attention(input, &k, &v).unwrap().unwrap();
+                for out in [got, via_entry] {
+                    assert_eq!(out.dims(), want.dims());
+                    let diff = (out - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                    assert!(diff <= 2e-6, "case {:?}: max diff {diff}", (b, h, l, d, lk, dv));
+                }
+            }
         }
     }
 

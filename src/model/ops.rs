@@ -45,7 +45,7 @@ pub const ATTENTION_BLOCK_BYTES: usize = 32 << 20;
 /// instead of quadratic (a 2964x1988 pair has 24k StereoDiT tokens: 2.3 GB of
 /// scores per head in one piece).
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
-    if let Some(out) = super::kernels::attention_bf16(q, k, v)? {
+    if let Some(out) = super::kernels::attention(q, k, v)? {
         return Ok(out);
     }
     let (b, h, l, _) = q.dims4()?;
