@@ -128,6 +128,65 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Option<Tensor>> {
     Ok(Some(out))
 }
 
+/// Bilinear resize (align_corners=True) of x (N, C, H, W) to h x w on the CPU in f32: along
+/// x then y in one task per plane, each output `a * w0 + b * w1` exactly as the candle
+/// composition rounds it (ops::resize_bilinear_composed), without its ten passes.
+pub fn resize_bilinear(x: &Tensor, h: usize, w: usize) -> Result<Option<Tensor>> {
+    if !x.device().is_cpu() || x.dtype() != DType::F32 || h == 0 || w == 0 {
+        return Ok(None);
+    }
+    Ok(Some(x.contiguous()?.apply_op1_no_bwd(&Resize { h, w })?))
+}
+
+struct Resize {
+    h: usize,
+    w: usize,
+}
+
+impl candle_core::CustomOp1 for Resize {
+    fn name(&self) -> &'static str {
+        "stereoflow-resize-bilinear"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [x] = f32_inputs("stereoflow-resize-bilinear", [(s, l)])?;
+        let (n, c, ih, iw) = l.shape().dims4()?;
+        let (h, w) = (self.h, self.w);
+        if ih == 0 || iw == 0 {
+            candle_core::bail!("stereoflow-resize-bilinear: empty input {:?}", l.shape());
+        }
+        let (x0, x1, xw0, xw1) = super::ops::linear_taps(iw, w);
+        let (y0, y1, yw0, yw1) = super::ops::linear_taps(ih, h);
+        let mut out = vec![0f32; n * c * h * w];
+        out.par_chunks_mut(h * w).zip(x.par_chunks(ih * iw)).for_each_init(Vec::new, |rows: &mut Vec<f32>, (dst, src)| {
+            // Along x first (skipped when the width stays), into this plane's rows.
+            let rows: &[f32] = if iw == w {
+                src
+            } else {
+                rows.resize(ih * w, 0.0);
+                for (row, line) in rows.chunks_exact_mut(w).zip(src.chunks_exact(iw)) {
+                    for (o, v) in row.iter_mut().enumerate() {
+                        *v = line[x0[o] as usize] * xw0[o] + line[x1[o] as usize] * xw1[o];
+                    }
+                }
+                rows
+            };
+            if ih == h {
+                dst.copy_from_slice(rows);
+                return;
+            }
+            for (o, line) in dst.chunks_exact_mut(w).enumerate() {
+                let (a, b) = (&rows[y0[o] as usize * w..][..w], &rows[y1[o] as usize * w..][..w]);
+                let (wa, wb) = (yw0[o], yw1[o]);
+                for ((v, &p), &q) in line.iter_mut().zip(a).zip(b) {
+                    *v = p * wa + q * wb;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((n, c, h, w))))
+    }
+}
+
 /// Scores a task of the f32 attention holds (query rows x keys): about 1 MB, in L2.
 const ATTENTION_SCORE_FLOATS: usize = 256 * 1024;
 
@@ -850,6 +909,24 @@ pub(crate) mod tests {
                     let diff = (out - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
                     assert!(diff <= 2e-6, "case {:?}: max diff {diff}", (b, h, l, d, lk, dv));
                 }
+            }
+        }
+    }
+
+    /// The resize kernel equals the candle composition bit for bit, up and down, one or
+    /// both axes, for a strided input too.
+    #[test]
+    fn resize_matches_the_composition_exactly() {
+        let dev = Device::Cpu;
+        let x = Tensor::from_vec(values(2 * 3 * 13 * 17, 77), (2, 3, 13, 17), &dev).unwrap();
+        let xt = x.transpose(2, 3).unwrap().contiguous().unwrap().transpose(2, 3).unwrap();
+        for &(h, w) in &[(26, 34), (7, 9), (13, 40), (30, 17), (1, 5), (13, 17)] {
+            let want = crate::model::ops::resize_bilinear_composed(&x, h, w).unwrap();
+            for input in [&x, &xt] {
+                let got = resize_bilinear(input, h, w).unwrap().unwrap();
+                assert_eq!(got.dims(), want.dims());
+                let diff = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                assert_eq!(diff, 0.0, "{h}x{w}");
             }
         }
     }

@@ -159,7 +159,7 @@ pub fn pool_last(v: &Tensor) -> Result<Tensor> {
 /// in PyTorch's CPU arithmetic: f32 scale (in-1)/(out-1), source o*scale, i0 = floor, i1 =
 /// i0+1 except at the last input, w1 = source - i0. (Candle's resize computes the source
 /// coordinate in f64, which on large maps differs from PyTorch by up to ~1e-4.)
-fn linear_taps(input: usize, output: usize) -> (Vec<u32>, Vec<u32>, Vec<f32>, Vec<f32>) {
+pub(super) fn linear_taps(input: usize, output: usize) -> (Vec<u32>, Vec<u32>, Vec<f32>, Vec<f32>) {
     let scale = if output > 1 { (input - 1) as f32 / (output - 1) as f32 } else { 0.0 };
     let mut taps = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for o in 0..output {
@@ -194,6 +194,15 @@ pub fn resize_bilinear(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
     if (ih, iw) == (h, w) {
         return Ok(x.clone());
     }
+    if let Some(out) = super::kernels::resize_bilinear(x, h, w)? {
+        return Ok(out);
+    }
+    resize_bilinear_composed(x, h, w)
+}
+
+/// [`resize_bilinear`] from candle ops (the path off the CPU, and the kernel's reference).
+pub fn resize_bilinear_composed(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    let (_, _, ih, iw) = x.dims4()?;
     let x = if iw == w { x.clone() } else { resize_axis(x, 3, w)? };
     if ih == h {
         Ok(x)
