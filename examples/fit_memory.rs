@@ -58,7 +58,8 @@ fn main() {
                 runs.push((weights.to_string(), w.parse().expect("width"), h.parse().expect("height")));
             }
             "--threads" => threads = value(i).parse().expect("--threads N"),
-            _ => {}
+            flag if flag.starts_with("--") => panic!("unknown option {flag} (expected --run WEIGHTS:WxH or --threads N)"),
+            _ => {} // the value of the option before it
         }
     }
     if runs.is_empty() {
@@ -66,7 +67,8 @@ fn main() {
             runs.push(("built-in".into(), w, h));
         }
     }
-    let binary = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/release/stereoflow");
+    let target = std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target"), PathBuf::from);
+    let binary = target.join("release/stereoflow");
     assert!(binary.is_file(), "build the binary first: cargo build --release");
     let dir = tempfile::tempdir().expect("a temporary folder");
     let mut samples: Vec<(String, Terms, f64, f64)> = Vec::new();

@@ -44,7 +44,9 @@ const ATTENTION_COPIES: f64 = 1.0;
 /// runs at 2 threads, session 6, after the banded convolutions and the in-place trunk
 /// blocks: the built-in model at 320x240, 741x500, 1024x704, 1482x1000, 2000x1350 and
 /// 2964x1988, stereoflow-s at 512x256, 960x540 and 1482x1000. Every estimate is within
-/// 0.86-1.10 of the measured peak (below 1 only at the small sizes, by at most 80 MB).
+/// 0.86-1.10 of the measured peak (below 1 only at the small sizes, by at most 90 MB);
+/// measured again after the attention and resize kernels: 0.86-1.13 (a refit would move
+/// the coefficients by under 5 %, kept).
 pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 {
     terms(cfg, weight_bytes, padded).total(COEFFICIENTS) as u64
 }
@@ -88,7 +90,8 @@ pub fn terms(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> Terms {
         let tokens = p / 256.0 + 1.0; // the token grid is (Hp/16) x (Wp/16), plus the class token
         d.num_heads as f64 * tokens * tokens * f32b
     });
-    // Scores are computed a block of query rows at a time (model::ops::attention).
+    // Scores are computed a block of query rows at a time (model::ops::attention's block
+    // off the CPU; the CPU kernels hold less, a few MB per thread).
     let block = crate::model::ops::ATTENTION_BLOCK_BYTES as f64;
     let attention = ATTENTION_COPIES * dit_attention.max(vit_attention).min(block);
     Terms { fixed: BASE_BYTES + weight_bytes as f64 + attention, scaled: [linear, corr2, corr1] }

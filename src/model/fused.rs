@@ -175,12 +175,8 @@ fn rms_norm_composed(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
     x.broadcast_div(&(ms + eps)?.sqrt()?)?.broadcast_mul(weight)
 }
 
-/// InstanceNorm2d without affine of (B, C, H, W): biased variance over H, W.
-pub fn instance_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
-    instance_norm_act(x, eps, false)
-}
-
-/// InstanceNorm2d, then ReLU when `relu` (in the same pass on the CPU).
+/// InstanceNorm2d without affine of (B, C, H, W) (biased variance over H, W), then ReLU
+/// when `relu` (in the same pass on the CPU).
 pub fn instance_norm_act(x: &Tensor, eps: f64, relu: bool) -> Result<Tensor> {
     if !fused_cpu(x) {
         let y = instance_norm_composed(x, eps)?;
@@ -580,7 +576,7 @@ mod tests {
             let bias = Tensor::from_vec(values(w, seed + 2), w, &dev).unwrap();
             for input in [&x, &xt] {
                 let tol = 2e-5 * (1.0 + offset as f32 / 10.0);
-                let d = max_diff(&instance_norm(input, 1e-5).unwrap(), &instance_norm_composed(input, 1e-5).unwrap());
+                let d = max_diff(&instance_norm_act(input, 1e-5, false).unwrap(), &instance_norm_composed(input, 1e-5).unwrap());
                 assert!(d <= tol, "instance norm case {i}: {d}");
                 let d = max_diff(&instance_norm_act(input, 1e-5, true).unwrap(), &instance_norm_composed(input, 1e-5).unwrap().relu().unwrap());
                 assert!(d <= tol, "instance norm + relu case {i}: {d}");

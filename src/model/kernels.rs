@@ -116,7 +116,8 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> 
 /// (FusedAttention). None elsewhere (the caller's candle path).
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Option<Tensor>> {
     let d = q.dim(3)?;
-    if !q.device().is_cpu() || [q, k, v].iter().any(|t| t.dtype() != DType::F32) || k.dim(2)? == 0 {
+    let empty = [q.dim(2)?, d, k.dim(2)?, v.dim(3)?].contains(&0);
+    if !q.device().is_cpu() || [q, k, v].iter().any(|t| t.dtype() != DType::F32) || empty {
         return Ok(None);
     }
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
@@ -187,8 +188,9 @@ impl candle_core::CustomOp1 for Resize {
     }
 }
 
-/// Scores a task of the f32 attention holds (query rows x keys): about 1 MB, in L2.
-const ATTENTION_SCORE_FLOATS: usize = 256 * 1024;
+/// Floats a task of the f32 attention aims to hold: its scores and their softmax, each
+/// query rows x keys (2 MB, in L2; at least 16 rows, so over 8k keys a task holds more).
+const ATTENTION_TASK_FLOATS: usize = 512 * 1024;
 
 /// The f32 attention: per head and block of query rows, S = q k^T into a buffer of the
 /// task's own, softmax of each row in place, then S v into the output rows. Scores never
@@ -204,13 +206,13 @@ impl CustomOp3 for FusedAttention {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         let [q, k, v] = f32_inputs("stereoflow-attention", [(s1, l1), (s2, l2), (s3, l3)])?;
         let (b, h, l, d) = l1.shape().dims4()?;
-        let (kb, kh, lk, kd) = l2.shape().dims4()?;
-        let (vb, vh, vk, dv) = l3.shape().dims4()?;
-        if (kb, kh, kd) != (b, h, d) || (vb, vh, vk) != (b, h, lk) {
+        let (key_b, key_heads, lk, key_d) = l2.shape().dims4()?;
+        let (value_b, value_heads, value_len, dv) = l3.shape().dims4()?;
+        if (key_b, key_heads, key_d) != (b, h, d) || (value_b, value_heads, value_len) != (b, h, lk) {
             candle_core::bail!("stereoflow-attention: shapes {:?} {:?} {:?} do not fit", l1.shape(), l2.shape(), l3.shape());
         }
         let mut out = vec![0f32; b * h * l * dv];
-        let rows = (ATTENTION_SCORE_FLOATS / lk.max(1)).clamp(16, 128).min(l.max(1));
+        let rows = (ATTENTION_TASK_FLOATS / (2 * lk).max(1)).clamp(16, 128).min(l.max(1));
         // One task per head and block of query rows.
         let tasks: Vec<(usize, usize, &mut [f32])> = out
             .chunks_mut(l * dv)
@@ -403,17 +405,20 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
     let band_rows = (band_floats / (s * s * cin * wq).max(1)).saturating_sub(reach + 1).clamp(1, hout.max(1));
     let hq = band_rows + reach + 1;
     let plane = hq * wq;
-    // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a copy.
+    let gather = cin < GATHER_BELOW_CIN;
+    // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a
+    // copy (the gathered path reads the weights as stored).
     let taps = kh * kw;
-    let mut weights = vec![0f32; raw_weights.len()];
-    for (i, v) in raw_weights.iter().enumerate() {
-        let (oc, t) = (i / taps, i % taps);
-        weights[t * cout * cin + oc] = *v;
+    let mut weights = vec![0f32; if gather { 0 } else { raw_weights.len() }];
+    if !gather {
+        for (i, v) in raw_weights.iter().enumerate() {
+            let (oc, t) = (i / taps, i % taps);
+            weights[t * cout * cin + oc] = *v;
+        }
     }
     let mut out = vec![0f32; n * cout * hout * wout];
     let out_at = SendPtr(out.as_mut_ptr());
     let mut planes = vec![0f32; s * s * cin * plane];
-    let gather = cin < GATHER_BELOW_CIN;
     // Rows of input a block reads per GEMM: cin, or all taps' cin x kh x kw when gathered.
     let k_rows = if gather { cin * kh * kw } else { cin };
     for b in 0..n {
@@ -437,7 +442,7 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
                 for (row, &bv) in dst.chunks_exact_mut(cols).zip(bias) {
                     row.fill(bv);
                 }
-                // (lhs, lhs column stride, rhs, rhs row stride, k) of each GEMM into dst.
+                // One GEMM into dst: a cout x k lhs (row-major) times a k x cols rhs (row stride rhs_rs).
                 let mut run = |lhs: *const f32, rhs: *const f32, rhs_rs: usize, k: usize| {
                     // SAFETY: dst is this task's cout x cols buffer; lhs a row-major cout x k
                     // matrix inside the weights; rhs a k x cols matrix with row stride rhs_rs
@@ -901,10 +906,10 @@ pub(crate) mod tests {
             let q = (q * 3.0).unwrap(); // peaked rows, where the max-subtraction matters
             let want = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap().matmul(&v).unwrap();
             let qt = q.transpose(2, 3).unwrap().contiguous().unwrap().transpose(2, 3).unwrap();
-            for input in [&q, &qt] {
-                let got = q.apply_op3_no_bwd(&k, &v, &FusedAttention).unwrap();
-                let via_entry = attention(input, &k, &v).unwrap().unwrap();
-                for out in [got, via_entry] {
+            let direct = q.apply_op3_no_bwd(&k, &v, &FusedAttention).unwrap();
+            let strided = attention(&qt, &k, &v).unwrap().unwrap();
+            {
+                for out in [direct, strided] {
                     assert_eq!(out.dims(), want.dims());
                     let diff = (out - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
                     assert!(diff <= 2e-6, "case {:?}: max diff {diff}", (b, h, l, d, lk, dv));
@@ -936,7 +941,15 @@ pub(crate) mod tests {
     #[test]
     fn bands_of_rows_match_the_whole_image() {
         let mut seed = 500;
-        let tall = [(1, 20, 8, 45, 13, 3, 3, 1, 1), (2, 3, 5, 31, 9, 7, 7, 3, 2), (1, 16, 4, 26, 7, 1, 5, 2, 1), (1, 16, 4, 26, 7, 5, 1, 2, 1)];
+        let tall = [
+            (1, 20, 8, 45, 13, 3, 3, 1, 1),
+            (2, 3, 5, 31, 9, 7, 7, 3, 2),
+            (1, 16, 4, 26, 7, 1, 5, 2, 1),
+            (1, 16, 4, 26, 7, 5, 1, 2, 1),
+            // Per-tap GEMMs (16+ channels) at stride 2, 3x3 and 1x1 (the encoders' downsampling).
+            (1, 20, 8, 31, 13, 3, 3, 1, 2),
+            (2, 16, 8, 30, 13, 1, 1, 0, 2),
+        ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&tall) {
             seed += 1;
             let x = values(n * cin * h * w, seed);

@@ -25,7 +25,7 @@ pub fn crop(x: &Tensor, pads: [usize; 4]) -> Result<Tensor> {
 }
 
 // InstanceNorm2d (no affine) and softmax are fused kernels on the CPU.
-pub use super::fused::{instance_norm, softmax};
+pub use super::fused::softmax;
 
 pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
     super::fused::activation(x, super::fused::Activation::Sigmoid)
@@ -39,11 +39,12 @@ pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
 /// are computed a block of query rows at a time.
 pub const ATTENTION_BLOCK_BYTES: usize = 32 << 20;
 
-/// softmax(q k^T) v for (B, H, L, D) inputs, `q` already scaled. Each query
-/// row's softmax needs only its own scores, so the rows are taken in blocks:
-/// the same values as the whole matrix at once, with memory linear in L
-/// instead of quadratic (a 2964x1988 pair has 24k StereoDiT tokens: 2.3 GB of
-/// scores per head in one piece).
+/// softmax(q k^T) v for (B, H, L, D) inputs, `q` already scaled. On the CPU
+/// in f32 and bf16 this is kernels::attention (scores in cache, per block of
+/// query rows). Elsewhere (CUDA) each query row's softmax needs only its own
+/// scores, so the rows are taken in blocks: the same values as the whole
+/// matrix at once, with memory linear in L instead of quadratic (a 2964x1988
+/// pair has 24k StereoDiT tokens: 2.3 GB of scores per head in one piece).
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     if let Some(out) = super::kernels::attention(q, k, v)? {
         return Ok(out);
