@@ -324,6 +324,8 @@ const AMX_MIN_CHANNELS: usize = 16;
 const MIN_COLUMN_BLOCK: usize = 256;
 /// Input floats (Cin x columns) a block aims at: its taps' reads stay in L2.
 const BLOCK_FLOATS: usize = 96 * 1024;
+/// Tasks per thread a convolution aims at before it splits output channels too.
+const TASKS_PER_THREAD: usize = 4;
 /// Below this many input channels the taps are gathered into one GEMM per block.
 const GATHER_BELOW_CIN: usize = 16;
 
@@ -430,26 +432,39 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
             // Column blocks in parallel, each running every tap on its block with a
             // single-threaded GEMM: the block's input stays in cache across the taps, and the
             // threads never wait on each other inside a GEMM.
-            let block = (BLOCK_FLOATS / k_rows.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(wide);
+            let threads = rayon::current_num_threads();
+            let block = (BLOCK_FLOATS / k_rows.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(threads).max(MIN_COLUMN_BLOCK)).min(wide);
+            // Small maps have few column blocks: output channels are split too (in multiples of
+            // the GEMM's 64-row tiles), so every thread has work; each split reads the same
+            // block of planes. The gathered path keeps whole blocks (its im2col is per task).
+            let col_blocks = wide.div_ceil(block);
+            let m_rows = if gather || col_blocks >= TASKS_PER_THREAD * threads {
+                cout
+            } else {
+                cout.div_ceil((TASKS_PER_THREAD * threads).div_ceil(col_blocks)).next_multiple_of(64).min(cout)
+            };
+            let m_splits = cout.div_ceil(m_rows);
             let planes = &planes;
-            (0..wide.div_ceil(block)).into_par_iter().for_each_init(Vec::new, |buffers: &mut Vec<f32>, blk| {
+            (0..col_blocks * m_splits).into_par_iter().for_each_init(Vec::new, |buffers: &mut Vec<f32>, task| {
+                let (blk, m0) = (task / m_splits, (task % m_splits) * m_rows);
+                let rows_m = m_rows.min(cout - m0);
                 let c0 = blk * block;
                 let cols = block.min(wide - c0);
                 let tap_offset = |ky: usize, kx: usize| ((ky % s) * s + kx % s) * cin * plane + (ky / s) * wq + kx / s + c0;
                 let im2col_len = if gather { k_rows * cols } else { 0 };
-                buffers.resize(cout * cols + im2col_len, 0.0);
-                let (dst, im2col) = buffers.split_at_mut(cout * cols);
-                for (row, &bv) in dst.chunks_exact_mut(cols).zip(bias) {
+                buffers.resize(rows_m * cols + im2col_len, 0.0);
+                let (dst, im2col) = buffers.split_at_mut(rows_m * cols);
+                for (row, &bv) in dst.chunks_exact_mut(cols).zip(&bias[m0..]) {
                     row.fill(bv);
                 }
-                // One GEMM into dst: a cout x k lhs (row-major) times a k x cols rhs (row stride rhs_rs).
+                // One GEMM into dst: a rows_m x k lhs (row-major) times a k x cols rhs (row stride rhs_rs).
                 let mut run = |lhs: *const f32, rhs: *const f32, rhs_rs: usize, k: usize| {
-                    // SAFETY: dst is this task's cout x cols buffer; lhs a row-major cout x k
-                    // matrix inside the weights; rhs a k x cols matrix with row stride rhs_rs
-                    // inside the planes or im2col (the extra plane row keeps every tap's view
-                    // inside its plane).
+                    // SAFETY: dst is this task's rows_m x cols buffer; lhs a row-major rows_m x k
+                    // matrix inside the weights (output channels m0..); rhs a k x cols matrix
+                    // with row stride rhs_rs inside the planes or im2col (the extra plane row
+                    // keeps every tap's view inside its plane).
                     unsafe {
-                        gemm::gemm(cout, cols, k, dst.as_mut_ptr(), 1, cols as isize, true, lhs, 1, k as isize, rhs, 1, rhs_rs as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+                        gemm::gemm(rows_m, cols, k, dst.as_mut_ptr(), 1, cols as isize, true, lhs, 1, k as isize, rhs, 1, rhs_rs as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
                     }
                 };
                 if gather {
@@ -464,17 +479,17 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
                             }
                         }
                     }
-                    run(raw_weights.as_ptr(), im2col.as_ptr(), cols, k_rows);
+                    run(raw_weights[m0 * k_rows..].as_ptr(), im2col.as_ptr(), cols, k_rows);
                 } else {
                     for ky in 0..kh {
                         for kx in 0..kw {
-                            let lhs = weights[(ky * kw + kx) * cout * cin..].as_ptr();
+                            let lhs = weights[((ky * kw + kx) * cout + m0) * cin..].as_ptr();
                             run(lhs, planes[tap_offset(ky, kx)..].as_ptr(), plane, cin);
                         }
                     }
                 }
                 // Column q of the band's wide map is output (r0 + q / wq, q % wq): keep q % wq < wout.
-                for (o, src) in dst.chunks_exact(cols).enumerate() {
+                for (o, src) in dst.chunks_exact(cols).enumerate().map(|(i, src)| (m0 + i, src)) {
                     let mut q = c0;
                     while q < c0 + cols {
                         let (row, col) = (q / wq, q % wq);
@@ -862,8 +877,9 @@ pub(crate) mod tests {
     fn matches_candle_conv2d_over_random_shapes() {
         let dev = Device::Cpu;
         let mut seed = 1;
-        // Several column blocks, on the gathered (few channels) and the per-tap path.
-        let blocks = [(1, 4, 8, 70, 90, 3, 3, 1, 1), (2, 32, 16, 60, 80, 3, 3, 1, 2)];
+        // Several column blocks, on the gathered (few channels) and the per-tap path; small
+        // maps with many output channels (split into 64-row parts and a remainder).
+        let blocks = [(1, 4, 8, 70, 90, 3, 3, 1, 1), (2, 32, 16, 60, 80, 3, 3, 1, 2), (1, 32, 200, 9, 11, 3, 3, 1, 1), (2, 24, 130, 6, 7, 3, 3, 1, 2)];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&blocks) {
             seed += 1;
             let x = Tensor::from_vec(values(n * cin * h * w, seed), (n, cin, h, w), &dev).unwrap();
