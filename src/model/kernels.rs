@@ -113,7 +113,7 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> 
 /// softmax(q k^T) v of (B, H, L, D) and (B, H, Lk, D) f32 inputs (q already scaled) on the
 /// CPU, a block of query rows per task with its scores kept in cache: in bf16 on AMX when
 /// that precision is set and D is a multiple of 32 (amx::attention_bf16), else in f32
-/// (FusedAttention). None elsewhere (the caller's candle path).
+/// (attention_f32). None elsewhere (the caller's candle path).
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Option<Tensor>> {
     let d = q.dim(3)?;
     let empty = [q.dim(2)?, d, k.dim(2)?, v.dim(3)?].contains(&0);
@@ -121,12 +121,8 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Option<Tensor>> {
         return Ok(None);
     }
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
-    let out = if precision() == Precision::Bf16 && d % 32 == 0 {
-        q.apply_op3_no_bwd(&k, &v, &AmxAttention)?
-    } else {
-        q.apply_op3_no_bwd(&k, &v, &FusedAttention)?
-    };
-    Ok(Some(out))
+    let bf16 = precision() == Precision::Bf16 && d % 32 == 0 && v.dim(3)? == d;
+    Ok(Some(q.apply_op3_no_bwd(&k, &v, &Attention { bf16 })?))
 }
 
 /// Bilinear resize (align_corners=True) of x (N, C, H, W) to h x w on the CPU in f32: along
@@ -192,13 +188,12 @@ impl candle_core::CustomOp1 for Resize {
 /// query rows x keys (2 MB, in L2; at least 16 rows, so over 8k keys a task holds more).
 const ATTENTION_TASK_FLOATS: usize = 512 * 1024;
 
-/// The f32 attention: per head and block of query rows, S = q k^T into a buffer of the
-/// task's own, softmax of each row in place, then S v into the output rows. Scores never
-/// leave the cache, where the candle composition writes and rereads an (L x Lk) matrix
-/// per head.
-struct FusedAttention;
+/// The attention op of q, k, v: one shape check, then the bf16 (AMX) or the f32 kernel.
+struct Attention {
+    bf16: bool,
+}
 
-impl CustomOp3 for FusedAttention {
+impl CustomOp3 for Attention {
     fn name(&self) -> &'static str {
         "stereoflow-attention"
     }
@@ -208,57 +203,50 @@ impl CustomOp3 for FusedAttention {
         let (b, h, l, d) = l1.shape().dims4()?;
         let (key_b, key_heads, lk, key_d) = l2.shape().dims4()?;
         let (value_b, value_heads, value_len, dv) = l3.shape().dims4()?;
-        if (key_b, key_heads, key_d) != (b, h, d) || (value_b, value_heads, value_len) != (b, h, lk) {
+        // The bf16 kernel's tiles take values as wide as the queries.
+        let fits = (key_b, key_heads, key_d) == (b, h, d) && (value_b, value_heads, value_len) == (b, h, lk) && (!self.bf16 || dv == d);
+        if !fits {
             candle_core::bail!("stereoflow-attention: shapes {:?} {:?} {:?} do not fit", l1.shape(), l2.shape(), l3.shape());
         }
-        let mut out = vec![0f32; b * h * l * dv];
-        let rows = (ATTENTION_TASK_FLOATS / (2 * lk).max(1)).clamp(16, 128).min(l.max(1));
-        // One task per head and block of query rows.
-        let tasks: Vec<(usize, usize, &mut [f32])> = out
-            .chunks_mut(l * dv)
-            .enumerate()
-            .flat_map(|(head, oh)| oh.chunks_mut(rows * dv).enumerate().map(move |(blk, dst)| (head, blk * rows, dst)))
-            .collect();
-        tasks.into_par_iter().for_each_init(Vec::new, |scores: &mut Vec<f32>, (head, r0, dst)| {
-            let n = dst.len() / dv.max(1);
-            scores.resize(2 * n * lk, 0.0);
-            let (s, p) = scores.split_at_mut(n * lk);
-            let (qh, kh, vh) = (&q[(head * l + r0) * d..], &k[head * lk * d..], &v[head * lk * dv..]);
-            // SAFETY: s is n x lk (row stride lk); lhs the n x d query rows (row stride d);
-            // rhs k^T, d x lk read from the lk x d keys (column stride d, row stride 1).
-            unsafe {
-                gemm::gemm(n, lk, d, s.as_mut_ptr(), 1, lk as isize, false, qh.as_ptr(), 1, d as isize, kh.as_ptr(), d as isize, 1, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
-            }
-            for (prow, srow) in p.chunks_exact_mut(lk).zip(s.chunks_exact(lk)) {
-                super::fused::softmax_row(prow, srow);
-            }
-            // SAFETY: dst is n x dv (row stride dv); lhs the n x lk probabilities; rhs the
-            // lk x dv values (row stride dv).
-            unsafe {
-                gemm::gemm(n, dv, lk, dst.as_mut_ptr(), 1, dv as isize, false, p.as_ptr(), 1, lk as isize, vh.as_ptr(), 1, dv as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
-            }
-        });
+        let out = if self.bf16 { super::amx::attention_bf16(q, k, v, b * h, l, lk, d) } else { attention_f32(q, k, v, b * h, l, lk, d, dv) };
         Ok((CpuStorage::F32(out), Shape::from((b, h, l, dv))))
     }
 }
 
-struct AmxAttention;
-
-impl CustomOp3 for AmxAttention {
-    fn name(&self) -> &'static str {
-        "stereoflow-attention-bf16"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let [q, k, v] = f32_inputs("stereoflow-attention-bf16", [(s1, l1), (s2, l2), (s3, l3)])?;
-        let (b, h, l, d) = l1.shape().dims4()?;
-        let (kb, kh, lk, kd) = l2.shape().dims4()?;
-        if (kb, kh, kd) != (b, h, d) || l3.shape().dims4()? != (b, h, lk, d) {
-            candle_core::bail!("stereoflow-attention-bf16: shapes {:?} {:?} {:?} do not fit", l1.shape(), l2.shape(), l3.shape());
+/// The f32 attention over `heads` (batch x heads) of l queries and lk keys: per head and
+/// block of query rows, S = q k^T into a buffer of the task's own, the softmax of each row,
+/// then times v into the output rows. Scores never leave the cache, where the candle
+/// composition writes and rereads an (L x Lk) matrix per head.
+#[allow(clippy::too_many_arguments)]
+fn attention_f32(q: &[f32], k: &[f32], v: &[f32], heads: usize, l: usize, lk: usize, d: usize, dv: usize) -> Vec<f32> {
+    let mut out = vec![0f32; heads * l * dv];
+    let rows = (ATTENTION_TASK_FLOATS / (2 * lk).max(1)).clamp(16, 128).min(l.max(1));
+    // One task per head and block of query rows.
+    let tasks: Vec<(usize, usize, &mut [f32])> = out
+        .chunks_mut(l * dv)
+        .enumerate()
+        .flat_map(|(head, oh)| oh.chunks_mut(rows * dv).enumerate().map(move |(blk, dst)| (head, blk * rows, dst)))
+        .collect();
+    tasks.into_par_iter().for_each_init(Vec::new, |scores: &mut Vec<f32>, (head, r0, dst)| {
+        let n = dst.len() / dv;
+        scores.resize(2 * n * lk, 0.0);
+        let (s, p) = scores.split_at_mut(n * lk);
+        let (qh, kh, vh) = (&q[(head * l + r0) * d..], &k[head * lk * d..], &v[head * lk * dv..]);
+        // SAFETY: s is n x lk (row stride lk); lhs the n x d query rows (row stride d);
+        // rhs k^T, d x lk read from the lk x d keys (column stride d, row stride 1).
+        unsafe {
+            gemm::gemm(n, lk, d, s.as_mut_ptr(), 1, lk as isize, false, qh.as_ptr(), 1, d as isize, kh.as_ptr(), d as isize, 1, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
         }
-        let out = super::amx::attention_bf16(q, k, v, b * h, l, lk, d);
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
-    }
+        for (prow, srow) in p.chunks_exact_mut(lk).zip(s.chunks_exact(lk)) {
+            super::fused::softmax_row(prow, srow);
+        }
+        // SAFETY: dst is n x dv (row stride dv); lhs the n x lk probabilities; rhs the
+        // lk x dv values (row stride dv).
+        unsafe {
+            gemm::gemm(n, dv, lk, dst.as_mut_ptr(), 1, dv as isize, false, p.as_ptr(), 1, lk as isize, vh.as_ptr(), 1, dv as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
+        }
+    });
+    out
 }
 
 /// The bf16 linear layer as a CustomOp3 of x, the (in, out) weights and the bias.
@@ -922,7 +910,7 @@ pub(crate) mod tests {
             let q = (q * 3.0).unwrap(); // peaked rows, where the max-subtraction matters
             let want = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap().matmul(&v).unwrap();
             let qt = q.transpose(2, 3).unwrap().contiguous().unwrap().transpose(2, 3).unwrap();
-            let direct = q.apply_op3_no_bwd(&k, &v, &FusedAttention).unwrap();
+            let direct = q.apply_op3_no_bwd(&k, &v, &Attention { bf16: false }).unwrap();
             let strided = attention(&qt, &k, &v).unwrap().unwrap();
             {
                 for out in [direct, strided] {
