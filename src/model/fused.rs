@@ -4,7 +4,7 @@
 //! dtypes take the candle composition, which the tests compare against.
 
 use super::fastmath;
-use super::kernels::f32_inputs;
+use super::kernels::{f32_input_mut, f32_inputs};
 use candle_core::{CpuStorage, CustomOp2, DType, InplaceOp2, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -87,22 +87,11 @@ impl InplaceOp2 for GroupNorm {
 
     fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
         let [affine] = f32_inputs("stereoflow-group-norm-in-place", [(s2, l2)])?;
-        let x = f32_slice_mut("stereoflow-group-norm-in-place", s1, l1)?;
+        let x = f32_input_mut("stereoflow-group-norm-in-place", s1, l1)?;
         self.check(x.len(), affine.len())?;
         x.par_chunks_mut(self.len).with_min_len((4096 / self.len).max(1)).for_each(|group| self.normalise(group, affine));
         Ok(())
     }
-}
-
-/// The contiguous f32 values of a storage an in-place op writes.
-fn f32_slice_mut<'a>(op: &str, s: &'a mut CpuStorage, l: &Layout) -> Result<&'a mut [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("{op}: f32 only");
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        candle_core::bail!("{op}: the tensor must be contiguous");
-    };
-    Ok(&mut v[a..b])
 }
 
 /// Sum of f(v) over `values`: 16 f32 lanes (the loop vectorizes), each lane's
@@ -272,7 +261,7 @@ impl InplaceOp2 for AddRelu {
 
     fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
         let [shortcut] = f32_inputs("stereoflow-add-relu-in-place", [(s2, l2)])?;
-        let y = f32_slice_mut("stereoflow-add-relu-in-place", s1, l1)?;
+        let y = f32_input_mut("stereoflow-add-relu-in-place", s1, l1)?;
         if y.len() != shortcut.len() {
             candle_core::bail!("stereoflow-add-relu-in-place: {} and {} values", y.len(), shortcut.len());
         }
@@ -552,13 +541,8 @@ impl candle_core::CustomOp3 for GruUpdate {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::kernels::tests::values;
+    use crate::model::kernels::tests::{max_diff, values};
     use candle_core::Device;
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        assert_eq!(a.dims(), b.dims());
-        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
-    }
 
     /// Each fused normalisation against its candle composition, over shapes
     /// with one value per group, odd sizes, offsets far from zero (where a

@@ -297,6 +297,17 @@ pub(super) fn f32_inputs<'a, const K: usize>(op: &str, inputs: [(&'a CpuStorage,
     Ok(out)
 }
 
+/// The contiguous f32 values of the storage an in-place op writes (its first input).
+pub(super) fn f32_input_mut<'a>(op: &str, s: &'a mut CpuStorage, l: &Layout) -> Result<&'a mut [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        candle_core::bail!("{op}: inputs must be contiguous");
+    };
+    Ok(&mut v[a..b])
+}
+
 /// Output (N, O, H', W') of x (N, C, H, W) plus `bias`, as the conv ops' fallback returns it.
 fn plus_bias(y: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     match bias {
@@ -808,6 +819,12 @@ pub(crate) mod tests {
             .collect()
     }
 
+    /// Largest |a - b| of two tensors of one shape.
+    pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(a.dims(), b.dims());
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
     #[test]
     fn sample1d_matches_the_candle_composition() {
         let dev = Device::Cpu;
@@ -840,7 +857,7 @@ pub(crate) mod tests {
             let want = x.conv_transpose2d(&wt, p, 0, s, 1).unwrap().broadcast_add(&b.reshape((1, cout, 1, 1)).unwrap()).unwrap();
             let got = conv_transpose2d(&x, &wt, Some(&b), p, s).unwrap();
             assert_eq!(got.dims(), want.dims(), "case {i}");
-            let diff = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let diff = max_diff(&got, &want);
             assert!(diff <= 1e-5, "case {i}: max diff {diff}");
         }
     }
@@ -879,17 +896,17 @@ pub(crate) mod tests {
             for input in [&x, &xt] {
                 let got = conv2d(input, &wt, Some(&b), p, s).unwrap();
                 assert_eq!(got.dims(), want.dims(), "case {:?}", (n, cin, cout, h, w, kh, kw, p, s));
-                let diff = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                let diff = max_diff(&got, &want);
                 let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
                 assert!(diff <= 1e-5 * scale.max(1.0), "case {:?}: max diff {diff}", (n, cin, cout, h, w, kh, kw, p, s));
             }
             // The fused ReLU equals ReLU after the convolution.
             let relu = conv2d_act(&x, &wt, Some(&b), p, s, true).unwrap();
-            let diff = (relu - want.relu().unwrap()).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let diff = max_diff(&relu, &want.relu().unwrap());
             assert!(diff <= 1e-4, "relu case {:?}: {diff}", (n, cin, cout, h, w, kh, kw, p, s));
             let no_bias = conv2d(&x, &wt, None, p, s).unwrap();
             let want_nb = x.conv2d(&wt, p, s, 1, 1).unwrap();
-            let diff = (no_bias - want_nb).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let diff = max_diff(&no_bias, &want_nb);
             assert!(diff <= 1e-4, "no-bias case: {diff}");
         }
     }
@@ -912,12 +929,9 @@ pub(crate) mod tests {
             let qt = q.transpose(2, 3).unwrap().contiguous().unwrap().transpose(2, 3).unwrap();
             let direct = q.apply_op3_no_bwd(&k, &v, &Attention { bf16: false }).unwrap();
             let strided = attention(&qt, &k, &v).unwrap().unwrap();
-            {
-                for out in [direct, strided] {
-                    assert_eq!(out.dims(), want.dims());
-                    let diff = (out - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-                    assert!(diff <= 2e-6, "case {:?}: max diff {diff}", (b, h, l, d, lk, dv));
-                }
+            for out in [direct, strided] {
+                let diff = max_diff(&out, &want);
+                assert!(diff <= 2e-6, "case {:?}: max diff {diff}", (b, h, l, d, lk, dv));
             }
         }
     }
@@ -934,7 +948,7 @@ pub(crate) mod tests {
             for input in [&x, &xt] {
                 let got = resize_bilinear(input, h, w).unwrap().unwrap();
                 assert_eq!(got.dims(), want.dims());
-                let diff = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                let diff = max_diff(&got, &want);
                 assert_eq!(diff, 0.0, "{h}x{w}");
             }
         }
