@@ -19,10 +19,15 @@ pub fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.3, 88.3);
     // Round to nearest by the 1.5 * 2^23 trick: plain adds, where floor() is a libm call
     // without SSE4.1 (the baseline x86-64 target).
-    let n = (x * LOG2E + ROUNDER) - ROUNDER;
+    let shifted = x * LOG2E + ROUNDER;
+    let n = shifted - ROUNDER;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    // 2^n from the integer n held in the low mantissa bits of `shifted` (its bits are those of
+    // ROUNDER plus n): integer arithmetic that vectorizes, where `n as i32` (a saturating cast)
+    // compiles to one scalar conversion per lane.
+    let biased = shifted.to_bits().wrapping_sub(ROUNDER.to_bits()).wrapping_add(127);
+    p * f32::from_bits(biased << 23)
 }
 
 /// 1 / (1 + e^-x).
