@@ -5,7 +5,7 @@ use candle_core::{Device, Result, Tensor, D};
 
 use super::config::Config;
 use super::layers::{Conv2d, LayerNorm, Linear, RmsNorm};
-use super::ops::{attention, nearest_up};
+use super::ops::attention;
 use super::taps::Taps;
 use super::weights::Weights;
 
@@ -142,13 +142,11 @@ fn patch_pos_features(p: usize, k: usize, dev: &Device) -> Result<Tensor> {
 /// only the embedding is nearest-upsampled (a per-pixel linear map commutes with nearest
 /// upsampling), and the position features, the same in every patch, are embedded once.
 struct PixelEmbed {
-    /// (1, hx, 1, 1) columns of the disparity and uncertainty features.
-    w_disp: Tensor,
-    w_unc: Tensor,
+    /// (2 + P*P, hx): the disparity and uncertainty columns, then the position features
+    /// embedded plus the bias (fused::pixel_embed's table).
+    table: Tensor,
     /// (hx, Cc, 1, 1) 1x1 kernel of the cost features.
     w_cost: Tensor,
-    /// (P*P, hx): position features embedded, plus the bias.
-    pos_bias: Tensor,
 }
 
 impl PixelEmbed {
@@ -161,35 +159,22 @@ impl PixelEmbed {
             candle_core::bail!("{prefix}: {f} input features, fewer than the {} fixed ones", 2 + k2);
         }
         let cc = f - 2 - k2;
-        let column = |i: usize| weight.narrow(1, i, 1)?.reshape((1, hx, 1, 1));
+        let column = |i: usize| weight.narrow(1, i, 1)?.reshape((1, hx));
         let w_pos = weight.narrow(1, 2 + cc, k2)?;
         let pos = patch_pos_features(patch, pos_freqs, dev)?;
+        let pos_bias = pos.matmul(&w_pos.t()?)?.broadcast_add(&bias)?;
         Ok(Self {
-            w_disp: column(0)?,
-            w_unc: column(1 + cc)?,
+            table: Tensor::cat(&[column(0)?, column(1 + cc)?, pos_bias], 0)?,
             w_cost: weight.narrow(1, 1, cc)?.contiguous()?.reshape((hx, cc, 1, 1))?,
-            pos_bias: pos.matmul(&w_pos.t()?)?.broadcast_add(&bias)?,
         })
     }
 
     /// xs, unc (B, 1, H, W); cost (B, Cc, H/s, W/s). Returns (B*L, P*P, hx), pixels grouped per
     /// patch (row-major patches, row-major pixels inside).
     fn forward(&self, xs: &Tensor, cost: &Tensor, unc: &Tensor, patch: usize) -> Result<Tensor> {
-        let (b, _, h, w) = xs.dims4()?;
-        let factor = h / cost.dim(2)?;
-        if cost.dim(2)? * factor != h || cost.dim(3)? * factor != w {
-            candle_core::bail!("StereoDiT: cost {:?} does not tile the {h}x{w} disparity", cost.dims());
-        }
-        let cost = nearest_up(&super::kernels::conv2d(&cost, &self.w_cost, None, 0, 1)?, factor)?;
-        let full = (xs.broadcast_mul(&self.w_disp)? + unc.broadcast_mul(&self.w_unc)?)?.add(&cost)?;
-        let hx = full.dim(1)?;
-        let (gh, gw) = (h / patch, w / patch);
-        let grouped = full
-            .reshape((b, hx, gh, patch, gw, patch))?
-            .permute((0, 2, 4, 3, 5, 1))?
-            .contiguous()?
-            .reshape((b * gh * gw, patch * patch, hx))?;
-        grouped.broadcast_add(&self.pos_bias)
+        let cost = super::kernels::conv2d(cost, &self.w_cost, None, 0, 1)?;
+        super::fused::pixel_embed(&Tensor::cat(&[xs, unc], 1)?, &cost, &self.table, patch)
+            .map_err(|e| candle_core::Error::Msg(format!("StereoDiT: {e}")))
     }
 }
 

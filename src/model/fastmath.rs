@@ -112,6 +112,33 @@ macro_rules! multiversioned_map {
     (@f32 $input:ident) => { f32 };
 }
 
+/// Runs f in a frame compiled for AVX-512 (or AVX2+FMA) when this CPU has it, like the maps
+/// above: the loops that f's body inlines (a kernel's per-task work) vectorize at that width
+/// instead of the baseline's SSE2.
+#[inline(always)]
+pub fn vectorized<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        unsafe fn wide<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F (checked just now).
+            return unsafe { wide(f) };
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has AVX2 and FMA (checked just now).
+            return unsafe { avx2(f) };
+        }
+    }
+    f()
+}
+
 multiversioned_map!(map1, a);
 multiversioned_map!(map2, a, b);
 multiversioned_map!(map3, a, b, c);

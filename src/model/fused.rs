@@ -50,6 +50,11 @@ impl CustomOp2 for GroupNorm {
 impl GroupNorm {
     /// Normalises one group in place, then scales, shifts and (when `relu`) rectifies it.
     fn normalise(&self, group: &mut [f32], affine: &[f32]) {
+        fastmath::vectorized(|| self.normalise_here(group, affine))
+    }
+
+    #[inline(always)]
+    fn normalise_here(&self, group: &mut [f32], affine: &[f32]) {
         let (scale, shift) = affine.split_at(group.len());
         let n = group.len() as f64;
         let (mean, denom) = match self.norm {
@@ -388,7 +393,10 @@ impl candle_core::CustomOp3 for NerfBlock {
             candle_core::bail!("stereoflow-nerf-block: shapes {:?} {:?} {:?} do not fit hx {hx}, ratio {}", l1.shape(), l2.shape(), l3.shape(), self.ratio);
         }
         let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(pixels * hx).zip(x.par_chunks(pixels * hx)).zip(params.par_chunks(2 * n)).for_each(|((dst, src), p)| {
+        // RMSNorm as GroupNorm's loop: the weight as scale, no shift.
+        let rms = GroupNorm { len: hx, eps: self.eps, norm: Norm::Rms, relu: false };
+        let g_affine: Vec<f32> = g.iter().copied().chain(std::iter::repeat_n(0.0, hx)).collect();
+        out.par_chunks_mut(pixels * hx).zip(x.par_chunks(pixels * hx)).zip(params.par_chunks(2 * n)).for_each(|((dst, src), p)| fastmath::vectorized(|| {
             // Normalised weights: column o of W (rows = inputs) divided by its L2 norm.
             let normalized = |w: &[f32], rows: usize, cols: usize| -> Vec<f32> {
                 let mut norms = vec![0f32; cols];
@@ -410,13 +418,9 @@ impl candle_core::CustomOp3 for NerfBlock {
             };
             let w1 = normalized(&p[..n], hx, wide);
             let w2 = normalized(&p[n..], wide, hx);
-            let mut xn = vec![0f32; pixels * hx];
-            for (d, row) in xn.chunks_exact_mut(hx).zip(src.chunks_exact(hx)) {
-                let ms = row.iter().map(|v| v * v).sum::<f32>() / hx as f32;
-                let inv = 1.0 / (ms as f64 + self.eps).sqrt() as f32;
-                for ((d, &v), &gw) in d.iter_mut().zip(row).zip(g) {
-                    *d = v * inv * gw;
-                }
+            let mut xn = src.to_vec();
+            for row in xn.chunks_exact_mut(hx) {
+                rms.normalise_here(row, &g_affine);
             }
             let mut h = vec![0f32; pixels * wide];
             dst.copy_from_slice(src);
@@ -430,8 +434,78 @@ impl candle_core::CustomOp3 for NerfBlock {
             unsafe {
                 gemm::gemm(pixels, hx, wide, dst.as_mut_ptr(), 1, hx as isize, true, hs.as_ptr(), 1, wide as isize, w2.as_ptr(), 1, hx as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
             }
-        });
+        }));
         Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// The StereoDiT pixel decoder's input embedding, grouped per patch: for pixel (y, x) of
+/// patch q at position k inside it, channel c is
+/// `disp[y, x] wd[c] + unc[y, x] wu[c] + cost[c, y/f, x/f] + pos[k, c]`, where `xu` is
+/// (B, 2, H, W) (disparity, uncertainty), `cost` (B, hx, H/f, W/f) the embedded cost
+/// features, and `table` (2 + P*P, hx) holds wd, wu and the position rows. Returns
+/// (B * H/P * W/P, P*P, hx), patches and their pixels row-major. One pass instead of the
+/// composition's nearest upsampling, three broadcasts, a permuted copy and a broadcast add.
+pub fn pixel_embed(xu: &Tensor, cost: &Tensor, table: &Tensor, patch: usize) -> Result<Tensor> {
+    let (b, two, h, w) = xu.dims4()?;
+    let (bc, hx, hs, ws) = cost.dims4()?;
+    let f = if hs == 0 { 0 } else { h / hs };
+    if two != 2 || bc != b || patch == 0 || h % patch != 0 || w % patch != 0 || f == 0 || hs * f != h || ws * f != w || table.dims2()? != (2 + patch * patch, hx) {
+        candle_core::bail!("pixel_embed: inputs {:?} {:?} {:?} do not fit patch {patch}", xu.dims(), cost.dims(), table.dims());
+    }
+    if !fused_cpu(xu) || !fused_cpu(cost) || !fused_cpu(table) {
+        return pixel_embed_composed(xu, cost, table, patch);
+    }
+    xu.contiguous()?.apply_op3_no_bwd(&cost.permute((0, 2, 3, 1))?.contiguous()?, &table.contiguous()?, &PixelEmbed { patch, b, h, w, f })
+}
+
+fn pixel_embed_composed(xu: &Tensor, cost: &Tensor, table: &Tensor, patch: usize) -> Result<Tensor> {
+    let (b, _, h, w) = xu.dims4()?;
+    let hx = cost.dim(1)?;
+    let column = |i: usize| table.narrow(0, i, 1)?.reshape((1, hx, 1, 1));
+    let cost = super::ops::nearest_up(cost, h / cost.dim(2)?)?;
+    let full = (xu.narrow(1, 0, 1)?.broadcast_mul(&column(0)?)? + xu.narrow(1, 1, 1)?.broadcast_mul(&column(1)?)?)?.add(&cost)?;
+    let (gh, gw) = (h / patch, w / patch);
+    let grouped = full.reshape((b, hx, gh, patch, gw, patch))?.permute((0, 2, 4, 3, 5, 1))?.contiguous()?.reshape((b * gh * gw, patch * patch, hx))?;
+    grouped.broadcast_add(&table.narrow(0, 2, patch * patch)?)
+}
+
+struct PixelEmbed {
+    patch: usize,
+    b: usize,
+    h: usize,
+    w: usize,
+    /// The cost features' downscale factor.
+    f: usize,
+}
+
+impl candle_core::CustomOp3 for PixelEmbed {
+    fn name(&self) -> &'static str {
+        "stereoflow-pixel-embed"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        // cost arrives channels-last: (B, H/f, W/f, hx).
+        let [xu, cost, table] = f32_inputs("stereoflow-pixel-embed", [(s1, l1), (s2, l2), (s3, l3)])?;
+        let (p, h, w, f) = (self.patch, self.h, self.w, self.f);
+        let hx = table.len() / (2 + p * p);
+        let (gh, gw) = (h / p, w / p);
+        let (wd, rest) = table.split_at(hx);
+        let (wu, pos) = rest.split_at(hx);
+        let mut out = vec![0f32; self.b * h * w * hx];
+        out.par_chunks_mut(p * p * hx).enumerate().for_each(|(q, dst)| fastmath::vectorized(|| {
+            let (b, gy, gx) = (q / (gh * gw), q / gw % gh, q % gw);
+            for (k, (d, pk)) in dst.chunks_exact_mut(hx).zip(pos.chunks_exact(hx)).enumerate() {
+                let (y, x) = (gy * p + k / p, gx * p + k % p);
+                let disp = xu[(b * 2 * h + y) * w + x];
+                let unc = xu[((b * 2 + 1) * h + y) * w + x];
+                let c0 = ((b * (h / f) + y / f) * (w / f) + x / f) * hx;
+                for ((((d, &a), &u), &c), &pb) in d.iter_mut().zip(wd).zip(wu).zip(&cost[c0..c0 + hx]).zip(pk) {
+                    *d = ((disp * a + unc * u) + c) + pb;
+                }
+            }
+        }));
+        Ok((CpuStorage::F32(out), Shape::from((self.b * gh * gw, p * p, hx))))
     }
 }
 
@@ -605,6 +679,27 @@ mod tests {
             let d = max_diff(&nerf_block(&xt, &params, &g, hx, ratio, 1e-6).unwrap(), &want);
             assert!(d <= 1e-5, "non-contiguous case {i}: {d}");
         }
+    }
+
+    /// The fused pixel embedding against its composition: bit-identical (same operation
+    /// order), over two images, factors 1 and 4 and a non-contiguous cost input.
+    #[test]
+    fn pixel_embed_matches_the_composition_exactly() {
+        let dev = Device::Cpu;
+        for (i, &(b, hx, p, f, gh, gw)) in [(2, 8, 4, 4, 3, 5), (1, 5, 2, 1, 4, 3), (1, 32, 16, 4, 2, 2)].iter().enumerate() {
+            let (h, w) = (gh * p, gw * p);
+            let seed = 900 + 11 * i as u64;
+            let xu = Tensor::from_vec(values(b * 2 * h * w, seed), (b, 2, h, w), &dev).unwrap();
+            let cost = Tensor::from_vec(values(b * hx * (h / f) * (w / f), seed + 1), (b, h / f, w / f, hx), &dev).unwrap().permute((0, 3, 1, 2)).unwrap();
+            let table = Tensor::from_vec(values((2 + p * p) * hx, seed + 2), (2 + p * p, hx), &dev).unwrap();
+            let want = pixel_embed_composed(&xu, &cost, &table, p).unwrap();
+            let got = pixel_embed(&xu, &cost, &table, p).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            assert_eq!(max_diff(&got, &want), 0.0, "case {i}");
+        }
+        let xu = Tensor::zeros((1, 2, 8, 8), DType::F32, &dev).unwrap();
+        let cost = Tensor::zeros((1, 4, 3, 3), DType::F32, &dev).unwrap();
+        assert!(pixel_embed(&xu, &cost, &Tensor::zeros((18, 4), DType::F32, &dev).unwrap(), 4).is_err());
     }
 
     /// The fused GRU gates and update against the composition (two images,
