@@ -339,10 +339,45 @@ fn fill_pair_plane(dst: &mut [u16], x: &[f32], c0: usize, (cin, h, w): (usize, u
     }
 }
 
-/// y (rows, out) = x (rows, in) times wt (in, out) plus `bias` (out), in bf16
-/// on AMX: A is x rounded to bf16, B the weights repacked into pair rows.
-pub fn linear_bf16(x: &[f32], wt: &[f32], bias: &[f32], rows: usize, inner: usize, out: usize) -> Vec<f32> {
+/// Linear weights wt (in, out) as AMX's B operand: bf16 pair rows (values k and k+1 of
+/// each output side by side), `out` padded to whole tiles and `in` to the K chunk. A layer
+/// packs its weights once (the first bf16 call) instead of on every call.
+pub struct PackedB {
+    data: Vec<u16>,
+    inner: usize,
+    out: usize,
+}
+
+impl PackedB {
+    pub fn new(wt: &[f32], inner: usize, out: usize) -> Self {
+        use rayon::prelude::*;
+        let (k_pad, out_pad) = (round_up(inner, k_chunk(inner)), round_up(out, 32));
+        let ldb = 2 * out_pad;
+        let mut data = vec![0u16; k_pad / 2 * ldb];
+        data.par_chunks_mut(ldb).enumerate().for_each(|(r, row)| {
+            for j in 0..2 {
+                let k = 2 * r + j;
+                if k < inner {
+                    for (n, &v) in wt[k * out..(k + 1) * out].iter().enumerate() {
+                        row[2 * n + j] = to_bf16(v);
+                    }
+                }
+            }
+        });
+        Self { data, inner, out }
+    }
+
+    /// (in, out) of the weights.
+    pub fn shape(&self) -> (usize, usize) {
+        (self.inner, self.out)
+    }
+}
+
+/// y (rows, out) = x (rows, in) times the packed weights (in, out) plus `bias` (out), in
+/// bf16 on AMX: A is x rounded to bf16.
+pub fn linear_bf16(x: &[f32], wt: &PackedB, bias: &[f32], rows: usize) -> Vec<f32> {
     use rayon::prelude::*;
+    let (inner, out) = wt.shape();
     if rows == 0 || out == 0 || inner == 0 {
         // Nothing to multiply: the bias per row (or nothing).
         return (0..rows).flat_map(|_| bias.iter().copied()).collect();
@@ -352,24 +387,14 @@ pub fn linear_bf16(x: &[f32], wt: &[f32], bias: &[f32], rows: usize, inner: usiz
     // A: each row of x rounded to bf16, zero-padded to k_pad.
     let mut a = vec![0u16; rows_pad * k_pad];
     a.par_chunks_mut(k_pad).zip(x.par_chunks(inner)).for_each(|(d, s)| {
-        for (d, &v) in d.iter_mut().zip(s) {
-            *d = to_bf16(v);
-        }
-    });
-    let ldb = 2 * out_pad;
-    let mut b = vec![0u16; k_pad / 2 * ldb];
-    b.par_chunks_mut(ldb).enumerate().for_each(|(r, row)| {
-        for j in 0..2 {
-            let k = 2 * r + j;
-            if k < inner {
-                for (n, &v) in wt[k * out..(k + 1) * out].iter().enumerate() {
-                    row[2 * n + j] = to_bf16(v);
-                }
+        super::fastmath::vectorized(|| {
+            for (d, &v) in d.iter_mut().zip(s) {
+                *d = to_bf16(v);
             }
-        }
+        })
     });
     let mut c = vec![0f32; rows_pad * out_pad];
-    gemm_bf16(&mut c, out_pad, &a, k_pad, &b, ldb, rows_pad, out_pad, k_pad);
+    gemm_bf16(&mut c, out_pad, &a, k_pad, &wt.data, 2 * out_pad, rows_pad, out_pad, k_pad);
     let mut y = vec![0f32; rows * out];
     y.par_chunks_mut(out).zip(c.par_chunks(out_pad)).for_each(|(d, s)| {
         for ((d, &v), &bv) in d.iter_mut().zip(s).zip(bias) {
@@ -554,7 +579,7 @@ mod tests {
             let seed = 40 + 3 * i as u64;
             let (x, wt, bias) = (values(rows * inner, seed), values(inner * out, seed + 1), values(out, seed + 2));
             let (xr, wr) = (rounded(&x), rounded(&wt));
-            let got = linear_bf16(&x, &wt, &bias, rows, inner, out);
+            let got = linear_bf16(&x, &PackedB::new(&wt, inner, out), &bias, rows);
             for r in 0..rows {
                 for o in 0..out {
                     let want: f64 = bias[o] as f64 + (0..inner).map(|k| xr[r * inner + k] as f64 * wr[k * out + o] as f64).sum::<f64>();

@@ -95,9 +95,13 @@ pub fn conv2d_act(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize,
     x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: w.dims4()?, bf16, relu })
 }
 
+/// Where a linear layer keeps its weights packed for the bf16 kernel, built on first use.
+pub type PackedWeights = std::sync::OnceLock<std::sync::Arc<super::amx::PackedB>>;
+
 /// x (..., in) times `wt` (in, out) plus `bias` (out): a linear layer whose
-/// weights are stored transposed. bf16 on AMX when that precision is set.
-pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+/// weights are stored transposed. bf16 on AMX when that precision is set, with the
+/// weights packed once into `packed` (the same `wt` on every call).
+pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>, packed: &PackedWeights) -> Result<Tensor> {
     let bf16 = precision() == Precision::Bf16 && x.device().is_cpu() && x.dtype() == DType::F32 && wt.dtype() == DType::F32;
     if !bf16 {
         let y = x.broadcast_matmul(wt)?;
@@ -106,8 +110,16 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> 
             None => Ok(y),
         };
     }
+    let weights = match packed.get() {
+        Some(w) => w.clone(),
+        None => {
+            let (inner, out) = wt.dims2()?;
+            let values = wt.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+            packed.get_or_init(|| std::sync::Arc::new(super::amx::PackedB::new(&values, inner, out))).clone()
+        }
+    };
     let bias = bias_or_zeros(bias, wt.dim(1)?, wt)?;
-    x.contiguous()?.apply_op3_no_bwd(&wt.contiguous()?, &bias, &AmxLinear { weight_shape: wt.dims2()? })
+    x.contiguous()?.apply_op2_no_bwd(&bias, &AmxLinear { weights })
 }
 
 /// softmax(q k^T) v of (B, H, L, D) and (B, H, Lk, D) f32 inputs (q already scaled) on the
@@ -249,25 +261,25 @@ fn attention_f32(q: &[f32], k: &[f32], v: &[f32], heads: usize, l: usize, lk: us
     out
 }
 
-/// The bf16 linear layer as a CustomOp3 of x, the (in, out) weights and the bias.
+/// The bf16 linear layer as a CustomOp2 of x and the bias, with the packed weights.
 struct AmxLinear {
-    weight_shape: (usize, usize),
+    weights: std::sync::Arc<super::amx::PackedB>,
 }
 
-impl CustomOp3 for AmxLinear {
+impl CustomOp2 for AmxLinear {
     fn name(&self) -> &'static str {
         "stereoflow-linear-bf16"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let [x, wt, bias] = f32_inputs("stereoflow-linear-bf16", [(s1, l1), (s2, l2), (s3, l3)])?;
-        let (inner, out) = self.weight_shape;
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [x, bias] = f32_inputs("stereoflow-linear-bf16", [(s1, l1), (s2, l2)])?;
+        let (inner, out) = self.weights.shape();
         let dims = l1.shape().dims();
-        if dims.last() != Some(&inner) || wt.len() != inner * out || bias.len() != out {
-            candle_core::bail!("stereoflow-linear-bf16: weights {:?} do not fit input {:?}", self.weight_shape, l1.shape());
+        if dims.last() != Some(&inner) || bias.len() != out {
+            candle_core::bail!("stereoflow-linear-bf16: weights {:?} do not fit input {:?}", (inner, out), l1.shape());
         }
         let rows = l1.shape().elem_count() / inner.max(1);
-        let y = super::amx::linear_bf16(x, wt, bias, rows, inner, out);
+        let y = super::amx::linear_bf16(x, &self.weights, bias, rows);
         let mut shape = dims.to_vec();
         *shape.last_mut().expect("dims checked non-empty") = out;
         Ok((CpuStorage::F32(y), Shape::from(shape)))

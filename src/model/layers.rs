@@ -287,6 +287,8 @@ impl ConvTranspose3d {
 pub struct Linear {
     weight_t: Tensor,
     bias: Option<Tensor>,
+    /// weight_t packed for the bf16 kernel, on its first use.
+    packed: super::kernels::PackedWeights,
 }
 
 impl Linear {
@@ -294,11 +296,12 @@ impl Linear {
         Ok(Self {
             weight_t: w.get(&format!("{prefix}.weight"))?.t()?.contiguous()?,
             bias: optional(w, &format!("{prefix}.bias"))?,
+            packed: Default::default(),
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        super::kernels::linear(x, &self.weight_t, self.bias.as_ref())
+        super::kernels::linear(x, &self.weight_t, self.bias.as_ref(), &self.packed)
     }
 }
 
