@@ -387,7 +387,7 @@ pub fn linear_bf16(x: &[f32], wt: &PackedB, bias: &[f32], rows: usize) -> Vec<f3
     // A: each row of x rounded to bf16, zero-padded to k_pad.
     let mut a = vec![0u16; rows_pad * k_pad];
     a.par_chunks_mut(k_pad).zip(x.par_chunks(inner)).for_each(|(d, s)| {
-        super::fastmath::vectorized(|| {
+        super::fastmath::vectorized(#[inline(always)] || {
             for (d, &v) in d.iter_mut().zip(s) {
                 *d = to_bf16(v);
             }

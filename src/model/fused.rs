@@ -50,7 +50,7 @@ impl CustomOp2 for GroupNorm {
 impl GroupNorm {
     /// Normalises one group in place, then scales, shifts and (when `relu`) rectifies it.
     fn normalise(&self, group: &mut [f32], affine: &[f32]) {
-        fastmath::vectorized(|| self.normalise_here(group, affine))
+        fastmath::vectorized(#[inline(always)] || self.normalise_here(group, affine))
     }
 
     #[inline(always)]
@@ -396,7 +396,7 @@ impl candle_core::CustomOp3 for NerfBlock {
         // RMSNorm as GroupNorm's loop: the weight as scale, no shift.
         let rms = GroupNorm { len: hx, eps: self.eps, norm: Norm::Rms, relu: false };
         let g_affine: Vec<f32> = g.iter().copied().chain(std::iter::repeat_n(0.0, hx)).collect();
-        out.par_chunks_mut(pixels * hx).zip(x.par_chunks(pixels * hx)).zip(params.par_chunks(2 * n)).for_each(|((dst, src), p)| fastmath::vectorized(|| {
+        out.par_chunks_mut(pixels * hx).zip(x.par_chunks(pixels * hx)).zip(params.par_chunks(2 * n)).for_each(|((dst, src), p)| fastmath::vectorized(#[inline(always)] || {
             // Normalised weights: column o of W (rows = inputs) divided by its L2 norm.
             let normalized = |w: &[f32], rows: usize, cols: usize| -> Vec<f32> {
                 let mut norms = vec![0f32; cols];
@@ -493,7 +493,7 @@ impl candle_core::CustomOp3 for PixelEmbed {
         let (wd, rest) = table.split_at(hx);
         let (wu, pos) = rest.split_at(hx);
         let mut out = vec![0f32; self.b * h * w * hx];
-        out.par_chunks_mut(p * p * hx).enumerate().for_each(|(q, dst)| fastmath::vectorized(|| {
+        out.par_chunks_mut(p * p * hx).enumerate().for_each(|(q, dst)| fastmath::vectorized(#[inline(always)] || {
             let (b, gy, gx) = (q / (gh * gw), q / gw % gh, q % gw);
             for (k, (d, pk)) in dst.chunks_exact_mut(hx).zip(pos.chunks_exact(hx)).enumerate() {
                 let (y, x) = (gy * p + k / p, gx * p + k % p);

@@ -41,6 +41,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use super::fastmath;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// How the CPU kernels' matrix products round their inputs.
@@ -339,6 +340,15 @@ const BLOCK_FLOATS: usize = 96 * 1024;
 const TASKS_PER_THREAD: usize = 4;
 /// Below this many input channels the taps are gathered into one GEMM per block.
 const GATHER_BELOW_CIN: usize = 16;
+/// Below this many output channels a block accumulates its taps directly ([`direct_taps`]):
+/// the GEMM's 64-row tiles would be mostly padding (the built-in model's 8-channel trunk ran
+/// at 23 GFLOP/s through them).
+const DIRECT_BELOW_COUT: usize = 32;
+/// Output channels and columns [`direct_taps`] keeps in registers at once.
+const DIRECT_CHANNELS: usize = 8;
+const DIRECT_COLUMNS: usize = 16;
+/// Phase-plane floats a band of the direct path aims at (about L2's size).
+const DIRECT_BAND_FLOATS: usize = 256 << 10;
 
 /// dst's address, shared by tasks that write disjoint blocks of it.
 #[derive(Clone, Copy)]
@@ -415,15 +425,19 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
     // Plane rows a band of r output rows reads: r, the taps' reach below it, and one extra
     // row that keeps every tap's shifted view of r * wq columns inside its plane.
     let reach = (kh - 1) / s;
+    // The direct path reads each plane value once per strip: its bands stay cache-sized.
+    let direct = cout < DIRECT_BELOW_COUT;
+    let band_floats = if direct { band_floats.min(DIRECT_BAND_FLOATS) } else { band_floats };
     let band_rows = (band_floats / (s * s * cin * wq).max(1)).saturating_sub(reach + 1).clamp(1, hout.max(1));
     let hq = band_rows + reach + 1;
     let plane = hq * wq;
-    let gather = cin < GATHER_BELOW_CIN;
+    let gather = cin < GATHER_BELOW_CIN && !direct;
     // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a
     // copy (the gathered path reads the weights as stored).
     let taps = kh * kw;
-    let mut weights = vec![0f32; if gather { 0 } else { raw_weights.len() }];
-    if !gather {
+    let mut weights = vec![0f32; if gather || direct { 0 } else { raw_weights.len() }];
+    let packed_direct = if direct { pack_direct(raw_weights, cout, cin * taps) } else { Vec::new() };
+    if !gather && !direct {
         for (i, v) in raw_weights.iter().enumerate() {
             let (oc, t) = (i / taps, i % taps);
             weights[t * cout * cin + oc] = *v;
@@ -449,7 +463,7 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
             // the GEMM's 64-row tiles), so every thread has work; each split reads the same
             // block of planes. The gathered path keeps whole blocks (its im2col is per task).
             let col_blocks = wide.div_ceil(block);
-            let m_rows = if gather || col_blocks >= TASKS_PER_THREAD * threads {
+            let m_rows = if gather || direct || col_blocks >= TASKS_PER_THREAD * threads {
                 cout
             } else {
                 cout.div_ceil((TASKS_PER_THREAD * threads).div_ceil(col_blocks)).next_multiple_of(64).min(cout)
@@ -478,7 +492,10 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
                         gemm::gemm(rows_m, cols, k, dst.as_mut_ptr(), 1, cols as isize, true, lhs, 1, k as isize, rhs, 1, rhs_rs as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
                     }
                 };
-                if gather {
+                if direct {
+                    let offsets: Vec<usize> = (0..cin).flat_map(|c| (0..taps).map(move |t| tap_offset(t / kw, t % kw) + c * plane)).collect();
+                    fastmath::vectorized(#[inline(always)] || direct_taps(dst, cols, &packed_direct, planes, &offsets));
+                } else if gather {
                     // Few input channels: one GEMM with K = cin x taps over this block's gathered
                     // columns, instead of taps GEMMs with a tiny K each.
                     for c in 0..cin {
@@ -527,6 +544,59 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
         }
     }
     out
+}
+
+/// Weights (cout, k) regrouped for [`direct_taps`]: per block of DIRECT_CHANNELS output
+/// channels, k rows of DIRECT_CHANNELS values (zero past cout).
+fn pack_direct(weights: &[f32], cout: usize, k: usize) -> Vec<f32> {
+    let blocks = cout.div_ceil(DIRECT_CHANNELS);
+    let mut packed = vec![0f32; blocks * k * DIRECT_CHANNELS];
+    for o in 0..cout {
+        let (blk, lane) = (o / DIRECT_CHANNELS, o % DIRECT_CHANNELS);
+        for (i, &v) in weights[o * k..(o + 1) * k].iter().enumerate() {
+            packed[(blk * k + i) * DIRECT_CHANNELS + lane] = v;
+        }
+    }
+    packed
+}
+
+/// dst (rows x cols, row-major, rows = the output channels of `packed`) += the sum over i of
+/// weight i times the cols values of `planes` from `offsets[i]` (one per input channel and
+/// tap): a strip of DIRECT_COLUMNS columns for DIRECT_CHANNELS output channels at a time
+/// in registers, each plane value loaded once per strip and used by all of them.
+#[inline(always)]
+fn direct_taps(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f32], offsets: &[usize]) {
+    const C: usize = DIRECT_CHANNELS;
+    const W: usize = DIRECT_COLUMNS;
+    let rows = dst.len() / cols.max(1);
+    let k = offsets.len();
+    for (blk, wb) in packed.chunks_exact(k * C).enumerate() {
+        let o0 = blk * C;
+        let live = C.min(rows - o0);
+        for j0 in (0..cols).step_by(W) {
+            let width = W.min(cols - j0);
+            let mut acc = [[0f32; W]; C];
+            for (&off, wv) in offsets.iter().zip(wb.chunks_exact(C)) {
+                let mut v = [0f32; W];
+                if width == W {
+                    v.copy_from_slice(&planes[off + j0..off + j0 + W]);
+                } else {
+                    v[..width].copy_from_slice(&planes[off + j0..off + j0 + width]);
+                }
+                for (a, &w) in acc.iter_mut().zip(wv) {
+                    for (a, &x) in a.iter_mut().zip(&v) {
+                        *a += w * x;
+                    }
+                }
+            }
+            for (o, a) in acc.iter().enumerate().take(live) {
+                let row = &mut dst[(o0 + o) * cols + j0..(o0 + o) * cols + j0 + width];
+                for (d, &a) in row.iter_mut().zip(a) {
+                    *d += a;
+                }
+            }
+        }
+    }
 }
 
 /// A 1x1 convolution is one GEMM per image straight from the input into the
@@ -896,7 +966,19 @@ pub(crate) mod tests {
         let mut seed = 1;
         // Several column blocks, on the gathered (few channels) and the per-tap path; small
         // maps with many output channels (split into 64-row parts and a remainder).
-        let blocks = [(1, 4, 8, 70, 90, 3, 3, 1, 1), (2, 32, 16, 60, 80, 3, 3, 1, 2), (1, 32, 200, 9, 11, 3, 3, 1, 1), (2, 24, 130, 6, 7, 3, 3, 1, 2)];
+        // Below 32 output channels the direct path (odd channel counts leave a partial block
+        // of 8, odd widths a partial strip of 16); 32 and more keep the gathered GEMM (few
+        // input channels) and the per-tap GEMMs.
+        let blocks = [
+            (1, 4, 8, 70, 90, 3, 3, 1, 1),
+            (2, 32, 16, 60, 80, 3, 3, 1, 2),
+            (1, 32, 200, 9, 11, 3, 3, 1, 1),
+            (2, 24, 130, 6, 7, 3, 3, 1, 2),
+            (1, 12, 21, 15, 37, 3, 3, 1, 1),
+            (1, 3, 40, 17, 23, 7, 7, 3, 2),
+            (1, 8, 33, 13, 6, 3, 3, 1, 2),
+            (1, 20, 32, 19, 21, 3, 3, 1, 2),
+        ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&blocks) {
             seed += 1;
             let x = Tensor::from_vec(values(n * cin * h * w, seed), (n, cin, h, w), &dev).unwrap();
@@ -976,9 +1058,12 @@ pub(crate) mod tests {
             (2, 3, 5, 31, 9, 7, 7, 3, 2),
             (1, 16, 4, 26, 7, 1, 5, 2, 1),
             (1, 16, 4, 26, 7, 5, 1, 2, 1),
-            // Per-tap GEMMs (16+ channels) at stride 2, 3x3 and 1x1 (the encoders' downsampling).
+            // Per-tap GEMMs (16+ channels) at stride 2, 3x3 and 1x1 (the encoders' downsampling),
+            // on the direct path (fewer than 32 outputs) and the GEMMs.
             (1, 20, 8, 31, 13, 3, 3, 1, 2),
             (2, 16, 8, 30, 13, 1, 1, 0, 2),
+            (1, 20, 40, 31, 13, 3, 3, 1, 2),
+            (1, 5, 36, 29, 11, 3, 3, 1, 1),
         ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&tall) {
             seed += 1;
