@@ -344,6 +344,10 @@ const GATHER_BELOW_CIN: usize = 16;
 /// the GEMM's 64-row tiles would be mostly padding (the built-in model's 8-channel trunk ran
 /// at 23 GFLOP/s through them).
 const DIRECT_BELOW_COUT: usize = 32;
+/// Largest input channels x taps the direct path takes: past it the GEMMs' reuse wins
+/// (stereoflow-s's heads, 256 channels into 1-2, ran 1.3x slower direct), and its
+/// cache-sized bands would be a row or two, their planes refilled for each.
+const DIRECT_MAX_INPUTS: usize = 512;
 /// Output channels and columns [`direct_taps`] keeps in registers at once.
 const DIRECT_CHANNELS: usize = 8;
 const DIRECT_COLUMNS: usize = 16;
@@ -426,7 +430,7 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
     // row that keeps every tap's shifted view of r * wq columns inside its plane.
     let reach = (kh - 1) / s;
     // The direct path reads each plane value once per strip: its bands stay cache-sized.
-    let direct = cout < DIRECT_BELOW_COUT;
+    let direct = cout < DIRECT_BELOW_COUT && cin * kh * kw <= DIRECT_MAX_INPUTS;
     let band_floats = if direct { band_floats.min(DIRECT_BAND_FLOATS) } else { band_floats };
     let band_rows = (band_floats / (s * s * cin * wq).max(1)).saturating_sub(reach + 1).clamp(1, hout.max(1));
     let hq = band_rows + reach + 1;
