@@ -41,7 +41,6 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
-use super::fastmath;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// How the CPU kernels' matrix products round their inputs.
@@ -498,7 +497,7 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
                 };
                 if direct {
                     let offsets: Vec<usize> = (0..cin).flat_map(|c| (0..taps).map(move |t| tap_offset(t / kw, t % kw) + c * plane)).collect();
-                    fastmath::vectorized(#[inline(always)] || direct_taps(dst, cols, &packed_direct, planes, &offsets));
+                    direct_taps(dst, cols, &packed_direct, planes, &offsets);
                 } else if gather {
                     // Few input channels: one GEMM with K = cin x taps over this block's gathered
                     // columns, instead of taps GEMMs with a tiny K each.
@@ -568,8 +567,60 @@ fn pack_direct(weights: &[f32], cout: usize, k: usize) -> Vec<f32> {
 /// weight i times the cols values of `planes` from `offsets[i]` (one per input channel and
 /// tap): a strip of DIRECT_COLUMNS columns for DIRECT_CHANNELS output channels at a time
 /// in registers, each plane value loaded once per strip and used by all of them.
-#[inline(always)]
 fn direct_taps(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f32], offsets: &[usize]) {
+    let k = offsets.len();
+    let rows = dst.len() / cols.max(1);
+    // What the unchecked loads and stores of the AVX-512 loop rely on.
+    let fits = cols > 0
+        && dst.len() == rows * cols
+        && packed.len() == rows.div_ceil(DIRECT_CHANNELS) * k * DIRECT_CHANNELS
+        && offsets.iter().all(|&o| o + cols <= planes.len());
+    #[cfg(target_arch = "x86_64")]
+    if fits && std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F is present, and `fits` bounds every access (see direct_taps_avx512).
+        return unsafe { direct_taps_avx512(dst, cols, packed, planes, offsets) };
+    }
+    let _ = fits;
+    direct_taps_portable(dst, cols, packed, planes, offsets)
+}
+
+/// [`direct_taps`] in AVX-512 registers: 8 accumulators of 16 columns, one FMA per output
+/// channel and plane vector, masked loads and stores for a partial last strip. (The
+/// portable loop vectorized this way only as long as inlining allowed it.)
+/// Safety: the CPU has AVX-512F; dst is rows x cols, packed holds rows.div_ceil(8) blocks
+/// of offsets.len() x 8 weights, and offsets[i] + cols <= planes.len() for every i.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn direct_taps_avx512(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f32], offsets: &[usize]) {
+    use std::arch::x86_64::*;
+    const C: usize = DIRECT_CHANNELS;
+    const W: usize = DIRECT_COLUMNS;
+    let rows = dst.len() / cols;
+    let k = offsets.len();
+    let (pp, dp) = (planes.as_ptr(), dst.as_mut_ptr());
+    for blk in 0..rows.div_ceil(C) {
+        let wb = packed.as_ptr().add(blk * k * C);
+        let live = C.min(rows - blk * C);
+        for j0 in (0..cols).step_by(W) {
+            let width = W.min(cols - j0);
+            let mask: __mmask16 = if width == W { !0 } else { (1u16 << width) - 1 };
+            let mut acc = [_mm512_setzero_ps(); C];
+            for (i, &off) in offsets.iter().enumerate() {
+                let v = _mm512_maskz_loadu_ps(mask, pp.add(off + j0));
+                let w = wb.add(i * C);
+                for (c, a) in acc.iter_mut().enumerate() {
+                    *a = _mm512_fmadd_ps(_mm512_set1_ps(*w.add(c)), v, *a);
+                }
+            }
+            for (c, a) in acc.iter().enumerate().take(live) {
+                let d = dp.add((blk * C + c) * cols + j0);
+                _mm512_mask_storeu_ps(d, mask, _mm512_add_ps(_mm512_maskz_loadu_ps(mask, d), *a));
+            }
+        }
+    }
+}
+
+fn direct_taps_portable(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f32], offsets: &[usize]) {
     const C: usize = DIRECT_CHANNELS;
     const W: usize = DIRECT_COLUMNS;
     let rows = dst.len() / cols.max(1);
@@ -1006,6 +1057,31 @@ pub(crate) mod tests {
             let want_nb = x.conv2d(&wt, p, s, 1, 1).unwrap();
             let diff = max_diff(&no_bias, &want_nb);
             assert!(diff <= 1e-4, "no-bias case: {diff}");
+        }
+    }
+
+    /// The direct path's portable loop against its AVX-512 one (the conv tests above run
+    /// whichever this CPU takes): partial channel blocks and strips, offsets into a plane.
+    #[test]
+    fn direct_taps_paths_agree() {
+        for (i, &(rows, cols, k)) in [(8, 64, 9), (5, 37, 27), (21, 15, 4), (3, 1, 2)].iter().enumerate() {
+            let seed = 700 + 5 * i as u64;
+            let planes = values(cols * 3 + k * 7 + 40, seed);
+            let offsets: Vec<usize> = (0..k).map(|t| (t * 7) % 40 + t).collect();
+            let weights = values(rows * k, seed + 1);
+            let packed = pack_direct(&weights, rows, k);
+            let start = values(rows * cols, seed + 2);
+            let (mut fast, mut portable) = (start.clone(), start.clone());
+            direct_taps(&mut fast, cols, &packed, &planes, &offsets);
+            direct_taps_portable(&mut portable, cols, &packed, &planes, &offsets);
+            for (r, (f, p)) in fast.chunks(cols).zip(portable.chunks(cols)).enumerate() {
+                for (j, (a, b)) in f.iter().zip(p).enumerate() {
+                    // Plain definition: start + sum over taps of weight times plane value.
+                    let want: f64 = start[r * cols + j] as f64 + (0..k).map(|t| weights[r * k + t] as f64 * planes[offsets[t] + j] as f64).sum::<f64>();
+                    assert!((*a as f64 - want).abs() <= 1e-5 * (1.0 + want.abs()), "case {i} ({r},{j}): {a} vs {want}");
+                    assert!((*b as f64 - want).abs() <= 1e-5 * (1.0 + want.abs()), "portable case {i} ({r},{j}): {b} vs {want}");
+                }
+            }
         }
     }
 
