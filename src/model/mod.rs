@@ -73,8 +73,30 @@ pub struct Features {
     pub pads: [usize; 4],
     pub depth: Option<DepthFeatures>,
     pub context: ContextFeatures,
-    pub fmap_l: Tensor,
-    pub fmap_r: Tensor,
+    /// fnet's maps (left, right); None once stage 2's lookup holds what it needs of them.
+    pub fmaps: Option<(Tensor, Tensor)>,
+}
+
+impl Features {
+    fn fmaps(&self) -> Result<(&Tensor, &Tensor)> {
+        let (l, r) = self.fmaps.as_ref().ok_or_else(|| candle_core::Error::Msg("fnet's features already released".into()))?;
+        Ok((l, r))
+    }
+
+    /// Frees what only stage 1's prior reads: the depth features and cnet's level features
+    /// (stage 1's guidance).
+    fn release_stage1_inputs(&mut self) {
+        self.depth = None;
+        self.context.feat.clear();
+    }
+
+    /// Frees what stage 2's shared parts were made from: fnet's maps (its lookup keeps the
+    /// correlation or its own copies) and the GRU context (now in the gate terms). At large
+    /// sizes these are the biggest maps held through stage 2 and its StereoDiT.
+    fn release_stage2_inputs(&mut self) {
+        self.fmaps = None;
+        self.context.inp.clear();
+    }
 }
 
 /// The config with its stage-1 disparity range replaced. The volume's weights do not depend
@@ -196,7 +218,7 @@ impl StereoFlow {
         let (fmap_l, fmap_r) = self.fnet.forward(&nl, &nr, depth.as_ref().map(|d| &d.path1))?;
         taps.put("fnet.fmap_l", &fmap_l);
         taps.put("fnet.fmap_r", &fmap_r);
-        Ok(Features { left: lp, right: rp, pads, depth, context, fmap_l, fmap_r })
+        Ok(Features { left: lp, right: rp, pads, depth, context, fmaps: Some((fmap_l, fmap_r)) })
     }
 
     /// Stage 1 up to its sampler: the correlation lookup and the convex-upsampled prior
@@ -204,7 +226,8 @@ impl StereoFlow {
     pub fn stage1_prior(&self, f: &Features, opts: RunOptions, taps: &mut Taps) -> Result<(Lookup, Tensor)> {
         let s1 = self.cfg.stage1_settings();
         let guide = guidance_maps(&self.cfg, f.depth.as_ref(), &f.context)?;
-        let out = self.stage1.forward(&f.fmap_l, &f.fmap_r, &guide)?;
+        let (fmap_l, fmap_r) = f.fmaps()?;
+        let out = self.stage1.forward(fmap_l, fmap_r, &guide)?;
         taps.put("stage1.match_l", &out.match_l);
         taps.put("stage1.match_r", &out.match_r);
         taps.put("stage1.volume", &out.volume);
@@ -240,7 +263,8 @@ impl StereoFlow {
         let n = self.cfg.stage2_settings().gru_levels;
         let zqr = self.zqr2.forward(&f.context.inp[..n])?;
         let s2 = self.cfg.stage2_settings();
-        let lookup = Lookup::corr(&f.fmap_l, &f.fmap_r, s2.corr_radius, s2.corr_levels)?;
+        let (fmap_l, fmap_r) = f.fmaps()?;
+        let lookup = Lookup::corr(fmap_l, fmap_r, s2.corr_radius, s2.corr_levels)?;
         Ok(Stage2Shared { zqr, lookup })
     }
 
@@ -281,9 +305,10 @@ impl StereoFlow {
     /// StereoDiT_1/8 and stage 2 (which starts from that sample) run per noise. Returns
     /// the cropped disparities in the order of `noises`; stage times sum over samples.
     pub fn forward_samples(&self, left: &Tensor, right: &Tensor, noises: &[Noise], opts: RunOptions, taps: &mut Taps) -> Result<Vec<Tensor>> {
-        let f = self.features(left, right, taps)?;
+        let mut f = self.features(left, right, taps)?;
         taps.mark("encoders");
         let mut stage1 = Some(self.stage1_prior(&f, opts, taps)?);
+        f.release_stage1_inputs();
         taps.mark("stage1");
         let mut shared2: Option<Stage2Shared> = None;
         let mut outs = Vec::with_capacity(noises.len());
@@ -301,6 +326,7 @@ impl StereoFlow {
             } else {
                 if shared2.is_none() {
                     shared2 = Some(self.stage2_shared(&f)?);
+                    f.release_stage2_inputs();
                 }
                 let shared = shared2.as_ref().ok_or_else(|| candle_core::Error::Msg("stage 2 shared parts missing".into()))?;
                 let opts2 = RunOptions { refine: opts.refine && opts.final_dit, ..opts };
