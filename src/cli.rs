@@ -636,14 +636,27 @@ fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
+    let mut pool = rayon::ThreadPoolBuilder::new().stack_size(WORKER_STACK_BYTES);
     if let Some(n) = cli.threads {
         if n == 0 {
             bail!("--threads must be at least 1");
         }
         // Candle's matmul reads RAYON_NUM_THREADS; the rest uses the global pool.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("cannot start the thread pool")?;
+        pool = pool.num_threads(n);
     }
+    pool.build_global().context("cannot start the thread pool")?;
+    // The command itself runs on a worker of the pool, so each kernel's parallel loop is
+    // split from inside the pool rather than handed over by the main thread, which would
+    // sleep and be woken once per loop (thousands per pair; with one thread the two
+    // threads then traded the CPU and its caches at every op).
+    rayon::scope(|_| dispatch(&cli))
+}
+
+/// A pool worker's stack: the main thread's usual 8 MiB, as the commands run there.
+const WORKER_STACK_BYTES: usize = 8 << 20;
+
+fn dispatch(cli: &Cli) -> Result<()> {
     match &cli.command {
         Command::Eval(a) => run_eval(a, cli.quiet),
         Command::Infer(a) => run_infer(a, cli.quiet),
