@@ -645,7 +645,12 @@ pub fn run(cli: Cli) -> Result<()> {
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
         pool = pool.num_threads(n);
     }
-    pool.build_global().context("cannot start the thread pool")?;
+    // Without --threads an already started pool (a second run in one process) is kept.
+    if let Err(e) = pool.build_global() {
+        if cli.threads.is_some() {
+            return Err(e).context("cannot start the thread pool");
+        }
+    }
     // The command itself runs on a worker of the pool, so each kernel's parallel loop is
     // split from inside the pool rather than handed over by the main thread, which would
     // sleep and be woken once per loop (thousands per pair; with one thread the two

@@ -351,6 +351,10 @@ pub struct PackedB {
 impl PackedB {
     pub fn new(wt: &[f32], inner: usize, out: usize) -> Self {
         use rayon::prelude::*;
+        if inner == 0 || out == 0 {
+            // Nothing to multiply (linear_bf16 returns the bias alone).
+            return Self { data: Vec::new(), inner, out };
+        }
         let (k_pad, out_pad) = (round_up(inner, k_chunk(inner)), round_up(out, 32));
         let ldb = 2 * out_pad;
         let mut data = vec![0u16; k_pad / 2 * ldb];

@@ -450,7 +450,7 @@ pub fn pixel_embed(xu: &Tensor, cost: &Tensor, table: &Tensor, patch: usize) -> 
     let (b, two, h, w) = xu.dims4()?;
     let (bc, hx, hs, ws) = cost.dims4()?;
     let f = if hs == 0 { 0 } else { h / hs };
-    if two != 2 || bc != b || patch == 0 || h % patch != 0 || w % patch != 0 || f == 0 || hs * f != h || ws * f != w || table.dims2()? != (2 + patch * patch, hx) {
+    if two != 2 || bc != b || hx == 0 || patch == 0 || h % patch != 0 || w % patch != 0 || f == 0 || hs * f != h || ws * f != w || table.dims2()? != (2 + patch * patch, hx) {
         candle_core::bail!("pixel_embed: inputs {:?} {:?} {:?} do not fit patch {patch}", xu.dims(), cost.dims(), table.dims());
     }
     if !fused_cpu(xu) || !fused_cpu(cost) || !fused_cpu(table) {

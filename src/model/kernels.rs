@@ -41,6 +41,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use super::fastmath;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// How the CPU kernels' matrix products round their inputs.
@@ -118,6 +119,9 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>, packed: &PackedWei
             packed.get_or_init(|| std::sync::Arc::new(super::amx::PackedB::new(&values, inner, out))).clone()
         }
     };
+    if weights.shape() != wt.dims2()? {
+        candle_core::bail!("linear: packed weights {:?} are not those of {:?} (one PackedWeights per weight tensor)", weights.shape(), wt.dims());
+    }
     let bias = bias_or_zeros(bias, wt.dim(1)?, wt)?;
     x.contiguous()?.apply_op2_no_bwd(&bias, &AmxLinear { weights })
 }
@@ -344,7 +348,7 @@ const GATHER_BELOW_CIN: usize = 16;
 /// at 23 GFLOP/s through them).
 const DIRECT_BELOW_COUT: usize = 32;
 /// Largest input channels x taps the direct path takes: past it the GEMMs' reuse wins
-/// (stereoflow-s's heads, 256 channels into 1-2, ran 1.3x slower direct), and its
+/// (stereoflow-s's heads, 256 channels into 1-2, ran 1.5x slower direct), and its
 /// cache-sized bands would be a row or two, their planes refilled for each.
 const DIRECT_MAX_INPUTS: usize = 512;
 /// Output channels and columns [`direct_taps`] keeps in registers at once.
@@ -414,7 +418,8 @@ impl CustomOp3 for TapGemmConv {
 /// at a time, so the planes (a padded copy of the input) never hold the whole image.
 const BAND_FLOATS: usize = 4 << 20;
 
-/// conv2d in f32 by tap GEMMs (the module's notes), a band of output rows at a time:
+/// conv2d in f32 by tap GEMMs (the module's notes), or by direct accumulation for few
+/// output channels ([`direct_taps`]), a band of output rows at a time:
 /// each band's phase planes are filled from the input (with the rows its taps reach
 /// beyond it), and each column block of the band accumulates its taps in a buffer of
 /// its own, then writes its valid columns (bias added, ReLU when `relu`) to the output.
@@ -436,7 +441,7 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
     let plane = hq * wq;
     let gather = cin < GATHER_BELOW_CIN && !direct;
     // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a
-    // copy (the gathered path reads the weights as stored).
+    // copy (the gathered path reads the weights as stored, the direct path its own packing).
     let taps = kh * kw;
     let mut weights = vec![0f32; if gather || direct { 0 } else { raw_weights.len() }];
     let packed_direct = if direct { pack_direct(raw_weights, cout, cin * taps) } else { Vec::new() };
@@ -464,7 +469,8 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
             let block = (BLOCK_FLOATS / k_rows.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(threads).max(MIN_COLUMN_BLOCK)).min(wide);
             // Small maps have few column blocks: output channels are split too (in multiples of
             // the GEMM's 64-row tiles), so every thread has work; each split reads the same
-            // block of planes. The gathered path keeps whole blocks (its im2col is per task).
+            // block of planes. The gathered and direct paths keep whole blocks (the im2col is
+            // per task; the direct loop covers every output channel itself).
             let col_blocks = wide.div_ceil(block);
             let m_rows = if gather || direct || col_blocks >= TASKS_PER_THREAD * threads {
                 cout
@@ -572,6 +578,7 @@ fn direct_taps(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f32], off
     let rows = dst.len() / cols.max(1);
     // What the unchecked loads and stores of the AVX-512 loop rely on.
     let fits = cols > 0
+        && k > 0
         && dst.len() == rows * cols
         && packed.len() == rows.div_ceil(DIRECT_CHANNELS) * k * DIRECT_CHANNELS
         && offsets.iter().all(|&o| o + cols <= planes.len());
@@ -580,8 +587,11 @@ fn direct_taps(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f32], off
         // SAFETY: AVX-512F is present, and `fits` bounds every access (see direct_taps_avx512).
         return unsafe { direct_taps_avx512(dst, cols, packed, planes, offsets) };
     }
-    let _ = fits;
-    direct_taps_portable(dst, cols, packed, planes, offsets)
+    if k == 0 || cols == 0 {
+        return; // no taps: dst keeps its bias
+    }
+    // Elsewhere (AVX2 or older) the portable loop, compiled for the widest vectors there.
+    fastmath::vectorized(#[inline(always)] || direct_taps_portable(dst, cols, packed, planes, offsets))
 }
 
 /// [`direct_taps`] in AVX-512 registers: 8 accumulators of 16 columns, one FMA per output
@@ -1033,6 +1043,8 @@ pub(crate) mod tests {
             (1, 3, 40, 17, 23, 7, 7, 3, 2),
             (1, 8, 33, 13, 6, 3, 3, 1, 2),
             (1, 20, 32, 19, 21, 3, 3, 1, 2),
+            // Few outputs from many inputs x taps: past DIRECT_MAX_INPUTS, the GEMMs again.
+            (1, 64, 2, 9, 11, 3, 3, 1, 1),
         ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&blocks) {
             seed += 1;
