@@ -246,13 +246,22 @@ impl Engine {
     /// Estimated peak memory in bytes of a pair of `size` (width, height): see `memory`.
     pub fn memory_estimate(&self, size: (usize, usize)) -> u64 {
         let padded = self.model.padded_size(size.1, size.0);
-        crate::memory::estimate(self.model.config(), self.weight_bytes, padded)
+        crate::memory::estimate(self.model.config(), self.held_weight_bytes(), padded)
     }
 
     /// The terms of [`Engine::memory_estimate`] before its coefficients (for refitting them).
     pub fn memory_terms(&self, size: (usize, usize)) -> crate::memory::Terms {
         let padded = self.model.padded_size(size.1, size.0);
-        crate::memory::terms(self.model.config(), self.weight_bytes, padded)
+        crate::memory::terms(self.model.config(), self.held_weight_bytes(), padded)
+    }
+
+    /// The weights as held: f32, plus in bf16 mode the linear layers' AMX packs (bf16, so
+    /// at most half the f32 bytes).
+    fn held_weight_bytes(&self) -> u64 {
+        match crate::model::kernels::precision() {
+            crate::model::kernels::Precision::Bf16 => self.weight_bytes + self.weight_bytes / 2,
+            crate::model::kernels::Precision::F32 => self.weight_bytes,
+        }
     }
 
     /// Runs one pair; `times` accumulates the stage times.
