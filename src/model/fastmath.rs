@@ -72,49 +72,28 @@ pub fn gelu_erf(x: f32) -> f32 {
 }
 
 /// Defines `$name(dst, inputs..., f)`: dst[i] = f(inputs[i]...), the loop compiled for
-/// AVX-512 or AVX2+FMA when this CPU has them (picked at run time; the binary
-/// itself targets baseline x86-64), so the inlined fastmath vectorizes 16 or
-/// 8 wide.
+/// AVX-512 or AVX2+FMA when this CPU has them ([`vectorized`]; the binary itself targets
+/// baseline x86-64), so the inlined fastmath vectorizes 16 or 8 wide.
 macro_rules! multiversioned_map {
     ($name:ident, $($input:ident),+) => {
         #[allow(clippy::too_many_arguments)]
         pub fn $name(dst: &mut [f32], $($input: &[f32],)+ f: impl Fn($(multiversioned_map!(@f32 $input)),+) -> f32 + Copy) {
-            #[inline(always)]
-            fn body(dst: &mut [f32], $($input: &[f32],)+ f: impl Fn($(multiversioned_map!(@f32 $input)),+) -> f32) {
+            vectorized(#[inline(always)] || {
                 let n = dst.len();
                 $(let $input = &$input[..n];)+
                 for i in 0..n {
                     dst[i] = f($($input[i]),+);
                 }
-            }
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                unsafe fn wide(dst: &mut [f32], $($input: &[f32],)+ f: impl Fn($(multiversioned_map!(@f32 $input)),+) -> f32) {
-                    body(dst, $($input,)+ f)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2(dst: &mut [f32], $($input: &[f32],)+ f: impl Fn($(multiversioned_map!(@f32 $input)),+) -> f32) {
-                    body(dst, $($input,)+ f)
-                }
-                if std::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F (checked just now).
-                    return unsafe { wide(dst, $($input,)+ f) };
-                }
-                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU has AVX2 and FMA (checked just now).
-                    return unsafe { avx2(dst, $($input,)+ f) };
-                }
-            }
-            body(dst, $($input,)+ f)
+            })
         }
     };
     (@f32 $input:ident) => { f32 };
 }
 
-/// Runs f in a frame compiled for AVX-512 (or AVX2+FMA) when this CPU has it, like the maps
-/// above: the loops that f's body inlines (a kernel's per-task work) vectorize at that width
-/// instead of the baseline's SSE2.
+/// Runs f in a frame compiled for AVX-512 (or AVX2+FMA) when this CPU has it: the loops
+/// that f's body inlines (the maps below, a kernel's per-task work) vectorize at that width
+/// instead of the baseline's SSE2. f must be an `#[inline(always)]` closure: a closure
+/// LLVM leaves out of line stays baseline code.
 #[inline(always)]
 pub fn vectorized<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
