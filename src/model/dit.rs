@@ -101,6 +101,8 @@ impl DitBlock {
 
 /// Most bytes one per-pixel temporary of the pixel decoder may hold (see StereoDit::forward).
 const DECODER_BLOCK_BYTES: usize = 8 << 20;
+/// Patch tokens a chunk of the pixel decoder aims at (whole rows of patches, at least one).
+const DECODER_CHUNK_TOKENS: usize = 256;
 
 /// x + silu(rms(x) @ W1) @ W2 with (W1 | W2) generated from the patch token.
 struct NerfBlock {
@@ -167,6 +169,11 @@ impl PixelEmbed {
             table: Tensor::cat(&[column(0)?, column(1 + cc)?, pos_bias], 0)?,
             w_cost: weight.narrow(1, 1, cc)?.contiguous()?.reshape((hx, cc, 1, 1))?,
         })
+    }
+
+    /// Channels of the embedding (hx).
+    fn width(&self) -> Result<usize> {
+        self.table.dim(1)
     }
 
     /// xs, unc (B, 1, H, W); cost (B, Cc, H/s, W/s). Returns (B*L, P*P, hx), pixels grouped per
@@ -283,25 +290,36 @@ impl StereoDit {
         let z = modulate(&self.ln.forward(&tok)?, &m[0], &m[1])?; // (B, L, h)
         taps.put(&format!("{prefix}z"), &z);
 
-        // Pixel decoder over each patch's pixels: (B*L, P*P, hx), a block of patches at a time.
-        // Patches are independent here, and a block's per-pixel temporaries (hx * ratio channels
-        // at full resolution: 67 MB each for stereoflow-s at 512x256 in one piece) stay a few MB,
-        // reused by the allocator instead of fresh pages, with memory that no longer scales with
-        // the image.
-        let y = self.dec_embed.forward(&xs, cost, unc, p)?;
+        // Pixel decoder over each patch's pixels, a chunk of patch rows at a time: the chunk's
+        // pixel embedding (B*L, P*P, hx) and its tokens' generated weights (2 hx^2 ratio floats
+        // per token and block) are made per chunk, so neither is held for the whole image
+        // (stereoflow-s's StereoDiT_1/4 held 0.6 GB of generated weights at 1482x1000).
+        // Inside a chunk, blocks of patches keep the per-pixel temporaries (hx * ratio
+        // channels) a few MB, reused by the allocator instead of fresh pages.
         let zf = z.reshape((b * l, self.hidden))?;
-        let widest = self.dec_blocks.iter().map(|blk| blk.hx * blk.ratio).max().unwrap_or(1).max(y.dim(2)?);
+        let cost_rows = cost.dim(2)?;
+        let f = if cost_rows == 0 { 0 } else { h / cost_rows };
+        // Chunks split the cost map too: each patch row must span whole cost rows.
+        let chunk_rows = if f > 0 && p % f == 0 { (DECODER_CHUNK_TOKENS / gw.max(1)).clamp(1, gh.max(1)) } else { gh.max(1) };
+        let widest = self.dec_blocks.iter().map(|blk| blk.hx * blk.ratio).max().unwrap_or(1).max(self.dec_embed.width()?);
         let per_block = (DECODER_BLOCK_BYTES / (p * p * widest * 4).max(1)).max(1);
-        // Each block's generated weights for every patch at once: one GEMM over the tokens.
-        let params = self.dec_blocks.iter().map(|blk| blk.params(&zf)).collect::<Result<Vec<_>>>()?;
-        let mut parts = Vec::with_capacity((b * l).div_ceil(per_block));
-        for start in (0..b * l).step_by(per_block) {
-            let n = per_block.min(b * l - start);
-            let mut yb = y.narrow(0, start, n)?;
-            for (blk, p) in self.dec_blocks.iter().zip(&params) {
-                yb = blk.forward(&yb, &p.narrow(0, start, n)?)?;
+        let mut parts = Vec::new();
+        for bi in 0..b {
+            for gy in (0..gh).step_by(chunk_rows) {
+                let rows = chunk_rows.min(gh - gy);
+                let band = |t: &Tensor, unit: usize| t.narrow(0, bi, 1)?.narrow(2, gy * unit, rows * unit);
+                let y = self.dec_embed.forward(&band(&xs, p)?, &band(cost, p / f.max(1))?, &band(unc, p)?, p)?;
+                let tokens = zf.narrow(0, bi * l + gy * gw, rows * gw)?;
+                let params = self.dec_blocks.iter().map(|blk| blk.params(&tokens)).collect::<Result<Vec<_>>>()?;
+                for start in (0..rows * gw).step_by(per_block) {
+                    let n = per_block.min(rows * gw - start);
+                    let mut yb = y.narrow(0, start, n)?;
+                    for (blk, p) in self.dec_blocks.iter().zip(&params) {
+                        yb = blk.forward(&yb, &p.narrow(0, start, n)?)?;
+                    }
+                    parts.push(self.dec_head.forward(&self.dec_norm.forward(&yb)?)?);
+                }
             }
-            parts.push(self.dec_head.forward(&self.dec_norm.forward(&yb)?)?);
         }
         let v = (Tensor::cat(&parts, 0)? * self.s_d)?; // (B*L, P*P, 1)
         v.reshape((b, gh, gw, p, p))?.permute((0, 1, 3, 2, 4))?.contiguous()?.reshape((b, 1, h, w))
