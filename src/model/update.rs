@@ -50,12 +50,20 @@ impl ConvGru {
         Ok(Self { convzr: Conv2d::stacked(&[convz, convr])?, convq: Conv2d::load(w, &format!("{p}.convq"), 1, 1)? })
     }
 
-    fn forward(&self, h: &Tensor, c: &Zqr, inputs: &[Tensor]) -> Result<Tensor> {
-        let x = Tensor::cat(inputs, 1)?;
-        let hx = Tensor::cat(&[h, &x], 1)?;
+    /// Takes the inputs by value: each map is dropped as soon as its last reader is done
+    /// (at the finest level each is a 128-384-channel map; holding them all to the end
+    /// was a third of stage 2's peak).
+    fn forward(&self, h: &Tensor, c: &Zqr, inputs: Vec<Tensor>) -> Result<Tensor> {
+        let mut parts = Vec::with_capacity(inputs.len() + 1);
+        parts.push(h.clone());
+        parts.extend(inputs);
+        let hx = Tensor::cat(&parts, 1)?;
+        drop(parts);
         let zr = self.convzr.forward(&hx)?;
         let gates = gru_gates(&zr, &c.zrq, &hx)?; // [r*h | x | z | h]
-        let q = self.convq.forward(&gates.narrow(1, 0, hx.dim(1)?)?)?;
+        let width = hx.dim(1)?;
+        drop((zr, hx));
+        let q = self.convq.forward(&gates.narrow(1, 0, width)?)?;
         gru_update(&q, &c.zrq, &gates)
     }
 }
@@ -117,7 +125,7 @@ impl UpdateBlock {
         let n = self.grus.len();
         let size = |t: &Tensor| -> Result<(usize, usize)> { Ok((t.dim(2)?, t.dim(3)?)) };
         if n > 2 {
-            net[2] = self.grus[2].forward(&net[2], &zqr[2], &[pool2x(&net[1])?])?;
+            net[2] = self.grus[2].forward(&net[2], &zqr[2], vec![pool2x(&net[1])?])?;
         }
         if n > 1 {
             let mut inputs = vec![pool2x(&net[0])?];
@@ -125,14 +133,14 @@ impl UpdateBlock {
                 let (h, w) = size(&net[1])?;
                 inputs.push(resize_bilinear(&net[2], h, w)?);
             }
-            net[1] = self.grus[1].forward(&net[1], &zqr[1], &inputs)?;
+            net[1] = self.grus[1].forward(&net[1], &zqr[1], inputs)?;
         }
         let mut inputs = vec![self.encoder.forward(disp, corr)?];
         if n > 1 {
             let (h, w) = size(&net[0])?;
             inputs.push(resize_bilinear(&net[1], h, w)?);
         }
-        net[0] = self.grus[0].forward(&net[0], &zqr[0], &inputs)?;
+        net[0] = self.grus[0].forward(&net[0], &zqr[0], inputs)?;
         self.head2.forward(&self.head1.forward_relu(&net[0])?)
     }
 
