@@ -44,6 +44,16 @@ impl NormConv {
             self.conv.forward_relu(x)
         }
     }
+
+    /// forward_relu written over x where the conv keeps its shape: x must be a map no one
+    /// else holds.
+    fn forward_relu_in_place(&self, x: Tensor) -> Result<Tensor> {
+        if self.instance {
+            instance_norm_act_in_place(self.conv.forward_in_place(x, false)?, INSTANCE_EPS, true)
+        } else {
+            self.conv.forward_in_place(x, true)
+        }
+    }
 }
 
 /// relu(x' + relu(n2(c2(relu(n1(c1(x))))))), x' = n(conv1x1 stride s)(x) when the shape changes.
@@ -65,11 +75,10 @@ impl ResidualBlock {
         Ok(Self { conv1, conv2, downsample })
     }
 
-    /// At full resolution these maps are the engine's largest: conv1's output is dropped as
-    /// soon as conv2 has read it, and the sum is written over conv2's output, so a block
-    /// holds at most its input and two maps.
+    /// At full resolution these maps are the engine's largest: conv2 is written over conv1's
+    /// output and the sum over conv2's, so a block holds its input and one map.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv2.forward_relu(&self.conv1.forward_relu(x)?)?;
+        let y = self.conv2.forward_relu_in_place(self.conv1.forward_relu(x)?)?;
         let shortcut = match &self.downsample {
             Some(d) => d.forward(x)?,
             None => x.clone(),

@@ -96,6 +96,47 @@ pub fn conv2d_act(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize,
     x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: w.dims4()?, bf16, relu })
 }
 
+/// conv2d_act written over x itself: for a same-shaped convolution (stride 1, Cout = Cin,
+/// odd square kernel, padding (k - 1) / 2) of an x no one else holds (a convolution's fresh
+/// output), on the CPU in f32; elsewhere (and in bf16 mode) the usual new output. At full
+/// resolution this saves a whole map: a residual block holds its input and one more.
+pub fn conv2d_in_place(x: Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, relu: bool) -> Result<Tensor> {
+    let (cout, cin, kh, kw) = w.dims4()?;
+    let same_shape = cout == cin && kh == kw && kh % 2 == 1 && padding == (kh - 1) / 2 && x.rank() == 4 && x.dim(1)? == cin && x.dim(2)? > 0 && x.dim(3)? > 0;
+    let fast = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 && x.is_contiguous();
+    if !same_shape || !fast || precision() == Precision::Bf16 || (kh, kw) == (1, 1) {
+        return conv2d_act(&x, w, bias, padding, 1, relu);
+    }
+    let bias = bias_or_zeros(bias, cout, w)?;
+    x.inplace_op3(&w.contiguous()?, &bias, &InPlaceConv { padding, weight_shape: (cout, cin, kh, kw), relu })?;
+    Ok(x)
+}
+
+/// [`conv_taps_io`] over its own input ([`conv2d_in_place`]).
+struct InPlaceConv {
+    padding: usize,
+    weight_shape: (usize, usize, usize, usize),
+    relu: bool,
+}
+
+impl candle_core::InplaceOp3 for InPlaceConv {
+    fn name(&self) -> &'static str {
+        "stereoflow-conv2d-in-place"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<()> {
+        let [weights, bias] = f32_inputs("stereoflow-conv2d-in-place", [(s2, l2), (s3, l3)])?;
+        let (n, cin, h, wd) = l1.shape().dims4()?;
+        let (cout, cin_w, kh, kw) = self.weight_shape;
+        if cin_w != cin || cout != cin || weights.len() != cout * cin * kh * kw || bias.len() != cout || kh % 2 == 0 || self.padding != (kh - 1) / 2 || kh != kw {
+            candle_core::bail!("stereoflow-conv2d-in-place: weights {:?} do not keep the shape of {cin} channels", self.weight_shape);
+        }
+        let x = f32_input_mut("stereoflow-conv2d-in-place", s1, l1)?;
+        conv_taps_io(Io::InPlace(x), weights, bias, (n, cin, h, wd), (cout, kh, kw), self.padding, 1, self.relu, BAND_FLOATS);
+        Ok(())
+    }
+}
+
 /// Where a linear layer keeps its weights packed for the bf16 kernel, built on first use.
 pub type PackedWeights = std::sync::OnceLock<std::sync::Arc<super::amx::PackedB>>;
 
@@ -418,15 +459,32 @@ impl CustomOp3 for TapGemmConv {
 /// at a time, so the planes (a padded copy of the input) never hold the whole image.
 const BAND_FLOATS: usize = 4 << 20;
 
+/// Where a convolution reads its input and writes its output.
+enum Io<'a> {
+    /// From `x` into a new buffer.
+    Fresh(&'a [f32]),
+    /// Over the input itself (same shape in and out): each band is computed into one of two
+    /// band buffers and written over its rows only once the next band's planes hold the
+    /// input rows it reads, so nothing image-sized is allocated at all.
+    InPlace(&'a mut [f32]),
+}
+
+/// conv2d in f32 into a new buffer: [`conv_taps_io`] with [`Io::Fresh`].
+#[allow(clippy::too_many_arguments)]
+fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], dims: (usize, usize, usize, usize), kernel: (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
+    conv_taps_io(Io::Fresh(x), raw_weights, bias, dims, kernel, p, s, relu, band_floats)
+}
+
 /// conv2d in f32 by tap GEMMs (the module's notes), or by direct accumulation for few
 /// output channels ([`direct_taps`]), a band of output rows at a time:
 /// each band's phase planes are filled from the input (with the rows its taps reach
 /// beyond it), and each column block of the band accumulates its taps in a buffer of
 /// its own, then writes its valid columns (bias added, ReLU when `relu`) to the output.
-/// Nothing image-sized is held besides the output. Bands hold about `band_floats` floats
-/// of planes (at least one output row).
+/// Nothing image-sized is held besides the output (none at all [`Io::InPlace`], which
+/// needs stride 1, cout == cin and padding (k - 1) / 2). Bands hold about `band_floats`
+/// floats of planes (at least one output row). Returns the new buffer (empty in place).
 #[allow(clippy::too_many_arguments)]
-fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
+fn conv_taps_io(io: Io, raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
     let (hp, wp) = (h + 2 * p, wd + 2 * p);
     let (hout, wout) = ((hp - kh) / s + 1, (wp - kw) / s + 1);
     let wq = wp.div_ceil(s);
@@ -436,7 +494,11 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
     // The direct path reads each plane value once per strip: its bands stay cache-sized.
     let direct = cout < DIRECT_BELOW_COUT && cin * kh * kw <= DIRECT_MAX_INPUTS;
     let band_floats = if direct { band_floats.min(DIRECT_BAND_FLOATS) } else { band_floats };
-    let band_rows = (band_floats / (s * s * cin * wq).max(1)).saturating_sub(reach + 1).clamp(1, hout.max(1));
+    let in_place = matches!(io, Io::InPlace(_));
+    // In place, a band is written once the next band's planes are filled: the bands after
+    // that read from p rows above their first, so a band must be at least p rows.
+    let min_rows = if in_place { p.max(1) } else { 1 };
+    let band_rows = (band_floats / (s * s * cin * wq).max(1)).saturating_sub(reach + 1).max(min_rows).clamp(1, hout.max(1));
     let hq = band_rows + reach + 1;
     let plane = hq * wq;
     let gather = cin < GATHER_BELOW_CIN && !direct;
@@ -451,16 +513,51 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
             weights[t * cout * cin + oc] = *v;
         }
     }
-    let mut out = vec![0f32; n * cout * hout * wout];
-    let out_at = SendPtr(out.as_mut_ptr());
+    let (x_at, mut out, mut band_bufs) = match io {
+        Io::Fresh(x) => {
+            debug_assert_eq!(x.len(), n * cin * h * wd);
+            (x.as_ptr(), vec![0f32; n * cout * hout * wout], Vec::new())
+        }
+        Io::InPlace(x) => {
+            assert!(s == 1 && cout == cin && (hout, wout) == (h, wd) && x.len() == n * cin * h * wd, "conv in place: the output must have the input's shape");
+            (x.as_mut_ptr() as *const f32, Vec::new(), vec![vec![0f32; cout * band_rows * wout]; 2])
+        }
+    };
     let mut planes = vec![0f32; s * s * cin * plane];
     // Rows of input a block reads per GEMM: cin, or all taps' cin x kh x kw when gathered.
     let k_rows = if gather { cin * kh * kw } else { cin };
+    // Writes a finished band buffer (cout x band_rows x wout, `rows` valid) over rows r0.. of
+    // image b (in place only).
+    let flush = |band: &[f32], b: usize, r0: usize, rows: usize| {
+        let at = SendPtr(x_at as *mut f32);
+        band.par_chunks(band_rows * wout).enumerate().for_each(|(o, src)| {
+            // SAFETY: rows r0..r0+rows of channel o of image b lie inside the input buffer; no
+            // band's planes will read them again (see the band loop), and no slice of the
+            // input is alive while this runs.
+            unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), at.get().add(((b * cout + o) * h + r0) * wd), rows * wout) };
+        });
+    };
     for b in 0..n {
-        let xb = &x[b * cin * h * wd..(b + 1) * cin * h * wd];
-        for r0 in (0..hout).step_by(band_rows) {
+        let mut pending: Option<(usize, usize, usize)> = None; // (band buffer, r0, rows) not yet written
+        for (k, r0) in (0..hout).step_by(band_rows).enumerate() {
             let rows = band_rows.min(hout - r0);
-            fill_planes(&mut planes, xb, cin, h, wd, p, s, r0, hq, wq);
+            {
+                // SAFETY: image b of the input, no other reference to it alive. In place, the
+                // rows this band reads (from r0 - p on) are still the input's: the bands
+                // written so far end at r0 - band_rows <= r0 - p.
+                let xb = unsafe { std::slice::from_raw_parts(x_at.add(b * cin * h * wd), cin * h * wd) };
+                fill_planes(&mut planes, xb, cin, h, wd, p, s, r0, hq, wq);
+            }
+            if let Some((i, r, n_rows)) = pending.take() {
+                flush(&band_bufs[i], b, r, n_rows);
+            }
+            // Fresh: the output image, rows r0..; in place: band buffer k % 2, rows 0..
+            let (dst_at, dst_rows, row_off) = if in_place {
+                pending = Some((k % 2, r0, rows));
+                (SendPtr(band_bufs[k % 2].as_mut_ptr()), band_rows, 0)
+            } else {
+                (SendPtr(unsafe { out.as_mut_ptr().add(b * cout * hout * wout) }), hout, r0)
+            };
             let wide = rows * wq;
             // Column blocks in parallel, each running every tap on its block with a
             // single-threaded GEMM: the block's input stays in cache across the taps, and the
@@ -533,10 +630,11 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
                         let run_end = (c0 + cols).min(row * wq + wq);
                         if col < wout {
                             let len = (row * wq + wout).min(run_end) - q;
-                            let at = ((b * cout + o) * hout + r0 + row) * wout + col;
-                            // SAFETY: output row r0 + row of channel o, columns col..col+len:
-                            // only this block maps to them (its columns q are its own).
-                            let dst_row = unsafe { std::slice::from_raw_parts_mut(out_at.get().add(at), len) };
+                            let at = (o * dst_rows + row_off + row) * wout + col;
+                            // SAFETY: output row r0 + row of channel o, columns col..col+len,
+                            // inside the output image or the band buffer: only this block
+                            // maps to them (its columns q are its own).
+                            let dst_row = unsafe { std::slice::from_raw_parts_mut(dst_at.get().add(at), len) };
                             let src_run = &src[q - c0..q - c0 + len];
                             if relu {
                                 for (d, &v) in dst_row.iter_mut().zip(src_run) {
@@ -550,6 +648,9 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
                     }
                 }
             });
+        }
+        if let Some((i, r, n_rows)) = pending.take() {
+            flush(&band_bufs[i], b, r, n_rows);
         }
     }
     out
@@ -1174,4 +1275,45 @@ pub(crate) mod tests {
             }
         }
     }
+
+    /// The convolution written over its own input gives the new-buffer result bit for bit:
+    /// one band, bands of 1-3 rows (at least the padding: 1x1, 3x3, 5x5, 7x7 kernels), batch
+    /// of two, the direct path (few channels) and the tap GEMMs, with and without ReLU; the
+    /// public entry (conv2d_in_place) too, and a shape it cannot keep falls back.
+    #[test]
+    fn in_place_matches_the_new_buffer() {
+        let mut seed = 1500;
+        // (n, c, h, w, k)
+        for &(n, c, h, w, k) in &[(1, 8, 9, 13, 3), (2, 20, 11, 7, 3), (1, 40, 10, 9, 3), (1, 16, 12, 10, 5), (2, 6, 13, 9, 7), (1, 33, 5, 6, 1), (1, 4, 1, 1, 3)] {
+            seed += 1;
+            let p = (k - 1) / 2;
+            let x = values(n * c * h * w, seed);
+            let wt = values(c * c * k * k, seed + 100);
+            let b = values(c, seed + 200);
+            let wq = w + 2 * p;
+            for relu in [false, true] {
+                let want = conv_taps(&x, &wt, &b, (n, c, h, w), (c, k, k), p, 1, relu, usize::MAX);
+                for rows in [1, 2, 3, h] {
+                    let band_floats = (rows + k) * c * wq;
+                    let mut y = x.clone();
+                    let fresh = conv_taps_io(Io::InPlace(&mut y), &wt, &b, (n, c, h, w), (c, k, k), p, 1, relu, band_floats);
+                    assert!(fresh.is_empty());
+                    assert_eq!(y, want, "case {:?}, relu {relu}, {rows} rows per band", (n, c, h, w, k));
+                }
+            }
+            let dev = Device::Cpu;
+            let xt = Tensor::from_vec(x.clone(), (n, c, h, w), &dev).unwrap();
+            let wtt = Tensor::from_vec(wt.clone(), (c, c, k, k), &dev).unwrap();
+            let bt = Tensor::from_vec(b.clone(), c, &dev).unwrap();
+            let want = conv2d_act(&xt, &wtt, Some(&bt), p, 1, true).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let got = conv2d_in_place(xt.copy().unwrap(), &wtt, Some(&bt), p, true).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(got, want, "conv2d_in_place, case {:?}", (n, c, h, w, k));
+        }
+        // Fewer outputs than inputs: a new buffer of the right shape.
+        let dev = Device::Cpu;
+        let xt = Tensor::from_vec(values(2 * 6 * 6, 1), (1, 2, 6, 6), &dev).unwrap();
+        let wt = Tensor::from_vec(values(2 * 3 * 3, 2), (1, 2, 3, 3), &dev).unwrap();
+        assert_eq!(conv2d_in_place(xt, &wt, None, 1, false).unwrap().dims(), &[1, 1, 6, 6]);
+    }
+
 }

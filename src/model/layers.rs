@@ -115,6 +115,15 @@ impl Conv2d {
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
         super::kernels::conv2d_act(x, &self.weight, self.bias.as_ref(), self.padding, self.stride, true)
     }
+
+    /// conv(x), then ReLU when `relu`, written over x when the conv keeps its shape (see
+    /// kernels::conv2d_in_place): x must be a map no one else holds.
+    pub fn forward_in_place(&self, x: Tensor, relu: bool) -> Result<Tensor> {
+        if self.stride != 1 {
+            return super::kernels::conv2d_act(&x, &self.weight, self.bias.as_ref(), self.padding, self.stride, relu);
+        }
+        super::kernels::conv2d_in_place(x, &self.weight, self.bias.as_ref(), self.padding, relu)
+    }
 }
 
 /// ConvTranspose2d (in, out, kh, kw) with bias; no output padding.
