@@ -217,19 +217,56 @@ fn round_up(x: usize, to: usize) -> usize {
     x.div_ceil(to) * to
 }
 
-/// conv2d in bf16 on AMX: x (N, Cin, H, W) f32 with the (Cout, Cin, kh, kw)
-/// weights and the bias (Cout); square padding and stride.
+/// A convolution's weights as AMX's A operand, one (Cout_pad, Cin_pad) bf16 matrix per tap
+/// (zero-padded to whole tiles and K chunks). A layer makes them once (its first bf16 call)
+/// instead of converting its weights on every call.
+pub struct ConvWeights {
+    a: Vec<u16>,
+    /// (Cout, Cin, kh, kw) of the f32 weights they were made from.
+    shape: (usize, usize, usize, usize),
+}
+
+impl ConvWeights {
+    /// From the (Cout, Cin, kh, kw) f32 weights, row-major.
+    pub fn new(weights: &[f32], shape: (usize, usize, usize, usize)) -> Self {
+        use rayon::prelude::*;
+        let (cout, cin, kh, kw) = shape;
+        assert_eq!(weights.len(), cout * cin * kh * kw, "ConvWeights: {} values for {shape:?}", weights.len());
+        let cin_pad = round_up(cin, k_chunk(cin));
+        let (cout_pad, taps) = (round_up(cout, 32), kh * kw);
+        let mut a = vec![0u16; taps * cout_pad * cin_pad];
+        if cout_pad * cin_pad > 0 {
+            a.par_chunks_mut(cout_pad * cin_pad).enumerate().for_each(|(t, at)| {
+                for o in 0..cout {
+                    for c in 0..cin {
+                        at[o * cin_pad + c] = to_bf16(weights[(o * cin + c) * taps + t]);
+                    }
+                }
+            });
+        }
+        Self { a, shape }
+    }
+
+    pub fn shape(&self) -> (usize, usize, usize, usize) {
+        self.shape
+    }
+}
+
+/// conv2d in bf16 on AMX: x (N, Cin, H, W) f32 with `weights` (made from the (Cout, Cin,
+/// kh, kw) f32 weights) and the bias (Cout); square padding and stride.
 ///
 /// The same tap decomposition as the f32 kernel (kernels.rs): the input is
 /// copied once into s x s zero-padded phase planes, here in bf16 with channel
 /// pairs interleaved (pair, pixel, 2), which is exactly AMX's B layout, so
 /// every tap's B tiles load straight from the planes at the tap's offset.
 /// Each 32 x 32 block of the "wide" output (Cout x Hout*Wq) keeps its four
-/// accumulators over all taps and channel chunks and is stored once; the
-/// crop to Wout columns adds the bias.
+/// accumulators over all taps and channel chunks; a task's column block is stored
+/// to a buffer of its own and written, cropped to Wout columns with the bias (and
+/// ReLU) applied, straight into the output while it is in cache.
 #[allow(clippy::too_many_arguments)]
-pub fn conv2d_bf16(x: &[f32], weights: &[f32], bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), padding: usize, stride: usize, relu: bool) -> Vec<f32> {
+pub fn conv2d_bf16(x: &[f32], weights: &ConvWeights, bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), padding: usize, stride: usize, relu: bool) -> Vec<f32> {
     use rayon::prelude::*;
+    let (cout, _, kh, kw) = weights.shape;
     let (s, p) = (stride, padding);
     let (hp, wp) = (h + 2 * p, wd + 2 * p);
     let (hout, wout) = ((hp - kh) / s + 1, (wp - kw) / s + 1);
@@ -241,22 +278,12 @@ pub fn conv2d_bf16(x: &[f32], weights: &[f32], bias: &[f32], (n, cin, h, wd): (u
     let cin_pad = round_up(cin, kc);
     let pairs = cin_pad / 2;
     let ldb = 2 * plane_px;
-    let (cout_pad, taps) = (round_up(cout, 32), kh * kw);
+    let cout_pad = round_up(cout, 32);
     let wide = hout * wq;
-    let wide_pad = round_up(wide, 32);
-    // A per tap: (cout_pad, cin_pad) bf16, zero-padded.
-    let mut a = vec![0u16; taps * cout_pad * cin_pad];
-    a.par_chunks_mut(cout_pad * cin_pad).enumerate().for_each(|(t, at)| {
-        for o in 0..cout {
-            for c in 0..cin {
-                at[o * cin_pad + c] = to_bf16(weights[(o * cin + c) * taps + t]);
-            }
-        }
-    });
     let mut planes = vec![0u16; s * s * pairs * ldb];
-    let mut dst = vec![0f32; cout_pad * wide_pad];
     let mut out = vec![0f32; n * cout * hout * wout];
-    let blocks = wide_pad / 32;
+    let out_at = super::kernels::SendPtr(out.as_mut_ptr());
+    let blocks = wide.div_ceil(32);
     let per_task = blocks.div_ceil(4 * rayon::current_num_threads()).max(1);
     for b in 0..n {
         let xb = &x[b * cin * h * wd..(b + 1) * cin * h * wd];
@@ -264,10 +291,10 @@ pub fn conv2d_bf16(x: &[f32], weights: &[f32], bias: &[f32], (n, cin, h, wd): (u
             let (phase, pair) = (i / pairs, i % pairs);
             fill_pair_plane(dstp, xb, 2 * pair, (cin, h, wd), p, s, (phase / s, phase % s), wq);
         });
-        let dst_at = super::kernels::SendPtr(dst.as_mut_ptr());
-        let (planes, a) = (&planes, &a);
-        (0..blocks.div_ceil(per_task)).into_par_iter().for_each(|task| {
+        let (planes, a) = (&planes, &weights.a);
+        (0..blocks.div_ceil(per_task)).into_par_iter().for_each_init(Vec::new, |block: &mut Vec<f32>, task| {
             let tiles = TileScope::new(kc);
+            block.resize(cout_pad * 32, 0.0);
             for blk in task * per_task..((task + 1) * per_task).min(blocks) {
                 let j = blk * 32;
                 for m in (0..cout_pad).step_by(32) {
@@ -285,17 +312,27 @@ pub fn conv2d_bf16(x: &[f32], weights: &[f32], bias: &[f32], (n, cin, h, wd): (u
                             }
                         }
                     }
-                    // SAFETY: rows m..m+32, columns j..j+32 of dst (cout_pad x wide_pad); no
-                    // other task writes columns j..j+32.
-                    unsafe { tiles.store(dst_at.get().add(m * wide_pad + j), wide_pad) };
+                    // SAFETY: rows m..m+32 of the block buffer (cout_pad x 32).
+                    unsafe { tiles.store(block.as_mut_ptr().add(m * 32), 32) };
                 }
-            }
-        });
-        let ob = &mut out[b * cout * hout * wout..(b + 1) * cout * hout * wout];
-        ob.par_chunks_mut(hout * wout).zip(dst.par_chunks(wide_pad)).enumerate().for_each(|(o, (orow, wide_row))| {
-            for (out_row, src) in orow.chunks_exact_mut(wout).zip(wide_row.chunks(wq)) {
-                for (d, &v) in out_row.iter_mut().zip(&src[..wout]) {
-                    *d = if relu { (v + bias[o]).max(0.0) } else { v + bias[o] };
+                // Wide column q = row * wq + col is output (row, col) where col < wout.
+                let end = (j + 32).min(wide);
+                for (o, src) in block.chunks_exact(32).take(cout).enumerate() {
+                    let mut q = j;
+                    while q < end {
+                        let (row, col) = (q / wq, q % wq);
+                        let run_end = end.min(row * wq + wq);
+                        if col < wout {
+                            let len = (row * wq + wout).min(run_end) - q;
+                            // SAFETY: output row `row` of channel o of image b, columns
+                            // col..col+len: only this block maps to them.
+                            let dst = unsafe { std::slice::from_raw_parts_mut(out_at.get().add(((b * cout + o) * hout + row) * wout + col), len) };
+                            for (d, &v) in dst.iter_mut().zip(&src[q - j..q - j + len]) {
+                                *d = if relu { (v + bias[o]).max(0.0) } else { v + bias[o] };
+                            }
+                        }
+                        q = run_end;
+                    }
                 }
             }
         });
@@ -562,7 +599,7 @@ mod tests {
             let (hout, wout) = ((h + 2 * p - kh) / s + 1, (w + 2 * p - kw) / s + 1);
             assert_eq!(want.dims(), &[n, cout, hout, wout]);
             let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let got = conv2d_bf16(&xv, &wv, &bv, (n, cin, h, w), (cout, kh, kw), p, s, i % 2 == 1);
+            let got = conv2d_bf16(&xv, &ConvWeights::new(&wv, (cout, cin, kh, kw)), &bv, (n, cin, h, w), p, s, i % 2 == 1);
             let want: Vec<f32> = if i % 2 == 1 { want.iter().map(|v| v.max(0.0)).collect() } else { want };
             assert_eq!(got.len(), want.len(), "case {i}");
             let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));

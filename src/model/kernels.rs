@@ -80,6 +80,16 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, str
 
 /// conv2d, then ReLU when `relu`: on the CPU applied as the output is written.
 pub fn conv2d_act(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, stride: usize, relu: bool) -> Result<Tensor> {
+    conv2d_with(x, w, bias, padding, stride, relu, None)
+}
+
+/// Where a convolution layer keeps its weights made into AMX's layout for bf16 mode, built
+/// on first use.
+pub type ConvCache = std::sync::OnceLock<std::sync::Arc<super::amx::ConvWeights>>;
+
+/// conv2d_act; in bf16 mode with the weights made once into `cache` (the same `w` on every
+/// call) instead of on every call.
+pub fn conv2d_with(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, stride: usize, relu: bool, cache: Option<&ConvCache>) -> Result<Tensor> {
     let fast = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 && stride > 0;
     if !fast {
         let y = plus_bias(x.conv2d(w, padding, stride, 1, 1)?, bias)?;
@@ -92,20 +102,37 @@ pub fn conv2d_act(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize,
     // 34 ms for 256->256 at 144x240), so it stays one f32 GEMM.
     let (kh, kw) = (w.dim(2)?, w.dim(3)?);
     let bf16 = precision() == Precision::Bf16 && cin >= AMX_MIN_CHANNELS && cout >= AMX_MIN_CHANNELS && kh * kw > 1;
+    let shape = w.dims4()?;
+    let prepared = match cache {
+        Some(cache) if bf16 => {
+            let weights = match cache.get() {
+                Some(made) => made.clone(),
+                None => {
+                    let values = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+                    cache.get_or_init(|| std::sync::Arc::new(super::amx::ConvWeights::new(&values, shape))).clone()
+                }
+            };
+            if weights.shape() != shape {
+                candle_core::bail!("conv2d: cached weights {:?} are not those of {shape:?} (one ConvCache per weight tensor)", weights.shape());
+            }
+            Some(weights)
+        }
+        _ => None,
+    };
     let bias = bias_or_zeros(bias, cout, w)?;
-    x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: w.dims4()?, bf16, relu })
+    x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: shape, bf16, prepared, relu })
 }
 
 /// conv2d_act written over x itself: for a same-shaped convolution (stride 1, Cout = Cin,
 /// odd square kernel, padding (k - 1) / 2) of an x no one else holds (a convolution's fresh
 /// output), on the CPU in f32; elsewhere (and in bf16 mode) the usual new output. At full
 /// resolution this saves a whole map: a residual block holds its input and one more.
-pub fn conv2d_in_place(x: Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, relu: bool) -> Result<Tensor> {
+pub fn conv2d_in_place(x: Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize, relu: bool, cache: Option<&ConvCache>) -> Result<Tensor> {
     let (cout, cin, kh, kw) = w.dims4()?;
     let same_shape = cout == cin && kh == kw && kh % 2 == 1 && padding == (kh - 1) / 2 && x.rank() == 4 && x.dim(1)? == cin && x.dim(2)? > 0 && x.dim(3)? > 0;
     let fast = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 && x.is_contiguous();
     if !same_shape || !fast || precision() == Precision::Bf16 || (kh, kw) == (1, 1) {
-        return conv2d_act(&x, w, bias, padding, 1, relu);
+        return conv2d_with(&x, w, bias, padding, 1, relu, cache);
     }
     let bias = bias_or_zeros(bias, cout, w)?;
     x.inplace_op3(&w.contiguous()?, &bias, &InPlaceConv { padding, weight_shape: (cout, cin, kh, kw), relu })?;
@@ -417,6 +444,8 @@ struct TapGemmConv {
     weight_shape: (usize, usize, usize, usize),
     /// bf16 on AMX (amx::conv2d_bf16) instead of the f32 GEMMs.
     bf16: bool,
+    /// The weights in AMX's layout, when the layer keeps them (else made per call).
+    prepared: Option<std::sync::Arc<super::amx::ConvWeights>>,
     /// ReLU on the output.
     relu: bool,
 }
@@ -438,7 +467,15 @@ impl CustomOp3 for TapGemmConv {
             if h + 2 * p < kh || wd + 2 * p < kw {
                 candle_core::bail!("stereoflow-conv2d: kernel {kh}x{kw} larger than the padded input");
             }
-            let out = super::amx::conv2d_bf16(x, weights, bias, (n, cin, h, wd), (cout, kh, kw), p, s, self.relu);
+            let made;
+            let prepared = match &self.prepared {
+                Some(w) if w.shape() == self.weight_shape => w.as_ref(),
+                _ => {
+                    made = super::amx::ConvWeights::new(weights, self.weight_shape);
+                    &made
+                }
+            };
+            let out = super::amx::conv2d_bf16(x, prepared, bias, (n, cin, h, wd), p, s, self.relu);
             let (hout, wout) = ((h + 2 * p - kh) / s + 1, (wd + 2 * p - kw) / s + 1);
             return Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))));
         }
@@ -1306,14 +1343,44 @@ pub(crate) mod tests {
             let wtt = Tensor::from_vec(wt.clone(), (c, c, k, k), &dev).unwrap();
             let bt = Tensor::from_vec(b.clone(), c, &dev).unwrap();
             let want = conv2d_act(&xt, &wtt, Some(&bt), p, 1, true).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let got = conv2d_in_place(xt.copy().unwrap(), &wtt, Some(&bt), p, true).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let got = conv2d_in_place(xt.copy().unwrap(), &wtt, Some(&bt), p, true, None).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
             assert_eq!(got, want, "conv2d_in_place, case {:?}", (n, c, h, w, k));
         }
         // Fewer outputs than inputs: a new buffer of the right shape.
         let dev = Device::Cpu;
         let xt = Tensor::from_vec(values(2 * 6 * 6, 1), (1, 2, 6, 6), &dev).unwrap();
         let wt = Tensor::from_vec(values(2 * 3 * 3, 2), (1, 2, 3, 3), &dev).unwrap();
-        assert_eq!(conv2d_in_place(xt, &wt, None, 1, false).unwrap().dims(), &[1, 1, 6, 6]);
+        assert_eq!(conv2d_in_place(xt, &wt, None, 1, false, None).unwrap().dims(), &[1, 1, 6, 6]);
+    }
+
+
+    /// A bf16 convolution with its weights made once (a layer's ConvCache) gives what the
+    /// per-call conversion gives, and weights made for another shape are not used.
+    #[test]
+    fn bf16_conv_with_prepared_weights_matches_per_call() {
+        if !super::super::amx::available() {
+            eprintln!("skipped: this CPU has no AMX");
+            return;
+        }
+        let dev = Device::Cpu;
+        let (n, cin, cout, h, w) = (1, 24, 40, 9, 11);
+        let x = Tensor::from_vec(values(n * cin * h * w, 3), (n, cin, h, w), &dev).unwrap();
+        let wt = Tensor::from_vec(values(cout * cin * 9, 4), (cout, cin, 3, 3), &dev).unwrap();
+        let b = Tensor::from_vec(values(cout, 5), cout, &dev).unwrap();
+        let run = |prepared: Option<std::sync::Arc<super::super::amx::ConvWeights>>| {
+            let op = TapGemmConv { padding: 1, stride: 1, weight_shape: (cout, cin, 3, 3), bf16: true, prepared, relu: true };
+            x.apply_op3_no_bwd(&wt, &b, &op).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        let per_call = run(None);
+        let made = super::super::amx::ConvWeights::new(&wt.flatten_all().unwrap().to_vec1::<f32>().unwrap(), (cout, cin, 3, 3));
+        assert_eq!(run(Some(std::sync::Arc::new(made))), per_call);
+        // Weights of another layer (other values, other shape) are ignored, not read.
+        let other = super::super::amx::ConvWeights::new(&values(cout * cin, 6), (cout, cin, 1, 1));
+        assert_eq!(run(Some(std::sync::Arc::new(other))), per_call);
+        // And the f32 result differs from it only by bf16 rounding.
+        let f32_out = conv2d_act(&x, &wt, Some(&b), 1, 1, true).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let diff = f32_out.iter().zip(&per_call).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(diff > 0.0 && diff < 0.1, "bf16 vs f32: {diff}");
     }
 
 }

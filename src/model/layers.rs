@@ -64,6 +64,8 @@ pub struct Conv2d {
     bias: Option<Tensor>,
     stride: usize,
     padding: usize,
+    /// The weights in AMX's layout for bf16 mode, made on first use.
+    cache: super::kernels::ConvCache,
 }
 
 impl Conv2d {
@@ -71,7 +73,7 @@ impl Conv2d {
     pub fn load(w: &Weights, prefix: &str, stride: usize, padding: usize) -> Result<Self> {
         let weight = w.get(&format!("{prefix}.weight"))?;
         let bias = optional(w, &format!("{prefix}.bias"))?;
-        Ok(Self { weight, bias, stride, padding })
+        Ok(Self { weight, bias, stride, padding, cache: Default::default() })
     }
 
     /// The conv at `prefix` followed by the BatchNorm at `bn_prefix`, folded into one conv.
@@ -79,7 +81,7 @@ impl Conv2d {
         let weight = w.get(&format!("{prefix}.weight"))?;
         let bias = optional(w, &format!("{prefix}.bias"))?;
         let (weight, bias) = fold_bn(weight, bias, w, bn_prefix, 0)?;
-        Ok(Self { weight, bias: Some(bias), stride, padding })
+        Ok(Self { weight, bias: Some(bias), stride, padding, cache: Default::default() })
     }
 
     pub fn out_channels(&self) -> usize {
@@ -104,25 +106,25 @@ impl Conv2d {
             }
             false => None,
         };
-        Ok(Self { weight, bias, stride: first.stride, padding: first.padding })
+        Ok(Self { weight, bias, stride: first.stride, padding: first.padding, cache: Default::default() })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        super::kernels::conv2d(x, &self.weight, self.bias.as_ref(), self.padding, self.stride)
+        super::kernels::conv2d_with(x, &self.weight, self.bias.as_ref(), self.padding, self.stride, false, Some(&self.cache))
     }
 
     /// relu(conv(x)), the ReLU fused into the convolution's output.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        super::kernels::conv2d_act(x, &self.weight, self.bias.as_ref(), self.padding, self.stride, true)
+        super::kernels::conv2d_with(x, &self.weight, self.bias.as_ref(), self.padding, self.stride, true, Some(&self.cache))
     }
 
     /// conv(x), then ReLU when `relu`, written over x when the conv keeps its shape (see
     /// kernels::conv2d_in_place): x must be a map no one else holds.
     pub fn forward_in_place(&self, x: Tensor, relu: bool) -> Result<Tensor> {
         if self.stride != 1 {
-            return super::kernels::conv2d_act(&x, &self.weight, self.bias.as_ref(), self.padding, self.stride, relu);
+            return super::kernels::conv2d_with(&x, &self.weight, self.bias.as_ref(), self.padding, self.stride, relu, Some(&self.cache));
         }
-        super::kernels::conv2d_in_place(x, &self.weight, self.bias.as_ref(), self.padding, relu)
+        super::kernels::conv2d_in_place(x, &self.weight, self.bias.as_ref(), self.padding, relu, Some(&self.cache))
     }
 }
 
@@ -196,6 +198,8 @@ pub struct Conv3d {
     depth: usize,
     stride: usize,
     padding: usize,
+    /// The 2D kernel in AMX's layout for bf16 mode, made on first use.
+    cache: super::kernels::ConvCache,
 }
 
 impl Conv3d {
@@ -216,7 +220,7 @@ impl Conv3d {
     pub fn new(weight: Tensor, bias: Option<Tensor>, stride: usize, padding: usize) -> Result<Self> {
         let (o, c, kd, kh, kw) = weight.dims5()?;
         let weight = weight.permute((0, 2, 1, 3, 4))?.contiguous()?.reshape((o, kd * c, kh, kw))?;
-        Ok(Self { weight, bias, depth: kd, stride, padding })
+        Ok(Self { weight, bias, depth: kd, stride, padding, cache: Default::default() })
     }
 
     /// x (B, C, D, H, W) -> (B, O, D', H', W').
@@ -238,7 +242,7 @@ impl Conv3d {
         let index: Vec<u32> = (0..d_out).flat_map(|od| (0..k).map(move |kz| (od * s + kz) as u32)).collect();
         let index = Tensor::from_vec(index, d_out * k, x.device())?;
         let stacked = padded.index_select(&index, 1)?.reshape((b * d_out, k * c, h, w))?;
-        let y = super::kernels::conv2d(&stacked, &self.weight, self.bias.as_ref(), p, s)?;
+        let y = super::kernels::conv2d_with(&stacked, &self.weight, self.bias.as_ref(), p, s, false, Some(&self.cache))?;
         let (_, o, ho, wo) = y.dims4()?;
         y.reshape((b, d_out, o, ho, wo))?.permute((0, 2, 1, 3, 4))?.contiguous()
     }
