@@ -238,6 +238,88 @@ impl candle_core::CustomOp1 for SoftmaxLastDim {
     }
 }
 
+/// RAFT's convex upsampling (ops::convex_upsample) in one pass per output row on the CPU:
+/// disp (B, 1, H, W), mask (B, 9 f f, H, W) -> (B, 1, f H, f W). Output (f y + i, f x + j)
+/// is the softmax over the 9 logits mask[k f f + i f + j] at (y, x) applied to f times the
+/// zero-padded 3x3 neighbours of (y, x), k = 3 ky + kx. None elsewhere (the composition).
+pub fn convex_upsample(disp: &Tensor, mask: &Tensor, f: usize) -> Result<Option<Tensor>> {
+    if !fused_cpu(disp) || !fused_cpu(mask) {
+        return Ok(None);
+    }
+    let (b, one, h, w) = disp.dims4()?;
+    if one != 1 || f == 0 || mask.dims4()? != (b, 9 * f * f, h, w) {
+        candle_core::bail!("convex_upsample: disparity {:?} and mask {:?} do not fit factor {f}", disp.dims(), mask.dims());
+    }
+    Ok(Some(disp.contiguous()?.apply_op2_no_bwd(&mask.contiguous()?, &ConvexUpsample { f })?))
+}
+
+struct ConvexUpsample {
+    f: usize,
+}
+
+impl CustomOp2 for ConvexUpsample {
+    fn name(&self) -> &'static str {
+        "stereoflow-convex-upsample"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [disp, mask] = f32_inputs("stereoflow-convex-upsample", [(s1, l1), (s2, l2)])?;
+        let (b, _, h, w) = l1.shape().dims4()?;
+        let f = self.f;
+        let (ff, plane) = (f * f, h * w);
+        let mut out = vec![0f32; b * ff * plane];
+        if out.is_empty() {
+            return Ok((CpuStorage::F32(out), Shape::from((b, 1, f * h, f * w))));
+        }
+        // One task per output row (image bi, input row y, sub-row i): f * w values.
+        out.par_chunks_mut(f * w).enumerate().for_each(|(row, dst)| {
+            let (bi, y, i) = (row / (h * f), row / f % h, row % f);
+            let image = &disp[bi * plane..(bi + 1) * plane];
+            // f * the 3x3 neighbours of row y, zero outside the image: neighbours[k][x].
+            let mut neighbours = vec![0f32; 9 * w];
+            for ky in 0..3 {
+                let Some(yy) = (y + ky).checked_sub(1).filter(|&yy| yy < h) else { continue };
+                let src = &image[yy * w..(yy + 1) * w];
+                for kx in 0..3 {
+                    let nb = &mut neighbours[(ky * 3 + kx) * w..(ky * 3 + kx + 1) * w];
+                    for (x, v) in nb.iter_mut().enumerate() {
+                        if let Some(xx) = (x + kx).checked_sub(1).filter(|&xx| xx < w) {
+                            *v = src[xx] * f as f32;
+                        }
+                    }
+                }
+            }
+            let (mut max, mut sum, mut acc) = (vec![0f32; w], vec![0f32; w], vec![0f32; w]);
+            for j in 0..f {
+                let logits = |k: usize| {
+                    let c = k * ff + i * f + j;
+                    &mask[((bi * 9 * ff + c) * h + y) * w..((bi * 9 * ff + c) * h + y + 1) * w]
+                };
+                max.copy_from_slice(logits(0));
+                for k in 1..9 {
+                    for (m, &v) in max.iter_mut().zip(logits(k)) {
+                        *m = m.max(v);
+                    }
+                }
+                sum.fill(0.0);
+                acc.fill(0.0);
+                for k in 0..9 {
+                    let nb = &neighbours[k * w..(k + 1) * w];
+                    for (((s, a), (&v, &m)), &n) in sum.iter_mut().zip(acc.iter_mut()).zip(logits(k).iter().zip(&max)).zip(nb) {
+                        let e = fastmath::exp(v - m);
+                        *s += e;
+                        *a += e * n;
+                    }
+                }
+                for (x, (&a, &s)) in acc.iter().zip(&sum).enumerate() {
+                    dst[x * f + j] = a / s;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, 1, f * h, f * w))))
+    }
+}
+
 /// relu(a + b) of two tensors of one shape in one pass (a residual block's
 /// end): one output instead of the sum and its ReLU.
 pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
@@ -769,4 +851,31 @@ mod tests {
             assert!(max_diff(&got, &composed) < 1e-5, "relu {relu}");
         }
     }
+
+    /// The fused convex upsampling against the composition: factors 1, 2, 4 and 8, a batch
+    /// of two, odd sizes (border neighbours zero), large logits (the max subtraction), a
+    /// one-pixel map, and a non-contiguous mask.
+    #[test]
+    fn convex_upsample_matches_the_composition() {
+        let dev = Device::Cpu;
+        for (i, &(b, h, w, f)) in [(1, 5, 7, 4), (2, 3, 9, 2), (1, 6, 4, 8), (1, 1, 1, 4), (1, 4, 5, 1)].iter().enumerate() {
+            let seed = 1700 + 3 * i as u64;
+            let disp = Tensor::from_vec(values(b * h * w, seed), (b, 1, h, w), &dev).unwrap().affine(30.0, 40.0).unwrap();
+            let mask = (Tensor::from_vec(values(b * 9 * f * f * h * w, seed + 1), (b, 9 * f * f, h, w), &dev).unwrap() * 20.0).unwrap();
+            let want = super::super::ops::convex_upsample_composed(&disp, &mask, f).unwrap();
+            let got = convex_upsample(&disp, &mask, f).unwrap().unwrap();
+            assert_eq!(got.dims(), &[b, 1, f * h, f * w]);
+            // Relative to the output's scale (f times the disparity, up to 560 px here).
+            let scale = want.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
+            let d = max_diff(&got, &want);
+            assert!(d <= 1e-6 * scale, "case {i}: max diff {d} at scale {scale}");
+        }
+        // A mask view with other strides (its transpose's transpose).
+        let (h, w, f) = (6, 5, 2);
+        let disp = Tensor::from_vec(values(h * w, 9), (1, 1, h, w), &dev).unwrap();
+        let mask = Tensor::from_vec(values(36 * h * w, 10), (1, 36, w, h), &dev).unwrap().transpose(2, 3).unwrap();
+        let d = max_diff(&convex_upsample(&disp, &mask, f).unwrap().unwrap(), &super::super::ops::convex_upsample_composed(&disp, &mask, f).unwrap());
+        assert!(d <= 1e-5, "strided mask: max diff {d}");
+    }
+
 }

@@ -233,6 +233,14 @@ pub fn nearest_up(x: &Tensor, f: usize) -> Result<Tensor> {
 /// mask channel k*f*f + i*f + j (k the 3x3 neighbour ky*3+kx), softmax over k, applied to
 /// the zero-padded 3x3 neighbours of f*disp.
 pub fn convex_upsample(disp: &Tensor, mask: &Tensor, f: usize) -> Result<Tensor> {
+    match super::fused::convex_upsample(disp, mask, f)? {
+        Some(up) => Ok(up),
+        None => convex_upsample_composed(disp, mask, f),
+    }
+}
+
+/// [`convex_upsample`] as candle ops (the path off the CPU, and the fused kernel's test).
+pub fn convex_upsample_composed(disp: &Tensor, mask: &Tensor, f: usize) -> Result<Tensor> {
     let (b, _, h, w) = disp.dims4()?;
     let weights = softmax(&mask.reshape((b, 9, f, f, h, w))?, 1)?;
     let padded = (disp * f as f64)?.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
