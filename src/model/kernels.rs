@@ -1037,6 +1037,73 @@ impl CustomOp3 for CorrSample {
     }
 }
 
+/// The lookup of one pyramid level written straight into its channels of `out` (B, CH, H, W)
+/// on the CPU: for pixel (b, y, x) with disparity d = disp (B, 1, H, W), the C signals of
+/// v (B*H*W, C, L) at that pixel sampled as [`sample1d`] at p / scale + k for k = -radius
+/// ..= radius, p = x - d when `from_x` (the correlation) else d (the GEV), go to channels
+/// channel + c * K + (k + radius), K = 2 radius + 1. The same values as the composition
+/// (positions, sample1d, concatenation, permute), without its temporaries.
+#[allow(clippy::too_many_arguments)]
+pub fn sample_into(out: &Tensor, v: &Tensor, disp: &Tensor, channel: usize, scale: f32, radius: usize, from_x: bool) -> Result<()> {
+    let op = SampleInto { channel, inv_scale: 1.0 / scale, radius, from_x };
+    out.inplace_op3(&v.contiguous()?, &disp.contiguous()?, &op)
+}
+
+struct SampleInto {
+    channel: usize,
+    inv_scale: f32,
+    radius: usize,
+    from_x: bool,
+}
+
+impl candle_core::InplaceOp3 for SampleInto {
+    fn name(&self) -> &'static str {
+        "stereoflow-sample-into"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<()> {
+        let [v, disp] = f32_inputs("stereoflow-sample-into", [(s2, l2), (s3, l3)])?;
+        let (b, ch, h, w) = l1.shape().dims4()?;
+        let (m, c, l) = l2.shape().dims3()?;
+        let k = 2 * self.radius + 1;
+        if l3.shape().dims4()? != (b, 1, h, w) || m != b * h * w || l == 0 || self.channel + c * k > ch {
+            candle_core::bail!("stereoflow-sample-into: {:?} into channel {} of {:?} at disparity {:?}", l2.shape(), self.channel, l1.shape(), l3.shape());
+        }
+        let out = f32_input_mut("stereoflow-sample-into", s1, l1)?;
+        let last = (l - 1) as f32;
+        let plane = h * w;
+        let at = SendPtr(out.as_mut_ptr());
+        // One task per image row; it writes row y of its channels only.
+        (0..b * h).into_par_iter().for_each(|row| {
+            let (bi, y) = (row / h, row % h);
+            for x in 0..w {
+                let px = row * w + x;
+                let d = disp[px];
+                // In the composition's order: (x - d) * (1 / scale), then the offset.
+                let base = if self.from_x { (x as f32 - d) * self.inv_scale } else { d * self.inv_scale };
+                let signals = &v[px * c * l..(px + 1) * c * l];
+                for j in 0..k {
+                    let pos = base + (j as f32 - self.radius as f32);
+                    let f = pos.floor();
+                    let a = pos - f;
+                    let (in0, in1) = (f >= 0.0 && f <= last, f + 1.0 >= 0.0 && f + 1.0 <= last);
+                    let (i0, i1) = (f.clamp(0.0, last) as usize, (f + 1.0).clamp(0.0, last) as usize);
+                    for cc in 0..c {
+                        let sig = &signals[cc * l..(cc + 1) * l];
+                        let t0 = if in0 { sig[i0] } else { 0.0 };
+                        let t1 = if in1 { sig[i1] } else { 0.0 };
+                        let o = (bi * ch + self.channel + cc * k + j) * plane + y * w + x;
+                        // SAFETY: o < b * ch * plane (checked shapes); only this task writes
+                        // row y of image bi.
+                        unsafe { *at.get().add(o) = t0 * (1.0 - a) + t1 * a };
+                    }
+                }
+            }
+        });
+        Ok(())
+    }
+}
+
 /// 1D linear sampling of v (M, C, L) at x (M, K) -> (M, C, K), exactly as
 /// [`super::ops::sample1d`] (taps floor(x) and floor(x) + 1, weights 1 - a and a,
 /// taps outside [0, L-1] read zero; NaN positions give NaN).

@@ -1,8 +1,8 @@
 //! The per-iteration cost lookups of the two stages (reference `GeoLookup`, `CorrLookup`).
 
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Result, Tensor};
 
-use super::kernels::{corr_sample, sample1d};
+use super::kernels::{corr_sample, sample1d, sample_into};
 use super::ops::{allpairs_corr, pool_last};
 
 /// A pyramid of 1D signals per pixel, (B*H*W, C, L) per level, each level pooled by 2.
@@ -76,8 +76,36 @@ impl Lookup {
         Ok(Self { gev: None, corr, radius, b, h, w })
     }
 
-    /// Lookup features at disparity `disp` (B, 1, H, W) -> (B, channels, H, W).
+    /// Lookup features at disparity `disp` (B, 1, H, W) -> (B, channels, H, W): on the CPU
+    /// each stored level sampled straight into its channels (kernels::sample_into), else
+    /// the composition.
     pub fn sample(&self, disp: &Tensor) -> Result<Tensor> {
+        let Correlation::Stored(corr) = &self.corr else {
+            return self.sample_composed(disp);
+        };
+        if !(disp.device().is_cpu() && disp.dtype() == DType::F32) {
+            return self.sample_composed(disp);
+        }
+        let k = 2 * self.radius + 1;
+        let gev_channels = self.gev.as_ref().map_or(0, |g| g.levels[0].dim(1).unwrap_or(0));
+        let levels = corr.levels.len();
+        let out = Tensor::zeros((self.b, levels * (gev_channels + 1) * k, self.h, self.w), DType::F32, disp.device())?;
+        let mut channel = 0;
+        for i in 0..levels {
+            let scale = (1usize << i) as f32;
+            if let Some(gev) = &self.gev {
+                sample_into(&out, &gev.levels[i], disp, channel, scale, self.radius, false)?;
+                channel += gev.levels[i].dim(1)? * k;
+            }
+            sample_into(&out, &corr.levels[i], disp, channel, scale, self.radius, true)?;
+            channel += k;
+        }
+        Ok(out)
+    }
+
+    /// [`Lookup::sample`] as candle ops with the sample1d kernel (the path off the CPU and for
+    /// the on-the-fly correlation).
+    pub fn sample_composed(&self, disp: &Tensor) -> Result<Tensor> {
         let (b, h, w) = (self.b, self.h, self.w);
         let m = b * h * w;
         let dev = disp.device();
@@ -146,4 +174,27 @@ mod tests {
             assert!(diff <= 1e-5 * scale.max(1.0), "levels {levels}: max diff {diff} (scale {scale})");
         }
     }
+
+    /// The fused lookup (each level sampled into its channels) gives the composition's values
+    /// bit for bit: stage 1 (GEV and correlation) and stage 2 (correlation), 1-3 levels, a
+    /// batch of two, disparities reaching past both ends of the signals.
+    #[test]
+    fn fused_lookup_matches_the_composition() {
+        let dev = Device::Cpu;
+        let (b, c, h, w, d) = (2, 8, 4, 23, 6);
+        let fl = Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).unwrap();
+        let fr = Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).unwrap();
+        let gev = Tensor::randn(0f32, 1.0, (b, 3, d, h, w), &dev).unwrap();
+        let disp = Tensor::rand(0f32, 1.0, (b, 1, h, w), &dev).unwrap().affine(30.0, -5.0).unwrap();
+        for levels in [1, 2, 3] {
+            for lookup in [Lookup::geo(&gev, &fl, &fr, 4, levels).unwrap(), Lookup::corr(&fl, &fr, 3, levels).unwrap()] {
+                let fused = lookup.sample(&disp).unwrap();
+                let composed = lookup.sample_composed(&disp).unwrap();
+                assert_eq!(fused.dims(), composed.dims());
+                let (a, e) = (fused.flatten_all().unwrap().to_vec1::<f32>().unwrap(), composed.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+                assert_eq!(a, e, "levels {levels}, geo {}", lookup.gev.is_some());
+            }
+        }
+    }
+
 }
