@@ -1074,7 +1074,9 @@ impl candle_core::InplaceOp3 for SampleInto {
         let plane = h * w;
         let at = SendPtr(out.as_mut_ptr());
         // One task per image row; it writes row y of its channels only.
-        (0..b * h).into_par_iter().for_each(|row| {
+        // The row loop runs compiled for AVX-512 / AVX2 (floor and the clamps inline there;
+        // the baseline build calls floorf per tap).
+        (0..b * h).into_par_iter().for_each(|row| fastmath::vectorized(#[inline(always)] || {
             let (bi, y) = (row / h, row % h);
             for x in 0..w {
                 let px = row * w + x;
@@ -1099,7 +1101,7 @@ impl candle_core::InplaceOp3 for SampleInto {
                     }
                 }
             }
-        });
+        }));
         Ok(())
     }
 }
