@@ -104,6 +104,19 @@ const DECODER_BLOCK_BYTES: usize = 8 << 20;
 /// Patch tokens a chunk of the pixel decoder aims at (whole rows of patches, at least one).
 const DECODER_CHUNK_TOKENS: usize = 256;
 
+/// How the pixel decoder splits an image of height h (patch p, gw patches per row) whose
+/// cost map has `cost_rows` rows: patch rows per chunk, and cost rows per patch row. Chunks
+/// split the cost map too, so each patch row must span whole cost rows; else the image is
+/// one chunk with the whole cost map (None).
+fn decoder_chunks(h: usize, cost_rows: usize, p: usize, gw: usize) -> (usize, Option<usize>) {
+    let gh = (h / p.max(1)).max(1);
+    let f = if cost_rows == 0 { 0 } else { h / cost_rows };
+    match f > 0 && f * cost_rows == h && p % f == 0 {
+        true => ((DECODER_CHUNK_TOKENS / gw.max(1)).clamp(1, gh), Some(p / f)),
+        false => (gh, None),
+    }
+}
+
 /// x + silu(rms(x) @ W1) @ W2 with (W1 | W2) generated from the patch token.
 struct NerfBlock {
     generator: Linear,
@@ -297,10 +310,7 @@ impl StereoDit {
         // Inside a chunk, blocks of patches keep the per-pixel temporaries (hx * ratio
         // channels) a few MB, reused by the allocator instead of fresh pages.
         let zf = z.reshape((b * l, self.hidden))?;
-        let cost_rows = cost.dim(2)?;
-        let f = if cost_rows == 0 { 0 } else { h / cost_rows };
-        // Chunks split the cost map too: each patch row must span whole cost rows.
-        let chunk_rows = if f > 0 && p % f == 0 { (DECODER_CHUNK_TOKENS / gw.max(1)).clamp(1, gh.max(1)) } else { gh.max(1) };
+        let (chunk_rows, cost_unit) = decoder_chunks(h, cost.dim(2)?, p, gw);
         let widest = self.dec_blocks.iter().map(|blk| blk.hx * blk.ratio).max().unwrap_or(1).max(self.dec_embed.width()?);
         let per_block = (DECODER_BLOCK_BYTES / (p * p * widest * 4).max(1)).max(1);
         let mut parts = Vec::new();
@@ -308,7 +318,11 @@ impl StereoDit {
             for gy in (0..gh).step_by(chunk_rows) {
                 let rows = chunk_rows.min(gh - gy);
                 let band = |t: &Tensor, unit: usize| t.narrow(0, bi, 1)?.narrow(2, gy * unit, rows * unit);
-                let y = self.dec_embed.forward(&band(&xs, p)?, &band(cost, p / f.max(1))?, &band(unc, p)?, p)?;
+                let cost_band = match cost_unit {
+                    Some(unit) => band(cost, unit)?,
+                    None => cost.narrow(0, bi, 1)?,
+                };
+                let y = self.dec_embed.forward(&band(&xs, p)?, &cost_band, &band(unc, p)?, p)?;
                 let tokens = zf.narrow(0, bi * l + gy * gw, rows * gw)?;
                 let params = self.dec_blocks.iter().map(|blk| blk.params(&tokens)).collect::<Result<Vec<_>>>()?;
                 for start in (0..rows * gw).step_by(per_block) {
@@ -323,5 +337,32 @@ impl StereoDit {
         }
         let v = (Tensor::cat(&parts, 0)? * self.s_d)?; // (B*L, P*P, 1)
         v.reshape((b, gh, gw, p, p))?.permute((0, 1, 3, 2, 4))?.contiguous()?.reshape((b, 1, h, w))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Chunks of whole patch rows whose cost rows tile the cost map exactly; a patch that
+    /// does not span whole cost rows (patch 4 or 12 over a 1/8 map) keeps the image whole.
+    #[test]
+    fn decoder_chunks_cover_the_cost_map() {
+        // (h, cost rows, patch, patches per row)
+        for &(h, cost_rows, p, gw) in &[(256, 64, 16, 32), (1024, 256, 16, 96), (2048, 256, 16, 188), (64, 8, 16, 4), (256, 32, 4, 128), (192, 24, 12, 16), (100, 0, 4, 2)] {
+            let gh = h / p;
+            let (rows, unit) = decoder_chunks(h, cost_rows, p, gw);
+            assert!(rows >= 1 && rows <= gh.max(1), "case {:?}: {rows} rows", (h, cost_rows, p));
+            match unit {
+                Some(u) => {
+                    assert_eq!(u * gh, cost_rows, "case {:?}", (h, cost_rows, p));
+                    assert!(rows * gw <= DECODER_CHUNK_TOKENS || rows == 1);
+                }
+                None => {
+                    assert_eq!(rows, gh.max(1));
+                    assert!(cost_rows == 0 || p % (h / cost_rows) != 0, "case {:?} need not be whole", (h, cost_rows, p));
+                }
+            }
+        }
     }
 }
