@@ -110,8 +110,8 @@ const DECODER_CHUNK_TOKENS: usize = 256;
 /// one chunk with the whole cost map (None).
 fn decoder_chunks(h: usize, cost_rows: usize, p: usize, gw: usize) -> (usize, Option<usize>) {
     let gh = (h / p.max(1)).max(1);
-    let f = if cost_rows == 0 { 0 } else { h / cost_rows };
-    match f > 0 && f * cost_rows == h && p % f == 0 {
+    let f = h.checked_div(cost_rows).unwrap_or(0);
+    match f > 0 && f * cost_rows == h && p.is_multiple_of(f) {
         true => ((DECODER_CHUNK_TOKENS / gw.max(1)).clamp(1, gh), Some(p / f)),
         false => (gh, None),
     }
