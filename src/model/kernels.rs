@@ -990,6 +990,34 @@ impl CustomOp3 for GemmCol2im {
     }
 }
 
+/// The two taps of 1D linear sampling at `pos` over a signal of last + 1 values, as every
+/// lookup here samples: floor(pos) and floor(pos) + 1 with weights 1 - a and a, a tap
+/// outside [0, last] reading zero (NaN positions give NaN).
+#[derive(Clone, Copy)]
+struct LinearTaps {
+    i0: usize,
+    i1: usize,
+    in0: bool,
+    in1: bool,
+    a: f32,
+}
+
+impl LinearTaps {
+    #[inline(always)]
+    fn at(pos: f32, last: f32) -> Self {
+        let f = pos.floor();
+        let (in0, in1) = (f >= 0.0 && f <= last, f + 1.0 >= 0.0 && f + 1.0 <= last);
+        Self { i0: f.clamp(0.0, last) as usize, i1: (f + 1.0).clamp(0.0, last) as usize, in0, in1, a: pos - f }
+    }
+
+    /// The sampled value, `read(t)` giving the signal at tap t (only for taps inside).
+    #[inline(always)]
+    fn mix(self, read: impl Fn(usize) -> f32) -> f32 {
+        let t0 = if self.in0 { read(self.i0) } else { 0.0 };
+        let t1 = if self.in1 { read(self.i1) } else { 0.0 };
+        t0 * (1.0 - self.a) + t1 * self.a
+    }
+}
 /// Correlation lookup: `left` (M, C), already scaled by 1/sqrt(C), holds one row per
 /// pixel of `rows` image rows of `width` pixels each (M = rows * width); `right` (rows, L, C)
 /// the right features of those rows at this pyramid level; `x` (M, K) positions in level
@@ -1026,10 +1054,7 @@ impl CustomOp3 for CorrSample {
                 let feat = &fl[px * c..(px + 1) * c];
                 let row = &fr[(px / self.width) * l * c..(px / self.width + 1) * l * c];
                 for (j, &xj) in xs[px * k..(px + 1) * k].iter().enumerate() {
-                    let f = xj.floor();
-                    let a = xj - f;
-                    let tap = |t: f32| if t >= 0.0 && t <= last { dot(feat, &row[t as usize * c..(t as usize + 1) * c]) } else { 0.0 };
-                    dst[j] = tap(f) * (1.0 - a) + tap(f + 1.0) * a;
+                    dst[j] = LinearTaps::at(xj, last).mix(|t| dot(feat, &row[t * c..(t + 1) * c]));
                 }
             }
         });
@@ -1085,19 +1110,13 @@ impl candle_core::InplaceOp3 for SampleInto {
                 let base = if self.from_x { (x as f32 - d) * self.inv_scale } else { d * self.inv_scale };
                 let signals = &v[px * c * l..(px + 1) * c * l];
                 for j in 0..k {
-                    let pos = base + (j as f32 - self.radius as f32);
-                    let f = pos.floor();
-                    let a = pos - f;
-                    let (in0, in1) = (f >= 0.0 && f <= last, f + 1.0 >= 0.0 && f + 1.0 <= last);
-                    let (i0, i1) = (f.clamp(0.0, last) as usize, (f + 1.0).clamp(0.0, last) as usize);
+                    let taps = LinearTaps::at(base + (j as f32 - self.radius as f32), last);
                     for cc in 0..c {
                         let sig = &signals[cc * l..(cc + 1) * l];
-                        let t0 = if in0 { sig[i0] } else { 0.0 };
-                        let t1 = if in1 { sig[i1] } else { 0.0 };
                         let o = (bi * ch + self.channel + cc * k + j) * plane + y * w + x;
                         // SAFETY: o < b * ch * plane (checked shapes); only this task writes
                         // row y of image bi.
-                        unsafe { *at.get().add(o) = t0 * (1.0 - a) + t1 * a };
+                        unsafe { *at.get().add(o) = taps.mix(|t| sig[t]) };
                     }
                 }
             }
@@ -1140,15 +1159,10 @@ impl CustomOp2 for Sample1d {
                 let row = group * ROWS + r;
                 let signals = &v[row * c * l..(row + 1) * c * l];
                 for (j, &xj) in x[row * k..(row + 1) * k].iter().enumerate() {
-                    let f = xj.floor();
-                    let a = xj - f;
-                    let (in0, in1) = (f >= 0.0 && f <= last, f + 1.0 >= 0.0 && f + 1.0 <= last);
-                    let (i0, i1) = (f.clamp(0.0, last) as usize, (f + 1.0).clamp(0.0, last) as usize);
+                    let taps = LinearTaps::at(xj, last);
                     for ch in 0..c {
                         let sig = &signals[ch * l..(ch + 1) * l];
-                        let t0 = if in0 { sig[i0] } else { 0.0 };
-                        let t1 = if in1 { sig[i1] } else { 0.0 };
-                        dst[ch * k + j] = t0 * (1.0 - a) + t1 * a;
+                        dst[ch * k + j] = taps.mix(|t| sig[t]);
                     }
                 }
             }

@@ -87,7 +87,10 @@ impl Lookup {
             return self.sample_composed(disp);
         }
         let k = 2 * self.radius + 1;
-        let gev_channels = self.gev.as_ref().map_or(0, |g| g.levels[0].dim(1).unwrap_or(0));
+        let gev_channels = match &self.gev {
+            Some(g) => g.levels[0].dim(1)?,
+            None => 0,
+        };
         let levels = corr.levels.len();
         let out = Tensor::zeros((self.b, levels * (gev_channels + 1) * k, self.h, self.w), DType::F32, disp.device())?;
         let mut channel = 0;
@@ -95,7 +98,7 @@ impl Lookup {
             let scale = (1usize << i) as f32;
             if let Some(gev) = &self.gev {
                 sample_into(&out, &gev.levels[i], disp, channel, scale, self.radius, false)?;
-                channel += gev.levels[i].dim(1)? * k;
+                channel += gev_channels * k;
             }
             sample_into(&out, &corr.levels[i], disp, channel, scale, self.radius, true)?;
             channel += k;
