@@ -318,20 +318,13 @@ pub fn conv2d_bf16(x: &[f32], weights: &ConvWeights, bias: &[f32], (n, cin, h, w
                 // Wide column q = row * wq + col is output (row, col) where col < wout.
                 let end = (j + 32).min(wide);
                 for (o, src) in block.chunks_exact(32).take(cout).enumerate() {
-                    let mut q = j;
-                    while q < end {
-                        let (row, col) = (q / wq, q % wq);
-                        let run_end = end.min(row * wq + wq);
-                        if col < wout {
-                            let len = (row * wq + wout).min(run_end) - q;
-                            // SAFETY: output row `row` of channel o of image b, columns
-                            // col..col+len: only this block maps to them.
-                            let dst = unsafe { std::slice::from_raw_parts_mut(out_at.get().add(((b * cout + o) * hout + row) * wout + col), len) };
-                            for (d, &v) in dst.iter_mut().zip(&src[q - j..q - j + len]) {
-                                *d = if relu { (v + bias[o]).max(0.0) } else { v + bias[o] };
-                            }
+                    for (q, row, col, len) in super::kernels::output_runs(j, end, wq, wout) {
+                        // SAFETY: output row `row` of channel o of image b, columns
+                        // col..col+len: only this block maps to them.
+                        let dst = unsafe { std::slice::from_raw_parts_mut(out_at.get().add(((b * cout + o) * hout + row) * wout + col), len) };
+                        for (d, &v) in dst.iter_mut().zip(&src[q - j..q - j + len]) {
+                            *d = if relu { (v + bias[o]).max(0.0) } else { v + bias[o] };
                         }
-                        q = run_end;
                     }
                 }
             }

@@ -661,27 +661,20 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
                 }
                 // Column q of the band's wide map is output (r0 + q / wq, q % wq): keep q % wq < wout.
                 for (o, src) in dst.chunks_exact(cols).enumerate().map(|(i, src)| (m0 + i, src)) {
-                    let mut q = c0;
-                    while q < c0 + cols {
-                        let (row, col) = (q / wq, q % wq);
-                        let run_end = (c0 + cols).min(row * wq + wq);
-                        if col < wout {
-                            let len = (row * wq + wout).min(run_end) - q;
-                            let at = (o * dst_rows + row_off + row) * wout + col;
-                            // SAFETY: output row r0 + row of channel o, columns col..col+len,
-                            // inside the output image or the band buffer: only this block
-                            // maps to them (its columns q are its own).
-                            let dst_row = unsafe { std::slice::from_raw_parts_mut(dst_at.get().add(at), len) };
-                            let src_run = &src[q - c0..q - c0 + len];
-                            if relu {
-                                for (d, &v) in dst_row.iter_mut().zip(src_run) {
-                                    *d = v.max(0.0);
-                                }
-                            } else {
-                                dst_row.copy_from_slice(src_run);
+                    for (q, row, col, len) in output_runs(c0, c0 + cols, wq, wout) {
+                        let at = (o * dst_rows + row_off + row) * wout + col;
+                        // SAFETY: output row r0 + row of channel o, columns col..col+len,
+                        // inside the output image or the band buffer: only this block
+                        // maps to them (its columns q are its own).
+                        let dst_row = unsafe { std::slice::from_raw_parts_mut(dst_at.get().add(at), len) };
+                        let src_run = &src[q - c0..q - c0 + len];
+                        if relu {
+                            for (d, &v) in dst_row.iter_mut().zip(src_run) {
+                                *d = v.max(0.0);
                             }
+                        } else {
+                            dst_row.copy_from_slice(src_run);
                         }
-                        q = run_end;
                     }
                 }
             });
@@ -691,6 +684,24 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
         }
     }
     out
+}
+
+/// The output runs of wide-map columns start..end (column q is output pixel (q / wq, q % wq),
+/// kept where q % wq < wout): (q, row, col, len) for each run of kept columns within a row.
+/// How the f32 and bf16 convolutions crop their wide blocks.
+pub(super) fn output_runs(start: usize, end: usize, wq: usize, wout: usize) -> impl Iterator<Item = (usize, usize, usize, usize)> {
+    let mut q = start;
+    std::iter::from_fn(move || {
+        while q < end {
+            let (first, row, col) = (q, q / wq, q % wq);
+            let run_end = end.min(row * wq + wq);
+            q = run_end;
+            if col < wout {
+                return Some((first, row, col, (row * wq + wout).min(run_end) - first));
+            }
+        }
+        None
+    })
 }
 
 /// Weights (cout, k) regrouped for [`direct_taps`]: per block of DIRECT_CHANNELS output
