@@ -542,18 +542,19 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
     // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a
     // copy (the gathered path reads the weights as stored, the direct path its own packing).
     let taps = kh * kw;
-    let mut weights = vec![0f32; if gather || direct { 0 } else { raw_weights.len() }];
+    let weights: Vec<f32> = if gather || direct {
+        Vec::new()
+    } else {
+        // Entry t * cout * cin + oc is stored weight oc * taps + t (oc = o * cin + c).
+        (0..raw_weights.len()).map(|j| raw_weights[(j % (cout * cin)) * taps + j / (cout * cin)]).collect()
+    };
     let packed_direct = if direct { pack_direct(raw_weights, cout, cin * taps) } else { Vec::new() };
-    if !gather && !direct {
-        for (i, v) in raw_weights.iter().enumerate() {
-            let (oc, t) = (i / taps, i % taps);
-            weights[t * cout * cin + oc] = *v;
-        }
-    }
+    let out_len = n * cout * hout * wout;
     let (x_at, mut out, mut band_bufs) = match io {
         Io::Fresh(x) => {
             debug_assert_eq!(x.len(), n * cin * h * wd);
-            (x.as_ptr(), vec![0f32; n * cout * hout * wout], Vec::new())
+            // Not zeroed: the bands write every output value (set_len below).
+            (x.as_ptr(), Vec::<f32>::with_capacity(out_len), Vec::new())
         }
         Io::InPlace(x) => {
             assert!(s == 1 && cout == cin && (hout, wout) == (h, wd) && x.len() == n * cin * h * wd, "conv in place: the output must have the input's shape");
@@ -682,6 +683,12 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
         if let Some((i, r, n_rows)) = pending.take() {
             flush(&band_bufs[i], b, r, n_rows);
         }
+    }
+    if !in_place {
+        // SAFETY: every output value was written: the bands cover rows 0..hout of each
+        // image, a band's column blocks cover its rows * wq wide columns, and output_runs
+        // maps them onto every (row, col < wout).
+        unsafe { out.set_len(out_len) };
     }
     out
 }
