@@ -83,9 +83,70 @@ pub fn conv2d_act(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize,
     conv2d_with(x, w, bias, padding, stride, relu, None)
 }
 
-/// Where a convolution layer keeps its weights made into AMX's layout for bf16 mode, built
-/// on first use.
-pub type ConvCache = std::sync::OnceLock<std::sync::Arc<super::amx::ConvWeights>>;
+/// Where a convolution layer keeps its weights made into the layouts its kernels read, each
+/// built on first use: tap-major for the f32 per-tap GEMMs, AMX's for bf16 mode. Made per
+/// call, the tap-major copy was a serial pass over the weights on every GRU iteration
+/// (4-5 % of the busy thread's time in stage 2, the other thread idle meanwhile); kept,
+/// it costs one more copy of those weights (stereoflow-s: 73 MB).
+#[derive(Clone, Default)]
+pub struct ConvCache {
+    tap_major: std::sync::OnceLock<std::sync::Arc<TapMajor>>,
+    amx: std::sync::OnceLock<std::sync::Arc<super::amx::ConvWeights>>,
+}
+
+/// Conv weights (Cout, Cin, kh, kw) reordered tap-major, (kh*kw) x Cout x Cin: each tap's
+/// matrix contiguous, so the GEMM's packing of it is a copy.
+pub struct TapMajor {
+    shape: (usize, usize, usize, usize),
+    values: Vec<f32>,
+}
+
+impl TapMajor {
+    fn new(raw: &[f32], shape: (usize, usize, usize, usize)) -> Self {
+        let (cout, cin, kh, kw) = shape;
+        let (taps, matrix) = (kh * kw, cout * cin);
+        assert_eq!(raw.len(), taps * matrix, "TapMajor: weights do not have shape {shape:?}");
+        let mut values = vec![0f32; raw.len()];
+        // Entry t * matrix + oc is stored weight oc * taps + t (oc = o * cin + c).
+        values.par_chunks_mut(1 << 14).enumerate().for_each(|(chunk, dst)| {
+            for (i, v) in dst.iter_mut().enumerate() {
+                let j = (chunk << 14) + i;
+                *v = raw[(j % matrix) * taps + j / matrix];
+            }
+        });
+        TapMajor { shape, values }
+    }
+}
+
+/// How [`conv_taps_io`] runs a kxk convolution: (direct, gathered); neither is the per-tap
+/// GEMMs over tap-major weights.
+fn conv_path(cout: usize, cin: usize, taps: usize) -> (bool, bool) {
+    let direct = cout < DIRECT_BELOW_COUT && cin * taps <= DIRECT_MAX_INPUTS;
+    let gather = cin < GATHER_BELOW_CIN && !direct;
+    (direct, gather)
+}
+
+/// Whether a convolution runs per-tap GEMMs over tap-major weights (1x1 kernels are one
+/// GEMM over the weights as stored).
+fn uses_tap_major(cout: usize, cin: usize, taps: usize) -> bool {
+    taps > 1 && conv_path(cout, cin, taps) == (false, false)
+}
+
+/// The layer's cached value in `cell`, made by `make` on first use; an error if the cached
+/// value has another shape than `shape` (a cache shared by two weight tensors).
+fn cached<T>(cell: &std::sync::OnceLock<std::sync::Arc<T>>, w: &Tensor, shape: (usize, usize, usize, usize), make: impl FnOnce(&[f32]) -> T, shape_of: impl Fn(&T) -> (usize, usize, usize, usize)) -> Result<std::sync::Arc<T>> {
+    let made = match cell.get() {
+        Some(made) => made.clone(),
+        None => {
+            let values = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+            cell.get_or_init(|| std::sync::Arc::new(make(&values))).clone()
+        }
+    };
+    if shape_of(&made) != shape {
+        candle_core::bail!("conv2d: cached weights {:?} are not those of {shape:?} (one ConvCache per weight tensor)", shape_of(&made));
+    }
+    Ok(made)
+}
 
 /// conv2d_act; in bf16 mode with the weights made once into `cache` (the same `w` on every
 /// call) instead of on every call.
@@ -103,24 +164,13 @@ pub fn conv2d_with(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize
     let (kh, kw) = (w.dim(2)?, w.dim(3)?);
     let bf16 = precision() == Precision::Bf16 && cin >= AMX_MIN_CHANNELS && cout >= AMX_MIN_CHANNELS && kh * kw > 1;
     let shape = w.dims4()?;
-    let prepared = match cache {
-        Some(cache) if bf16 => {
-            let weights = match cache.get() {
-                Some(made) => made.clone(),
-                None => {
-                    let values = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-                    cache.get_or_init(|| std::sync::Arc::new(super::amx::ConvWeights::new(&values, shape))).clone()
-                }
-            };
-            if weights.shape() != shape {
-                candle_core::bail!("conv2d: cached weights {:?} are not those of {shape:?} (one ConvCache per weight tensor)", weights.shape());
-            }
-            Some(weights)
-        }
-        _ => None,
+    let (prepared, tap_major) = match cache {
+        Some(cache) if bf16 => (Some(cached(&cache.amx, w, shape, |v| super::amx::ConvWeights::new(v, shape), |m| m.shape())?), None),
+        Some(cache) if uses_tap_major(cout, cin, kh * kw) => (None, Some(cached(&cache.tap_major, w, shape, |v| TapMajor::new(v, shape), |m| m.shape)?)),
+        _ => (None, None),
     };
     let bias = bias_or_zeros(bias, cout, w)?;
-    x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: shape, bf16, prepared, relu })
+    x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: shape, bf16, prepared, tap_major, relu })
 }
 
 /// conv2d_act written over x itself: for a same-shaped convolution (stride 1, Cout = Cin,
@@ -134,8 +184,13 @@ pub fn conv2d_in_place(x: Tensor, w: &Tensor, bias: Option<&Tensor>, padding: us
     if !same_shape || !fast || precision() == Precision::Bf16 || (kh, kw) == (1, 1) {
         return conv2d_with(&x, w, bias, padding, 1, relu, cache);
     }
+    let shape = (cout, cin, kh, kw);
+    let tap_major = match cache {
+        Some(cache) if uses_tap_major(cout, cin, kh * kw) => Some(cached(&cache.tap_major, w, shape, |v| TapMajor::new(v, shape), |m| m.shape)?),
+        _ => None,
+    };
     let bias = bias_or_zeros(bias, cout, w)?;
-    x.inplace_op3(&w.contiguous()?, &bias, &InPlaceConv { padding, weight_shape: (cout, cin, kh, kw), relu })?;
+    x.inplace_op3(&w.contiguous()?, &bias, &InPlaceConv { padding, weight_shape: shape, tap_major, relu })?;
     Ok(x)
 }
 
@@ -143,7 +198,14 @@ pub fn conv2d_in_place(x: Tensor, w: &Tensor, bias: Option<&Tensor>, padding: us
 struct InPlaceConv {
     padding: usize,
     weight_shape: (usize, usize, usize, usize),
+    /// The weights tap-major, when the layer keeps them (else made per call).
+    tap_major: Option<std::sync::Arc<TapMajor>>,
     relu: bool,
+}
+
+/// `tap_major`'s values when they are those of `shape` (else None: made per call).
+fn tap_major_of(tap_major: &Option<std::sync::Arc<TapMajor>>, shape: (usize, usize, usize, usize)) -> Option<&[f32]> {
+    tap_major.as_deref().filter(|t| t.shape == shape).map(|t| t.values.as_slice())
 }
 
 impl candle_core::InplaceOp3 for InPlaceConv {
@@ -159,7 +221,8 @@ impl candle_core::InplaceOp3 for InPlaceConv {
             candle_core::bail!("stereoflow-conv2d-in-place: weights {:?} do not keep the shape of {cin} channels", self.weight_shape);
         }
         let x = f32_input_mut("stereoflow-conv2d-in-place", s1, l1)?;
-        conv_taps_io(Io::InPlace(x), weights, bias, (n, cin, h, wd), (cout, kh, kw), self.padding, 1, self.relu, BAND_FLOATS);
+        let tap_major = tap_major_of(&self.tap_major, self.weight_shape);
+        conv_taps_io(Io::InPlace(x), weights, tap_major, bias, (n, cin, h, wd), (cout, kh, kw), self.padding, 1, self.relu, BAND_FLOATS);
         Ok(())
     }
 }
@@ -446,6 +509,8 @@ struct TapGemmConv {
     bf16: bool,
     /// The weights in AMX's layout, when the layer keeps them (else made per call).
     prepared: Option<std::sync::Arc<super::amx::ConvWeights>>,
+    /// The weights tap-major, when the layer keeps them (else made per call).
+    tap_major: Option<std::sync::Arc<TapMajor>>,
     /// ReLU on the output.
     relu: bool,
 }
@@ -486,7 +551,8 @@ impl CustomOp3 for TapGemmConv {
         if hp < kh || wp < kw {
             candle_core::bail!("stereoflow-conv2d: kernel {kh}x{kw} larger than the padded input {hp}x{wp}");
         }
-        let out = conv_taps(x, weights, bias, (n, cin, h, wd), (cout, kh, kw), p, s, self.relu, BAND_FLOATS);
+        let tap_major = tap_major_of(&self.tap_major, self.weight_shape);
+        let out = conv_taps_io(Io::Fresh(x), weights, tap_major, bias, (n, cin, h, wd), (cout, kh, kw), p, s, self.relu, BAND_FLOATS);
         let (hout, wout) = ((hp - kh) / s + 1, (wp - kw) / s + 1);
         Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))))
     }
@@ -506,10 +572,11 @@ enum Io<'a> {
     InPlace(&'a mut [f32]),
 }
 
-/// conv2d in f32 into a new buffer: [`conv_taps_io`] with [`Io::Fresh`].
+/// conv2d in f32 into a new buffer: [`conv_taps_io`] with [`Io::Fresh`], weights as stored.
+#[cfg(test)]
 #[allow(clippy::too_many_arguments)]
 fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], dims: (usize, usize, usize, usize), kernel: (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
-    conv_taps_io(Io::Fresh(x), raw_weights, bias, dims, kernel, p, s, relu, band_floats)
+    conv_taps_io(Io::Fresh(x), raw_weights, None, bias, dims, kernel, p, s, relu, band_floats)
 }
 
 /// conv2d in f32 by tap GEMMs (the module's notes), or by direct accumulation for few
@@ -521,7 +588,7 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], dims: (usize, usize, 
 /// needs stride 1, cout == cin and padding (k - 1) / 2). Bands hold about `band_floats`
 /// floats of planes (at least one output row). Returns the new buffer (empty in place).
 #[allow(clippy::too_many_arguments)]
-fn conv_taps_io(io: Io, raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
+fn conv_taps_io(io: Io, raw_weights: &[f32], tap_major: Option<&[f32]>, bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
     let (hp, wp) = (h + 2 * p, wd + 2 * p);
     let (hout, wout) = ((hp - kh) / s + 1, (wp - kw) / s + 1);
     let wq = wp.div_ceil(s);
@@ -529,7 +596,7 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
     // row that keeps every tap's shifted view of r * wq columns inside its plane.
     let reach = (kh - 1) / s;
     // The direct path reads each plane value once per strip: its bands stay cache-sized.
-    let direct = cout < DIRECT_BELOW_COUT && cin * kh * kw <= DIRECT_MAX_INPUTS;
+    let (direct, gather) = conv_path(cout, cin, kh * kw);
     let band_floats = if direct { band_floats.min(DIRECT_BAND_FLOATS) } else { band_floats };
     let in_place = matches!(io, Io::InPlace(_));
     // In place, a band is written once the next band's planes are filled: the bands after
@@ -538,15 +605,17 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], bias: &[f32], (n, cin, h, wd): (usi
     let band_rows = (band_floats / (s * s * cin * wq).max(1)).saturating_sub(reach + 1).max(min_rows).clamp(1, hout.max(1));
     let hq = band_rows + reach + 1;
     let plane = hq * wq;
-    let gather = cin < GATHER_BELOW_CIN && !direct;
-    // Tap-major copy, (kh*kw) x cout x cin: each tap's matrix is contiguous, so packing it is a
-    // copy (the gathered path reads the weights as stored, the direct path its own packing).
+    // The per-tap GEMMs read the weights tap-major (the gathered path reads them as stored,
+    // the direct path its own packing): the layer's copy, or one made for this call.
     let taps = kh * kw;
-    let weights: Vec<f32> = if gather || direct {
-        Vec::new()
-    } else {
-        // Entry t * cout * cin + oc is stored weight oc * taps + t (oc = o * cin + c).
-        (0..raw_weights.len()).map(|j| raw_weights[(j % (cout * cin)) * taps + j / (cout * cin)]).collect()
+    let made;
+    let weights: &[f32] = match tap_major {
+        _ if gather || direct => &[],
+        Some(t) => t,
+        None => {
+            made = TapMajor::new(raw_weights, (cout, cin, kh, kw)).values;
+            &made
+        }
     };
     let packed_direct = if direct { pack_direct(raw_weights, cout, cin * taps) } else { Vec::new() };
     let out_len = n * cout * hout * wout;
@@ -1434,7 +1503,7 @@ pub(crate) mod tests {
                 for rows in [1, 2, 3, h] {
                     let band_floats = (rows + k) * c * wq;
                     let mut y = x.clone();
-                    let fresh = conv_taps_io(Io::InPlace(&mut y), &wt, &b, (n, c, h, w), (c, k, k), p, 1, relu, band_floats);
+                    let fresh = conv_taps_io(Io::InPlace(&mut y), &wt, None, &b, (n, c, h, w), (c, k, k), p, 1, relu, band_floats);
                     assert!(fresh.is_empty());
                     assert_eq!(y, want, "case {:?}, relu {relu}, {rows} rows per band", (n, c, h, w, k));
                 }
@@ -1455,6 +1524,34 @@ pub(crate) mod tests {
     }
 
 
+    /// An f32 convolution with its weights kept tap-major (a layer's ConvCache) gives exactly
+    /// what the per-call reordering gives, fresh and in place, on the first call and once
+    /// cached; tap-major weights of another shape are not used, and a cache filled by
+    /// another weight tensor is refused.
+    #[test]
+    fn f32_conv_with_cached_tap_major_weights_matches_per_call() {
+        let dev = Device::Cpu;
+        let (n, c, h, w) = (2, 40, 9, 11);
+        assert!(uses_tap_major(c, c, 9));
+        let x = Tensor::from_vec(values(n * c * h * w, 3), (n, c, h, w), &dev).unwrap();
+        let wt = Tensor::from_vec(values(c * c * 9, 4), (c, c, 3, 3), &dev).unwrap();
+        let b = Tensor::from_vec(values(c, 5), c, &dev).unwrap();
+        let flat = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let per_call = flat(conv2d_with(&x, &wt, Some(&b), 1, 1, true, None).unwrap());
+        let cache = ConvCache::default();
+        for _ in 0..2 {
+            assert_eq!(flat(conv2d_with(&x, &wt, Some(&b), 1, 1, true, Some(&cache)).unwrap()), per_call);
+            let y = (x.clone() * 1.0).unwrap(); // a buffer of its own
+            assert_eq!(flat(conv2d_in_place(y, &wt, Some(&b), 1, true, Some(&cache)).unwrap()), per_call);
+        }
+        assert!(cache.tap_major.get().is_some());
+        let other = std::sync::Arc::new(TapMajor::new(&values(c * c * 25, 6), (c, c, 5, 5)));
+        let op = TapGemmConv { padding: 1, stride: 1, weight_shape: (c, c, 3, 3), bf16: false, prepared: None, tap_major: Some(other), relu: true };
+        assert_eq!(flat(x.apply_op3_no_bwd(&wt, &b, &op).unwrap()), per_call);
+        let wt5 = Tensor::from_vec(values(c * c * 25, 7), (c, c, 5, 5), &dev).unwrap();
+        assert!(conv2d_with(&x, &wt5, Some(&b), 2, 1, true, Some(&cache)).is_err());
+    }
+
     /// A bf16 convolution with its weights made once (a layer's ConvCache) gives what the
     /// per-call conversion gives, and weights made for another shape are not used.
     #[test]
@@ -1469,7 +1566,7 @@ pub(crate) mod tests {
         let wt = Tensor::from_vec(values(cout * cin * 9, 4), (cout, cin, 3, 3), &dev).unwrap();
         let b = Tensor::from_vec(values(cout, 5), cout, &dev).unwrap();
         let run = |prepared: Option<std::sync::Arc<super::super::amx::ConvWeights>>| {
-            let op = TapGemmConv { padding: 1, stride: 1, weight_shape: (cout, cin, 3, 3), bf16: true, prepared, relu: true };
+            let op = TapGemmConv { padding: 1, stride: 1, weight_shape: (cout, cin, 3, 3), bf16: true, prepared, tap_major: None, relu: true };
             x.apply_op3_no_bwd(&wt, &b, &op).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
         };
         let per_call = run(None);
