@@ -118,6 +118,26 @@ pub fn vectorized<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// `n` floats made in parallel, `f(i, chunk)` writing chunk i (`chunk` floats, the last
+/// one fewer), each chunk zeroed by the task that then fills it. `vec![0.0; n]` first
+/// zeroes (and faults in) the whole buffer on the calling thread while the others wait:
+/// about a third of the serial time of stereoflow-s's stage 2 on 2 threads.
+pub fn par_filled(n: usize, chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut out: Vec<f32> = Vec::with_capacity(n);
+    out.spare_capacity_mut()[..n].par_chunks_mut(chunk.max(1)).enumerate().for_each(|(i, dst)| {
+        for v in dst.iter_mut() {
+            v.write(0.0);
+        }
+        // SAFETY: every element of dst was just initialised; MaybeUninit<f32> has f32's layout.
+        let dst = unsafe { &mut *(dst as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
+        f(i, dst);
+    });
+    // SAFETY: the chunks cover 0..n, each initialised above.
+    unsafe { out.set_len(n) };
+    out
+}
+
 multiversioned_map!(map1, a);
 multiversioned_map!(map2, a, b);
 multiversioned_map!(map3, a, b, c);
@@ -185,6 +205,19 @@ mod tests {
             1.0 - (-a * a).exp() / std::f64::consts::PI.sqrt() / (a + f)
         };
         v.copysign(x)
+    }
+
+    #[test]
+    fn par_filled_hands_each_chunk_zeroed_once() {
+        for (n, chunk) in [(0, 4), (1, 4), (10, 3), (4096, 1000), (5, 0)] {
+            let v = par_filled(n, chunk, |i, dst| {
+                assert!(dst.iter().all(|&x| x == 0.0));
+                for (j, x) in dst.iter_mut().enumerate() {
+                    *x = (i * chunk.max(1) + j) as f32;
+                }
+            });
+            assert_eq!(v, (0..n).map(|j| j as f32).collect::<Vec<_>>(), "n {n} chunk {chunk}");
+        }
     }
 
     #[test]

@@ -120,6 +120,88 @@ fn fused_cpu(x: &Tensor) -> bool {
     x.device().is_cpu() && x.dtype() == DType::F32
 }
 
+/// cat(parts, 1) of (B, Ci, H, W) maps, one task per output plane. candle copies the parts
+/// on the calling thread: with the ConvGRU's cat(h, x) at every iteration that was a
+/// serial tenth of stage 2's time on 2 threads. Other devices, dtypes and ranks: candle's.
+pub fn cat_channels(parts: &[Tensor]) -> Result<Tensor> {
+    let dims: Vec<_> = parts.iter().map(|t| t.dims4().ok()).collect();
+    let fits = !parts.is_empty() && parts.iter().all(fused_cpu) && dims.iter().all(|d| matches!((d, dims[0]), (Some((b, _, h, w)), Some((b0, _, h0, w0))) if (b, h, w) == (&b0, &h0, &w0)));
+    if !fits {
+        return Tensor::cat(parts, 1);
+    }
+    let (b, _, h, w) = dims[0].unwrap();
+    let channels: Vec<usize> = dims.iter().map(|d| d.unwrap().1).collect();
+    let total: usize = channels.iter().sum();
+    let px = h * w;
+    if b * total * px == 0 {
+        return Tensor::cat(parts, 1);
+    }
+    let parts: Vec<Tensor> = parts.iter().map(|t| t.contiguous()).collect::<Result<_>>()?;
+    let guards: Vec<_> = parts.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(parts.len());
+    for (storage, layout) in &guards {
+        match &**storage {
+            candle_core::Storage::Cpu(CpuStorage::F32(v)) => slices.push(&v[layout.start_offset()..][..layout.shape().elem_count()]),
+            _ => candle_core::bail!("cat_channels: a part is not f32 on the CPU"),
+        }
+    }
+    let out = fastmath::par_filled(b * total * px, px, |i, dst| {
+        let (bi, mut k) = (i / total, i % total);
+        let mut j = 0;
+        while k >= channels[j] {
+            k -= channels[j];
+            j += 1;
+        }
+        dst.copy_from_slice(&slices[j][(bi * channels[j] + k) * px..][..px]);
+    });
+    Tensor::from_vec(out, (b, total, h, w), parts[0].device())
+}
+
+/// avg_pool2d(kernel 3, stride 2, padding 1) with the zero padding counted (RAFT-Stereo's
+/// pool2x) in one parallel pass, summed in candle's order (so equal to the composition);
+/// None off the CPU or in another dtype (the caller's composition).
+pub fn pool2x(x: &Tensor) -> Result<Option<Tensor>> {
+    if !fused_cpu(x) || x.rank() != 4 || x.elem_count() == 0 {
+        return Ok(None);
+    }
+    Ok(Some(x.contiguous()?.apply_op1_no_bwd(&Pool2x)?))
+}
+
+struct Pool2x;
+
+impl candle_core::CustomOp1 for Pool2x {
+    fn name(&self) -> &'static str {
+        "stereoflow-pool2x"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [x] = f32_inputs("stereoflow-pool2x", [(s, l)])?;
+        let (b, c, h, w) = l.shape().dims4()?;
+        let (ho, wo) = ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1);
+        // candle scales the sum by 1/9 rounded to f32 (not a division).
+        const NINTH: f32 = (1.0f64 / 9.0) as f32;
+        let out = fastmath::par_filled(b * c * ho * wo, ho * wo, |i, dst| {
+            let src = &x[i * h * w..][..h * w];
+            for (oy, row) in dst.chunks_exact_mut(wo).enumerate() {
+                for (ox, v) in row.iter_mut().enumerate() {
+                    let mut sum = 0f32;
+                    // Padded row 2 oy + ky is input row 2 oy + ky - 1; zeros outside add nothing.
+                    for ky in 0..3 {
+                        let Some(y) = (2 * oy + ky).checked_sub(1).filter(|&y| y < h) else { continue };
+                        for kx in 0..3 {
+                            if let Some(xx) = (2 * ox + kx).checked_sub(1).filter(|&xx| xx < w) {
+                                sum += src[y * w + xx];
+                            }
+                        }
+                    }
+                    *v = sum * NINTH;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
+    }
+}
+
 /// The packed (scale, shift) second input; ones and zeros where absent.
 fn affine(len: usize, scale: Option<&Tensor>, shift: Option<&Tensor>, like: &Tensor) -> Result<Tensor> {
     let scale = match scale {
@@ -368,8 +450,9 @@ impl CustomOp2 for AddRelu {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let [a, b] = f32_inputs("stereoflow-add-relu", [(s1, l1), (s2, l2)])?;
-        let mut out = vec![0f32; a.len()];
-        out.par_chunks_mut(1 << 14).zip(a.par_chunks(1 << 14)).zip(b.par_chunks(1 << 14)).for_each(|((d, a), b)| {
+        const CHUNK: usize = 1 << 14;
+        let out = fastmath::par_filled(a.len(), CHUNK, |i, d| {
+            let (a, b) = (&a[i * CHUNK..][..d.len()], &b[i * CHUNK..][..d.len()]);
             fastmath::map2(d, a, b, |x, y| (x + y).max(0.0));
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
@@ -413,17 +496,17 @@ impl candle_core::CustomOp1 for ActivationOp {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let [x] = f32_inputs("stereoflow-activation", [(s, l)])?;
-        let mut out = vec![0f32; x.len()];
         // One monomorphic loop per activation, each compiled for the CPU's vector width.
-        fn run(dst: &mut [f32], src: &[f32], f: impl Fn(f32) -> f32 + Copy + Sync) {
-            dst.par_chunks_mut(1 << 14).zip(src.par_chunks(1 << 14)).for_each(|(d, s)| fastmath::map1(d, s, f));
+        fn run(src: &[f32], f: impl Fn(f32) -> f32 + Copy + Sync + Send) -> Vec<f32> {
+            const CHUNK: usize = 1 << 14;
+            fastmath::par_filled(src.len(), CHUNK, |i, d| fastmath::map1(d, &src[i * CHUNK..][..d.len()], f))
         }
-        match self.0 {
-            Activation::GeluErf => run(&mut out, x, fastmath::gelu_erf),
-            Activation::Silu => run(&mut out, x, fastmath::silu),
-            Activation::Sigmoid => run(&mut out, x, fastmath::sigmoid),
-            Activation::Tanh => run(&mut out, x, fastmath::tanh),
-        }
+        let out = match self.0 {
+            Activation::GeluErf => run(x, fastmath::gelu_erf),
+            Activation::Silu => run(x, fastmath::silu),
+            Activation::Sigmoid => run(x, fastmath::sigmoid),
+            Activation::Tanh => run(x, fastmath::tanh),
+        };
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 }
@@ -474,11 +557,11 @@ impl candle_core::CustomOp3 for NerfBlock {
         if hx_x != hx || l2.shape().dims2()? != (patches, 2 * n) || g.len() != hx {
             candle_core::bail!("stereoflow-nerf-block: shapes {:?} {:?} {:?} do not fit hx {hx}, ratio {}", l1.shape(), l2.shape(), l3.shape(), self.ratio);
         }
-        let mut out = vec![0f32; x.len()];
         // RMSNorm as GroupNorm's loop: the weight as scale, no shift.
         let rms = GroupNorm { len: hx, eps: self.eps, norm: Norm::Rms, relu: false };
         let g_affine: Vec<f32> = g.iter().copied().chain(std::iter::repeat_n(0.0, hx)).collect();
-        out.par_chunks_mut(pixels * hx).zip(x.par_chunks(pixels * hx)).zip(params.par_chunks(2 * n)).for_each(|((dst, src), p)| fastmath::vectorized(#[inline(always)] || {
+        let out = fastmath::par_filled(x.len(), pixels * hx, |i, dst| fastmath::vectorized(#[inline(always)] || {
+            let (src, p) = (&x[i * pixels * hx..][..dst.len()], &params[i * 2 * n..][..2 * n]);
             // Normalised weights: column o of W (rows = inputs) divided by its L2 norm.
             let normalized = |w: &[f32], rows: usize, cols: usize| -> Vec<f32> {
                 let mut norms = vec![0f32; cols];
@@ -574,8 +657,7 @@ impl candle_core::CustomOp3 for PixelEmbed {
         let (gh, gw) = (h / p, w / p);
         let (wd, rest) = table.split_at(hx);
         let (wu, pos) = rest.split_at(hx);
-        let mut out = vec![0f32; self.b * h * w * hx];
-        out.par_chunks_mut(p * p * hx).enumerate().for_each(|(q, dst)| fastmath::vectorized(#[inline(always)] || {
+        let out = fastmath::par_filled(self.b * h * w * hx, p * p * hx, |q, dst| fastmath::vectorized(#[inline(always)] || {
             let (b, gy, gx) = (q / (gh * gw), q / gw % gh, q % gw);
             for (k, (d, pk)) in dst.chunks_exact_mut(hx).zip(pos.chunks_exact(hx)).enumerate() {
                 let (y, x) = (gy * p + k / p, gx * p + k % p);
@@ -641,9 +723,8 @@ impl candle_core::CustomOp3 for GruGates {
         }
         let (cx, px) = (width - n, h * w);
         let out_c = 3 * n + cx;
-        let mut out = vec![0f32; b * out_c * px];
         // One task per (image, output channel) plane.
-        out.par_chunks_mut(px).enumerate().for_each(|(i, dst)| {
+        let out = fastmath::par_filled(b * out_c * px, px, |i, dst| {
             let (bi, ch) = (i / out_c, i % out_c);
             fn plane(t: &[f32], bi: usize, channels: usize, k: usize, px: usize) -> &[f32] {
                 &t[(bi * channels + k) * px..(bi * channels + k + 1) * px]
@@ -681,8 +762,7 @@ impl candle_core::CustomOp3 for GruUpdate {
             candle_core::bail!("stereoflow-gru-update: shapes {:?} {:?} {:?} do not fit", l1.shape(), l2.shape(), l3.shape());
         }
         let px = h * w;
-        let mut out = vec![0f32; b * n * px];
-        out.par_chunks_mut(px).enumerate().for_each(|(i, dst)| {
+        let out = fastmath::par_filled(b * n * px, px, |i, dst| {
             let (bi, k) = (i / n, i % n);
             let qp = &q[i * px..(i + 1) * px];
             let cq = &c[(bi * 3 * n + 2 * n + k) * px..][..px];
@@ -698,6 +778,33 @@ impl candle_core::CustomOp3 for GruUpdate {
 mod tests {
     use super::*;
     use crate::model::kernels::tests::{max_diff, values};
+
+    #[test]
+    fn cat_channels_matches_candle() {
+        let dev = candle_core::Device::Cpu;
+        for (seed, &(b, h, w)) in [(2, 3, 5), (1, 1, 1), (3, 4, 7)].iter().enumerate() {
+            let parts: Vec<Tensor> = [1, 4, 2].iter().enumerate().map(|(j, &c)| Tensor::from_vec(values(b * c * h * w, (seed * 10 + j) as u64), (b, c, h, w), &dev).unwrap()).collect();
+            assert_eq!(max_diff(&cat_channels(&parts).unwrap(), &Tensor::cat(&parts, 1).unwrap()), 0.0);
+            // A non-contiguous part, and shapes candle must refuse.
+            let t = parts[1].transpose(2, 3).unwrap().transpose(2, 3).unwrap().narrow(1, 1, 2).unwrap();
+            assert_eq!(max_diff(&cat_channels(&[t.clone(), parts[0].clone()]).unwrap(), &Tensor::cat(&[t, parts[0].clone()], 1).unwrap()), 0.0);
+        }
+        let a = Tensor::zeros((1, 2, 3, 4), DType::F32, &dev).unwrap();
+        let other = Tensor::zeros((1, 2, 3, 5), DType::F32, &dev).unwrap();
+        assert!(cat_channels(&[a, other]).is_err());
+    }
+
+    #[test]
+    fn pool2x_matches_the_composition_exactly() {
+        let dev = candle_core::Device::Cpu;
+        for (seed, &(b, c, h, w)) in [(1, 2, 7, 9), (2, 3, 8, 8), (1, 1, 1, 1), (1, 2, 2, 5), (1, 1, 5, 1)].iter().enumerate() {
+            let x = Tensor::from_vec(values(b * c * h * w, seed as u64 + 3), (b, c, h, w), &dev).unwrap();
+            let want = x.pad_with_zeros(2, 1, 1).unwrap().pad_with_zeros(3, 1, 1).unwrap().avg_pool2d_with_stride((3, 3), (2, 2)).unwrap();
+            let got = pool2x(&x).unwrap().unwrap();
+            assert_eq!(got.dims(), want.dims());
+            assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w));
+        }
+    }
     use candle_core::Device;
 
     /// Each fused normalisation against its candle composition, over shapes

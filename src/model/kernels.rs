@@ -630,7 +630,9 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], tap_major: Option<&[f32]>, bias: &[
             (x.as_mut_ptr() as *const f32, Vec::new(), vec![vec![0f32; cout * band_rows * wout]; 2])
         }
     };
-    let mut planes = vec![0f32; s * s * cin * plane];
+    // Zeroed by all threads (the padding stays zero): on the calling thread alone, its
+    // zeroing and page faults kept the others waiting.
+    let mut planes = super::fastmath::par_filled(s * s * cin * plane, 1 << 16, |_, _| {});
     // Rows of input a block reads per GEMM: cin, or all taps' cin x kh x kw when gathered.
     let k_rows = if gather { cin * kh * kw } else { cin };
     // Writes a finished band buffer (cout x band_rows x wout, `rows` valid) over rows r0.. of

@@ -214,6 +214,9 @@ pub fn resize_bilinear_composed(x: &Tensor, h: usize, w: usize) -> Result<Tensor
 
 /// avg_pool2d(kernel 3, stride 2, padding 1), zero padding counted (RAFT-Stereo's pool2x).
 pub fn pool2x(x: &Tensor) -> Result<Tensor> {
+    if let Some(pooled) = super::fused::pool2x(x)? {
+        return Ok(pooled);
+    }
     let padded = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
     padded.avg_pool2d_with_stride((3, 3), (2, 2))
 }

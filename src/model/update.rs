@@ -6,7 +6,7 @@ use candle_core::{Result, Tensor};
 use super::config::StageSettings;
 use super::layers::Conv2d;
 use super::lookup::Lookup;
-use super::fused::{gru_gates, gru_update};
+use super::fused::{cat_channels, gru_gates, gru_update};
 use super::ops::{convex_upsample, pool2x, resize_bilinear};
 use super::taps::Taps;
 use super::weights::Weights;
@@ -57,7 +57,7 @@ impl ConvGru {
         let mut parts = Vec::with_capacity(inputs.len() + 1);
         parts.push(h.clone());
         parts.extend(inputs);
-        let hx = Tensor::cat(&parts, 1)?;
+        let hx = super::fused::cat_channels(&parts)?;
         drop(parts);
         let zr = self.convzr.forward(&hx)?;
         let gates = gru_gates(&zr, &c.zrq, &hx)?; // [r*h | x | z | h]
@@ -91,8 +91,8 @@ impl MotionEncoder {
     fn forward(&self, disp: &Tensor, corr: &Tensor) -> Result<Tensor> {
         let c = self.convc2.forward_relu(&self.convc1.forward_relu(corr)?)?;
         let d = self.convd2.forward_relu(&self.convd1.forward_relu(disp)?)?;
-        let out = self.conv.forward_relu(&Tensor::cat(&[c, d], 1)?)?;
-        Tensor::cat(&[&out, disp], 1)
+        let out = self.conv.forward_relu(&cat_channels(&[c, d])?)?;
+        cat_channels(&[out, disp.clone()])
     }
 }
 
