@@ -9,11 +9,15 @@ Per size it prints the time of each stage (encoders = padding, normalisation, Vi
 cnet, fnet; stage 1 = volume, hourglass, GRU, upsampling and StereoDiT_1/8 sampling;
 stage 2 = the 1/4 GRU and StereoDiT_1/4 sampling), the total, the Rust/PyTorch ratio and
 each side's peak resident memory (PyTorch: ru_maxrss of its own process; Rust:
-/usr/bin/time -v). Each side runs in a fresh process per size; with --warmup N, N runs
-before the timed ones are not counted (default 0: both sides timed cold, weights
-already loaded). --precision runs the Rust side once per listed `--precision` (bf16:
-AMX), each against the same PyTorch (f32) run. Needs the release binary (built here)
-and torch.
+/usr/bin/time -v). The two sides take turns: PyTorch runs in one process per size
+(weights loaded once) and times one pass whenever asked, then each listed Rust precision
+runs once in a fresh process, and so on `--repeats` times, so a drift in the machine's
+speed (this VM's varies by 10-30 % over minutes) reaches both sides alike. With
+--warmup N, N passes of each side before the timed ones are not counted (default 0:
+PyTorch's first pass is cold, its later ones run in the warm process; each Rust pass is
+cold, weights already loaded). --precision runs the Rust side once per listed
+`--precision` (bf16: AMX), each against the same PyTorch (f32) passes. Needs the release
+binary (built here) and torch.
 """
 import argparse
 import json
@@ -90,52 +94,79 @@ def run():
             "stage2": marks["final"] - marks["dit1.out"], "total": marks["final"] - t0}
 for _ in range(WARMUP):
     run()
-runs = [run() for _ in range(REPEATS)]
-best = {k: sorted(x[k] for x in runs)[len(runs) // 2] for k in runs[0]}  # median
-best["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-print(json.dumps(best))
+# One timed pass per line on stdin; "peak" ends it with the process's peak memory.
+for line in sys.stdin:
+    if line.strip() == "peak":
+        print(json.dumps({"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}), flush=True)
+        break
+    print(json.dumps(run()), flush=True)
 """
 
 
-def bench_torch(weights, left, right, threads, repeats, warmup):
-    code = (TORCH_CHILD.replace("ROOT", repr(ROOT)).replace("THREADS", str(threads)).replace("WARMUP", str(warmup))
-            .replace("WEIGHTS", repr(weights)).replace("LEFT", repr(left)).replace("RIGHT", repr(right))
-            .replace("REPEATS", str(repeats)))
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+class TorchSide:
+    """The PyTorch reference in a process of its own, timing one pass per `run()`."""
+
+    def __init__(self, weights, left, right, threads, warmup):
+        code = (TORCH_CHILD.replace("ROOT", repr(ROOT)).replace("THREADS", str(threads)).replace("WARMUP", str(warmup))
+                .replace("WEIGHTS", repr(weights)).replace("LEFT", repr(left)).replace("RIGHT", repr(right)))
+        self.p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    def ask(self, line):
+        self.p.stdin.write(line + "\n")
+        self.p.stdin.flush()
+        out = self.p.stdout.readline()
+        if not out:
+            raise SystemExit(f"the PyTorch side exited ({self.p.wait()})")
+        return json.loads(out)
+
+    def run(self):
+        return self.ask("run")
+
+    def close(self):
+        """The process's peak resident memory in MB; ends it."""
+        peak = self.ask("peak")["peak_mb"]
+        self.p.stdin.close()
+        self.p.wait()
+        return peak
 
 
-def bench_rust(binary, weights, left, right, threads, repeats, warmup, precision="f32"):
-    """`repeats` timed runs, each a fresh process running `warmup` + 1 pairs (a list file);
-    the warm-up pairs' times are measured alone and subtracted. Medians per stage; peak RSS
-    the largest of the runs' (/usr/bin/time -v)."""
-    def run(pairs):
+def median(runs):
+    return {k: sorted(x[k] for x in runs)[len(runs) // 2] for k in runs[0]}
+
+
+class RustSide:
+    """The Rust binary, a fresh process per timed pass (a list file of `warmup` + 1 pairs:
+    the warm-up pairs' times, measured alone once, are subtracted)."""
+
+    def __init__(self, binary, weights, left, right, threads, warmup, precision):
+        self.binary, self.weights, self.left, self.right = binary, weights, left, right
+        self.threads, self.warmup, self.precision = threads, warmup, precision
+        self.warm = self.times(warmup)[0] if warmup else {"encoders": 0.0, "stage 1": 0.0, "stage 2": 0.0}
+        self.peak_kb = 0
+
+    def times(self, pairs):
         lst = os.path.join(OUT, f"pairs_{pairs}.txt")
         with open(lst, "w") as f:
             for i in range(pairs):
-                f.write(f"{left} {right} p{i}\n")
-        c = ["/usr/bin/time", "-v", binary, "--threads", str(threads), "--quiet", "infer", "--list", lst,
-             "-o", os.path.join(OUT, "rust-out"), "--format", "pfm", "--weights", weights, "--seed", "0", "--timings",
-             "--precision", precision]
+                f.write(f"{self.left} {self.right} p{i}\n")
+        c = ["/usr/bin/time", "-v", self.binary, "--threads", str(self.threads), "--quiet", "infer", "--list", lst,
+             "-o", os.path.join(OUT, "rust-out"), "--format", "pfm", "--weights", self.weights, "--seed", "0", "--timings",
+             "--precision", self.precision]
         p = subprocess.run(c, capture_output=True, text=True)
         if p.returncode != 0:
             raise SystemExit(p.stderr)
         t = {k: float(v) for k, v in re.findall(r"^\s+(encoders|stage 1|stage 2|total)\s+([0-9.]+) s total", p.stderr, re.M)}
         rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", p.stderr).group(1))
         return t, rss
-    zero = {"encoders": 0.0, "stage 1": 0.0, "stage 2": 0.0}
-    warm = run(warmup)[0] if warmup else zero
-    runs, peak = [], 0
-    for _ in range(repeats):
-        both, rss = run(warmup + 1)
-        peak = max(peak, rss)
-        r = {"encoders": both["encoders"] - warm["encoders"], "stage1": both["stage 1"] - warm["stage 1"],
-             "stage2": both["stage 2"] - warm["stage 2"]}
+
+    def run(self):
+        both, rss = self.times(self.warmup + 1)
+        self.peak_kb = max(self.peak_kb, rss)
+        w = self.warm
+        r = {"encoders": both["encoders"] - w["encoders"], "stage1": both["stage 1"] - w["stage 1"],
+             "stage2": both["stage 2"] - w["stage 2"]}
         r["total"] = r["encoders"] + r["stage1"] + r["stage2"]
-        runs.append(r)
-    res = {k: sorted(x[k] for x in runs)[len(runs) // 2] for k in runs[0]}  # median
-    res["peak_mb"] = peak / 1024
-    return res
+        return r
 
 
 def main():
@@ -155,18 +186,29 @@ def main():
     cpu = next((l.split(":")[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
     import torch
     print(f"{a.config}, random weights, iters and steps of the config; "
-          f"{a.warmup} warm-up and {a.repeats} timed run(s) per side, medians; "
+          f"{a.warmup} warm-up and {a.repeats} timed run(s) per side, taking turns, medians; "
           f"{os.cpu_count()} cores ({cpu}); torch {torch.__version__}")
     print(f"{'threads':>7} {'size':>9} {'rust':>5} {'stage':>9} {'torch s':>9} {'rust s':>9} {'rust/torch':>10}", flush=True)
     results = {}
     for threads in [int(t) for t in str(a.threads).split(",")]:
         for size in sizes:
             l, r = pairs[size]
-            t = bench_torch(weights, l, r, threads, a.repeats, a.warmup)
-            results[f"{threads}t-{size[0]}x{size[1]}"] = {"torch": t}
-            for precision in a.precision.split(","):
-                rs = bench_rust(binary, weights, l, r, threads, a.repeats, a.warmup, precision)
+            precisions = a.precision.split(",")
+            torch_side = TorchSide(weights, l, r, threads, a.warmup)
+            rust_sides = {p: RustSide(binary, weights, l, r, threads, a.warmup, p) for p in precisions}
+            torch_runs, rust_runs = [], {p: [] for p in precisions}
+            for _ in range(a.repeats):  # taking turns
+                torch_runs.append(torch_side.run())
+                for p in precisions:
+                    rust_runs[p].append(rust_sides[p].run())
+            t = median(torch_runs)
+            t["peak_mb"] = torch_side.close()
+            results[f"{threads}t-{size[0]}x{size[1]}"] = {"torch": t, "torch_runs": torch_runs}
+            for precision in precisions:
+                rs = median(rust_runs[precision])
+                rs["peak_mb"] = rust_sides[precision].peak_kb / 1024
                 results[f"{threads}t-{size[0]}x{size[1]}"][f"rust-{precision}"] = rs
+                results[f"{threads}t-{size[0]}x{size[1]}"][f"rust-{precision}_runs"] = rust_runs[precision]
                 for k in ("encoders", "stage1", "stage2", "total"):
                     print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {k:>9} {t[k]:9.2f} {rs[k]:9.2f} {rs[k] / t[k]:10.2f}")
                 print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {'peak MB':>9} {t['peak_mb']:9.0f} {rs['peak_mb']:9.0f} "
