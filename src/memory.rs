@@ -23,17 +23,18 @@ use crate::model::config::Config;
 use anyhow::{bail, Result};
 use std::path::Path;
 
-/// Fixed cost of the process: binary, thread stacks, allocator arenas.
-const BASE_BYTES: f64 = 32.8e6;
+/// Fixed cost of the process: binary, thread stacks, allocator arenas (measured: the
+/// built-in model on a 96x64 pair peaks at 13.5 MB).
+const BASE_BYTES: f64 = 14e6;
 /// Measured bytes per byte of [`width_per_pixel`]'s count.
-const LINEAR_COEF: f64 = 0.201;
+const LINEAR_COEF: f64 = 0.255;
 /// Bytes held per byte of a stored stage-2 correlation pyramid (wide images compute
 /// it on the fly instead: model::lookup::CORR_STORE_BYTES).
-const CORR2_COPIES: f64 = 1.512;
+const CORR2_COPIES: f64 = 1.298;
 /// Bytes held per byte of the stage-1 correlation pyramid (1/8 scale, always stored).
 /// Fitted: larger than one copy, it also stands for stage 1's other costs that grow
 /// with P * Wp.
-const CORR1_COPIES: f64 = 7.829;
+const CORR1_COPIES: f64 = 4.822;
 /// Bytes held per byte of one block of attention scores (model::ops::attention).
 const ATTENTION_COPIES: f64 = 1.0;
 
@@ -41,12 +42,11 @@ const ATTENTION_COPIES: f64 = 1.0;
 /// `weight_bytes` is the parameters in f32, as the engine holds them.
 ///
 /// [`COEFFICIENTS`] were fitted by examples/fit_memory.rs (relative least squares) on 9
-/// runs at 2 threads, session 8, after the residual blocks wrote conv2 over conv1's output,
-/// the pixel decoder went a chunk of patch rows at a time and the ConvGRU dropped its
-/// inputs early (stereoflow-s at 1482x1000 2.09 -> 1.74 GB): the built-in model at 320x240,
-/// 741x500, 1024x704, 1482x1000, 2000x1350 and 2964x1988, stereoflow-s at 512x256, 960x540
-/// and 1482x1000. Every estimate is within 0.73-1.21 of the measured peak (below 0.85
-/// only at stereoflow-s's 512x256, by 159 MB).
+/// runs at 2 threads, session 9, after the fused ops' outputs came to be zeroed by the
+/// tasks that fill them (the built-in model at 2964x1988 2.01 -> 1.54 GB; the base cost
+/// remeasured): the built-in model at 320x240, 741x500, 1024x704, 1482x1000, 2000x1350 and
+/// 2964x1988, stereoflow-s at 512x256, 960x540 and 1482x1000. Every estimate is within
+/// 0.73-1.17 of the measured peak (below 0.85 only at stereoflow-s's 512x256, by 160 MB).
 pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 {
     terms(cfg, weight_bytes, padded).total(COEFFICIENTS) as u64
 }

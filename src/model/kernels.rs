@@ -106,9 +106,8 @@ impl TapMajor {
         let (cout, cin, kh, kw) = shape;
         let (taps, matrix) = (kh * kw, cout * cin);
         assert_eq!(raw.len(), taps * matrix, "TapMajor: weights do not have shape {shape:?}");
-        let mut values = vec![0f32; raw.len()];
         // Entry t * matrix + oc is stored weight oc * taps + t (oc = o * cin + c).
-        values.par_chunks_mut(1 << 14).enumerate().for_each(|(chunk, dst)| {
+        let values = super::fastmath::par_filled(raw.len(), 1 << 14, |chunk, dst| {
             for (i, v) in dst.iter_mut().enumerate() {
                 let j = (chunk << 14) + i;
                 *v = raw[(j % matrix) * taps + j / matrix];
@@ -138,8 +137,14 @@ fn cached<T>(cell: &std::sync::OnceLock<std::sync::Arc<T>>, w: &Tensor, shape: (
     let made = match cell.get() {
         Some(made) => made.clone(),
         None => {
-            let values = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-            cell.get_or_init(|| std::sync::Arc::new(make(&values))).clone()
+            // Read in place (to_vec1 would copy the weights on this thread first).
+            let w = w.contiguous()?;
+            let (storage, layout) = w.storage_and_layout();
+            let candle_core::Storage::Cpu(CpuStorage::F32(all)) = &*storage else {
+                candle_core::bail!("conv2d: weights are not f32 on the CPU");
+            };
+            let values = &all[layout.start_offset()..][..layout.shape().elem_count()];
+            cell.get_or_init(|| std::sync::Arc::new(make(values))).clone()
         }
     };
     if shape_of(&made) != shape {
@@ -234,7 +239,13 @@ pub type PackedWeights = std::sync::OnceLock<std::sync::Arc<super::amx::PackedB>
 /// weights are stored transposed. bf16 on AMX when that precision is set, with the
 /// weights packed once into `packed` (the same `wt` on every call).
 pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>, packed: &PackedWeights) -> Result<Tensor> {
-    let bf16 = precision() == Precision::Bf16 && x.device().is_cpu() && x.dtype() == DType::F32 && wt.dtype() == DType::F32;
+    let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && wt.dtype() == DType::F32;
+    let bf16 = precision() == Precision::Bf16 && cpu_f32;
+    let rows = x.elem_count() / x.dims().last().copied().unwrap_or(1).max(1);
+    if !bf16 && cpu_f32 && rows >= 2 * LINEAR_ROWS_PER_TASK && wt.rank() == 2 {
+        let bias = bias_or_zeros(bias, wt.dim(1)?, wt)?;
+        return x.contiguous()?.apply_op3_no_bwd(&wt.contiguous()?, &bias, &F32Linear);
+    }
     if !bf16 {
         let y = x.broadcast_matmul(wt)?;
         return match bias {
@@ -394,6 +405,47 @@ fn attention_f32(q: &[f32], k: &[f32], v: &[f32], heads: usize, l: usize, lk: us
         }
     });
     out
+}
+
+/// Fewest rows of x one task of [`F32Linear`] multiplies.
+const LINEAR_ROWS_PER_TASK: usize = 64;
+
+/// The f32 linear layer, x (rows, in) wt (in, out) + bias, a block of rows per task, each
+/// block's output started from the bias by the task itself. candle's matmul zeroes the
+/// output and adds the broadcast bias on the calling thread: the StereoDiTs' and ViT's
+/// linear layers spent a tenth of their time there with the other thread idle.
+struct F32Linear;
+
+impl CustomOp3 for F32Linear {
+    fn name(&self) -> &'static str {
+        "stereoflow-linear"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [x, wt, bias] = f32_inputs("stereoflow-linear", [(s1, l1), (s2, l2), (s3, l3)])?;
+        let (inner, out) = l2.shape().dims2()?;
+        let dims = l1.shape().dims();
+        if dims.last() != Some(&inner) || bias.len() != out || inner == 0 || out == 0 {
+            candle_core::bail!("stereoflow-linear: weights {:?} do not fit input {:?}", (inner, out), l1.shape());
+        }
+        let rows = x.len() / inner;
+        let per_task = rows.div_ceil(TASKS_PER_THREAD * rayon::current_num_threads()).max(LINEAR_ROWS_PER_TASK);
+        let y = super::fastmath::par_filled(rows * out, per_task * out, |task, dst| {
+            let n = dst.len() / out;
+            for row in dst.chunks_exact_mut(out) {
+                row.copy_from_slice(bias);
+            }
+            let xs = &x[task * per_task * inner..][..n * inner];
+            // SAFETY: dst is n x out (row stride out), xs n x inner, wt inner x out, all
+            // row-major and in bounds.
+            unsafe {
+                gemm::gemm(n, out, inner, dst.as_mut_ptr(), 1, out as isize, true, xs.as_ptr(), 1, inner as isize, wt.as_ptr(), 1, out as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+            }
+        });
+        let mut shape = dims.to_vec();
+        *shape.last_mut().expect("dims checked non-empty") = out;
+        Ok((CpuStorage::F32(y), Shape::from(shape)))
+    }
 }
 
 /// The bf16 linear layer as a CustomOp2 of x and the bias, with the packed weights.
@@ -1525,6 +1577,30 @@ pub(crate) mod tests {
         assert_eq!(conv2d_in_place(xt, &wt, None, 1, false, None).unwrap().dims(), &[1, 1, 6, 6]);
     }
 
+
+    /// The row-blocked f32 linear layer against candle's matmul plus bias, over shapes with
+    /// one and several blocks (a partial last one), batched inputs and no bias.
+    #[test]
+    fn f32_linear_matches_candle() {
+        let dev = Device::Cpu;
+        let packed = PackedWeights::new();
+        for (seed, &(lead, rows, inner, out)) in [(1, 128, 16, 24), (2, 200, 33, 7), (1, 1000, 64, 96), (3, 50, 8, 8)].iter().enumerate() {
+            let x = Tensor::from_vec(values(lead * rows * inner, seed as u64 + 1), (lead, rows, inner), &dev).unwrap();
+            let wt = Tensor::from_vec(values(inner * out, seed as u64 + 2), (inner, out), &dev).unwrap();
+            let b = Tensor::from_vec(values(out, seed as u64 + 3), out, &dev).unwrap();
+            for bias in [Some(&b), None] {
+                let want = x.broadcast_matmul(&wt).unwrap();
+                let want = match bias {
+                    Some(b) => want.broadcast_add(b).unwrap(),
+                    None => want,
+                };
+                let got = linear(&x, &wt, bias, &packed).unwrap();
+                assert_eq!(got.dims(), want.dims());
+                let d = max_diff(&got, &want);
+                assert!(d <= 1e-5 * (inner as f32).sqrt(), "{:?}: {d}", (lead, rows, inner, out));
+            }
+        }
+    }
 
     /// An f32 convolution with its weights kept tap-major (a layer's ConvCache) gives exactly
     /// what the per-call reordering gives, fresh and in place, on the first call and once
