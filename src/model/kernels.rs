@@ -242,7 +242,7 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>, packed: &PackedWei
     let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && wt.dtype() == DType::F32;
     let bf16 = precision() == Precision::Bf16 && cpu_f32;
     let rows = x.elem_count() / x.dims().last().copied().unwrap_or(1).max(1);
-    if !bf16 && cpu_f32 && rows >= 2 * LINEAR_ROWS_PER_TASK && wt.rank() == 2 {
+    if !bf16 && cpu_f32 && rows >= 2 * LINEAR_ROWS_PER_TASK && wt.rank() == 2 && wt.dim(1)? > 0 {
         let bias = bias_or_zeros(bias, wt.dim(1)?, wt)?;
         return x.contiguous()?.apply_op3_no_bwd(&wt.contiguous()?, &bias, &F32Linear);
     }
@@ -783,22 +783,20 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], tap_major: Option<&[f32]>, bias: &[
                         }
                     }
                 }
+                if relu {
+                    for v in dst.iter_mut() {
+                        *v = v.max(0.0);
+                    }
+                }
                 // Column q of the band's wide map is output (r0 + q / wq, q % wq): keep q % wq < wout.
                 for (o, src) in dst.chunks_exact(cols).enumerate().map(|(i, src)| (m0 + i, src)) {
                     for (q, row, col, len) in output_runs(c0, c0 + cols, wq, wout) {
                         let at = (o * dst_rows + row_off + row) * wout + col;
                         // SAFETY: output row r0 + row of channel o, columns col..col+len,
                         // inside the output image or the band buffer: only this block
-                        // maps to them (its columns q are its own).
-                        let dst_row = unsafe { std::slice::from_raw_parts_mut(dst_at.get().add(at), len) };
-                        let src_run = &src[q - c0..q - c0 + len];
-                        if relu {
-                            for (d, &v) in dst_row.iter_mut().zip(src_run) {
-                                *d = v.max(0.0);
-                            }
-                        } else {
-                            dst_row.copy_from_slice(src_run);
-                        }
+                        // maps to them (its columns q are its own). Raw writes: the fresh
+                        // output is not initialised yet.
+                        unsafe { std::ptr::copy_nonoverlapping(src[q - c0..q - c0 + len].as_ptr(), dst_at.get().add(at), len) };
                     }
                 }
             });
