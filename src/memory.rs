@@ -23,9 +23,11 @@ use crate::model::config::Config;
 use anyhow::{bail, Result};
 use std::path::Path;
 
-/// Fixed cost of the process: binary, thread stacks, allocator arenas (measured: the
-/// built-in model on a 96x64 pair peaks at 13.5 MB).
-const BASE_BYTES: f64 = 14e6;
+/// Fixed cost of the process: binary, thread stacks, allocator arenas. Measured: the
+/// built-in model on a 96x64 pair peaks at 13.5 MB in a release build; the test profile's
+/// binary (tests/memory_guard.rs in CI) takes about 6.7 MB more at 320x240, so the
+/// constant sits between the two.
+const BASE_BYTES: f64 = 20e6;
 /// Measured bytes per byte of [`width_per_pixel`]'s count.
 const LINEAR_COEF: f64 = 0.255;
 /// Bytes held per byte of a stored stage-2 correlation pyramid (wide images compute
