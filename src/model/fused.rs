@@ -4,7 +4,7 @@
 //! dtypes take the candle composition, which the tests compare against.
 
 use super::fastmath;
-use super::kernels::{f32_input_mut, f32_inputs};
+use super::kernels::{cpu_storage, f32_input_mut, f32_inputs};
 use candle_core::{CpuStorage, CustomOp2, DType, InplaceOp2, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -124,13 +124,13 @@ fn fused_cpu(x: &Tensor) -> bool {
 /// on the calling thread: with the ConvGRU's cat(h, x) at every iteration that was a
 /// serial tenth of stage 2's time on 2 threads. Other devices, dtypes and ranks: candle's.
 pub fn cat_channels(parts: &[Tensor]) -> Result<Tensor> {
-    let dims: Vec<_> = parts.iter().map(|t| t.dims4().ok()).collect();
-    let fits = !parts.is_empty() && parts.iter().all(fused_cpu) && dims.iter().all(|d| matches!((d, dims[0]), (Some((b, _, h, w)), Some((b0, _, h0, w0))) if (b, h, w) == (&b0, &h0, &w0)));
-    if !fits {
+    let dims: Option<Vec<_>> = parts.iter().map(|t| t.dims4().ok()).collect();
+    let fits = |d: &Vec<(usize, usize, usize, usize)>| !d.is_empty() && parts.iter().all(fused_cpu) && d.iter().all(|&(b, _, h, w)| (b, h, w) == (d[0].0, d[0].2, d[0].3));
+    let Some(dims) = dims.filter(fits) else {
         return Tensor::cat(parts, 1);
-    }
-    let (b, _, h, w) = dims[0].unwrap();
-    let channels: Vec<usize> = dims.iter().map(|d| d.unwrap().1).collect();
+    };
+    let (b, _, h, w) = dims[0];
+    let channels: Vec<usize> = dims.iter().map(|d| d.1).collect();
     let total: usize = channels.iter().sum();
     let px = h * w;
     if b * total * px == 0 {
@@ -140,10 +140,8 @@ pub fn cat_channels(parts: &[Tensor]) -> Result<Tensor> {
     let guards: Vec<_> = parts.iter().map(|t| t.storage_and_layout()).collect();
     let mut slices = Vec::with_capacity(parts.len());
     for (storage, layout) in &guards {
-        match &**storage {
-            candle_core::Storage::Cpu(CpuStorage::F32(v)) => slices.push(&v[layout.start_offset()..][..layout.shape().elem_count()]),
-            _ => candle_core::bail!("cat_channels: a part is not f32 on the CPU"),
-        }
+        let [v] = f32_inputs("cat_channels", [(cpu_storage("cat_channels", storage)?, layout)])?;
+        slices.push(v);
     }
     let out = fastmath::par_filled(b * total * px, px, |i, dst| {
         let (bi, mut k) = (i / total, i % total);

@@ -140,10 +140,7 @@ fn cached<T>(cell: &std::sync::OnceLock<std::sync::Arc<T>>, w: &Tensor, shape: (
             // Read in place (to_vec1 would copy the weights on this thread first).
             let w = w.contiguous()?;
             let (storage, layout) = w.storage_and_layout();
-            let candle_core::Storage::Cpu(CpuStorage::F32(all)) = &*storage else {
-                candle_core::bail!("conv2d: weights are not f32 on the CPU");
-            };
-            let values = &all[layout.start_offset()..][..layout.shape().elem_count()];
+            let [values] = f32_inputs("conv2d", [(cpu_storage("conv2d", &storage)?, layout)])?;
             cell.get_or_init(|| std::sync::Arc::new(make(values))).clone()
         }
     };
@@ -151,6 +148,24 @@ fn cached<T>(cell: &std::sync::OnceLock<std::sync::Arc<T>>, w: &Tensor, shape: (
         candle_core::bail!("conv2d: cached weights {:?} are not those of {shape:?} (one ConvCache per weight tensor)", shape_of(&made));
     }
     Ok(made)
+}
+
+/// The layer's tap-major weights (made on first use) when this convolution runs per-tap
+/// GEMMs in f32 and the layer keeps a cache; None otherwise (made per call, or not needed).
+fn tap_major_cached(cache: Option<&ConvCache>, w: &Tensor, shape: (usize, usize, usize, usize)) -> Result<Option<std::sync::Arc<TapMajor>>> {
+    let (cout, cin, kh, kw) = shape;
+    match cache {
+        Some(cache) if uses_tap_major(cout, cin, kh * kw) => Ok(Some(cached(&cache.tap_major, w, shape, |v| TapMajor::new(v, shape), |m| m.shape)?)),
+        _ => Ok(None),
+    }
+}
+
+/// A tensor's CPU storage (an error naming `op` on another device).
+pub(super) fn cpu_storage<'a>(op: &str, storage: &'a candle_core::Storage) -> Result<&'a CpuStorage> {
+    match storage {
+        candle_core::Storage::Cpu(s) => Ok(s),
+        _ => candle_core::bail!("{op}: CPU tensors only"),
+    }
 }
 
 /// conv2d_act; in bf16 mode with the weights made once into `cache` (the same `w` on every
@@ -171,8 +186,7 @@ pub fn conv2d_with(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize
     let shape = w.dims4()?;
     let (prepared, tap_major) = match cache {
         Some(cache) if bf16 => (Some(cached(&cache.amx, w, shape, |v| super::amx::ConvWeights::new(v, shape), |m| m.shape())?), None),
-        Some(cache) if uses_tap_major(cout, cin, kh * kw) => (None, Some(cached(&cache.tap_major, w, shape, |v| TapMajor::new(v, shape), |m| m.shape)?)),
-        _ => (None, None),
+        _ => (None, tap_major_cached(cache, w, shape)?),
     };
     let bias = bias_or_zeros(bias, cout, w)?;
     x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: shape, bf16, prepared, tap_major, relu })
@@ -190,10 +204,7 @@ pub fn conv2d_in_place(x: Tensor, w: &Tensor, bias: Option<&Tensor>, padding: us
         return conv2d_with(&x, w, bias, padding, 1, relu, cache);
     }
     let shape = (cout, cin, kh, kw);
-    let tap_major = match cache {
-        Some(cache) if uses_tap_major(cout, cin, kh * kw) => Some(cached(&cache.tap_major, w, shape, |v| TapMajor::new(v, shape), |m| m.shape)?),
-        _ => None,
-    };
+    let tap_major = tap_major_cached(cache, w, shape)?;
     let bias = bias_or_zeros(bias, cout, w)?;
     x.inplace_op3(&w.contiguous()?, &bias, &InPlaceConv { padding, weight_shape: shape, tap_major, relu })?;
     Ok(x)
