@@ -68,6 +68,8 @@ fn main() {
     let mut rows: Vec<(String, f64, f64, f64)> = Vec::new(); // name, gflop, candle ms, ours ms
     // The convolutions again with `--precision bf16` (AMX), where this CPU has it.
     let mut bf16_ms: Vec<Option<f64>> = Vec::new();
+    // 3x3 stride-1 convolutions again by the per-tap GEMMs (Winograd switched off).
+    let mut per_tap_ms: Vec<Option<f64>> = Vec::new();
     let amx = stereoflow::model::amx::available();
 
     // (name, cin, cout, h, w, k, padding, stride)
@@ -86,11 +88,22 @@ fn main() {
         let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
         let gflop = 2.0 * (cout * cin * k * k * ho * wo) as f64 / 1e9;
         let candle = median_ms(5, || drop(x.conv2d(&wt, p, s, 1, 1).unwrap()));
-        let ours = median_ms(5, || drop(kernels::conv2d(&x, &wt, None, p, s).unwrap()));
+        // Weights made once into the layer's layouts, as the model's layers keep them.
+        let cache = kernels::ConvCache::default();
+        let conv = || drop(kernels::conv2d_with(&x, &wt, None, p, s, false, Some(&cache)).unwrap());
+        let ours = median_ms(5, conv);
         rows.push((name.to_string(), gflop, candle, ours));
+        per_tap_ms.push(((k, s) == (3, 1)).then(|| {
+            kernels::set_winograd(false);
+            let cache = kernels::ConvCache::default();
+            let t = median_ms(5, || drop(kernels::conv2d_with(&x, &wt, None, p, s, false, Some(&cache)).unwrap()));
+            kernels::set_winograd(true);
+            t
+        }));
         bf16_ms.push(amx.then(|| {
             kernels::set_precision(kernels::Precision::Bf16).unwrap();
-            let t = median_ms(5, || drop(kernels::conv2d(&x, &wt, None, p, s).unwrap()));
+            let cache = kernels::ConvCache::default();
+            let t = median_ms(5, || drop(kernels::conv2d_with(&x, &wt, None, p, s, false, Some(&cache)).unwrap()));
             kernels::set_precision(kernels::Precision::F32).unwrap();
             t
         }));
@@ -132,13 +145,15 @@ fn main() {
     let peak = 2.0 * 2048f64.powi(3) / 1e9 / (mm / 1e3);
 
     bf16_ms.resize(rows.len(), None);
+    per_tap_ms.resize(rows.len(), None);
     if json {
         let items: Vec<String> = rows
             .iter()
-            .zip(&bf16_ms)
-            .map(|((n, g, c, o), b)| {
+            .zip(bf16_ms.iter().zip(&per_tap_ms))
+            .map(|((n, g, c, o), (b, t))| {
                 let b = b.map_or("null".to_string(), |b| format!("{b:.3}"));
-                format!("{{\"op\": {n:?}, \"gflop\": {g}, \"candle_ms\": {c:.3}, \"ours_ms\": {o:.3}, \"bf16_ms\": {b}}}")
+                let t = t.map_or("null".to_string(), |t| format!("{t:.3}"));
+                format!("{{\"op\": {n:?}, \"gflop\": {g}, \"candle_ms\": {c:.3}, \"ours_ms\": {o:.3}, \"per_tap_ms\": {t}, \"bf16_ms\": {b}}}")
             })
             .collect();
         println!("{{\"threads\": {threads}, \"matmul_2048_gflops\": {peak:.1}, \"ops\": [{}]}}", items.join(", "));

@@ -65,14 +65,18 @@ def main():
         r = json.loads(subprocess.run([exe, "--threads", str(threads), "--json"], capture_output=True, text=True, check=True).stdout)
         peak = r["matmul_2048_gflops"]
         print(f"\n{threads} thread(s); measured f32 matmul peak (2048^3, gemm): {peak:.0f} GFLOP/s")
-        print(f"| op | candle ms | ours ms | torch ms | ours GFLOP/s (% of peak) | ours / torch | bf16 (AMX) ms | bf16 GFLOP/s | bf16 / torch |")
-        print(f"|---|---|---|---|---|---|---|---|---|")
+        print("GFLOP/s count a direct convolution's multiply-adds (Winograd, on the 3x3 stride-1 rows, does 16/36 of them);")
+        print("per-tap ms: the same convolution with Winograd switched off (kernels::set_winograd).")
+        print(f"| op | candle ms | ours ms | per-tap ms | torch ms | ours GFLOP/s (% of peak) | ours / torch | bf16 (AMX) ms | bf16 GFLOP/s | bf16 / torch |")
+        print(f"|---|---|---|---|---|---|---|---|---|---|")
         for op in r["ops"]:
             t = torch_ms(op, threads)
             rate = f"{op['gflop'] / (op['ours_ms'] / 1e3):.0f} ({100 * op['gflop'] / (op['ours_ms'] / 1e3) / peak:.0f}%)" if op["gflop"] else "-"
             b = op.get("bf16_ms")
             bf16 = f"{b:.2f} | {op['gflop'] / (b / 1e3):.0f} | {b / t:.2f}" if b else "- | - | -"
-            print(f"| {op['op']} | {op['candle_ms']:.2f} | {op['ours_ms']:.2f} | {t:.2f} | {rate} | {op['ours_ms'] / t:.2f} | {bf16} |")
+            pt = op.get("per_tap_ms")
+            pt = f"{pt:.2f}" if pt else "-"
+            print(f"| {op['op']} | {op['candle_ms']:.2f} | {op['ours_ms']:.2f} | {pt} | {t:.2f} | {rate} | {op['ours_ms'] / t:.2f} | {bf16} |")
 
 
 if __name__ == "__main__":

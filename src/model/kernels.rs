@@ -42,6 +42,7 @@
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use super::fastmath;
+use super::winograd::WinogradWeights;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// How the CPU kernels' matrix products round their inputs.
@@ -57,6 +58,14 @@ pub enum Precision {
 /// The process-wide precision, like PyTorch's `set_float32_matmul_precision`:
 /// a property of the run (`--precision`), not of a layer.
 static BF16: AtomicBool = AtomicBool::new(false);
+
+/// Whether 3x3 stride-1 f32 convolutions may run Winograd F(2x2, 3x3) (the default); off,
+/// they run the per-tap GEMMs, as `examples/bench_ops` does to compare the two.
+static WINOGRAD: AtomicBool = AtomicBool::new(true);
+
+pub fn set_winograd(enabled: bool) {
+    WINOGRAD.store(enabled, Ordering::Relaxed);
+}
 
 /// Sets the precision of every later convolution and linear layer on the CPU.
 /// bf16 needs AMX (Intel Xeon 4th generation or later): without it, an error.
@@ -91,6 +100,7 @@ pub fn conv2d_act(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize,
 #[derive(Clone, Default)]
 pub struct ConvCache {
     tap_major: std::sync::OnceLock<std::sync::Arc<TapMajor>>,
+    winograd: std::sync::OnceLock<std::sync::Arc<WinogradWeights>>,
     amx: std::sync::OnceLock<std::sync::Arc<super::amx::ConvWeights>>,
 }
 
@@ -117,18 +127,47 @@ impl TapMajor {
     }
 }
 
-/// How [`conv_taps_io`] runs a kxk convolution: (direct, gathered); neither is the per-tap
-/// GEMMs over tap-major weights.
-fn conv_path(cout: usize, cin: usize, taps: usize) -> (bool, bool) {
-    let direct = cout < DIRECT_BELOW_COUT && cin * taps <= DIRECT_MAX_INPUTS;
-    let gather = cin < GATHER_BELOW_CIN && !direct;
-    (direct, gather)
+/// How [`conv_taps_io`] runs a convolution, and which layout of the weights it reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum ConvPath {
+    /// Few output channels: taps accumulated in registers ([`direct_taps`]), weights packed per call.
+    Direct,
+    /// Few input channels: one GEMM per block over its gathered taps, weights as stored.
+    Gathered,
+    /// One GEMM per tap over tap-major weights ([`TapMajor`]).
+    TapGemm,
+    /// 3x3 stride 1 by Winograd F(2x2, 3x3) over transformed weights ([`WinogradWeights`]).
+    Winograd,
 }
 
-/// Whether a convolution runs per-tap GEMMs over tap-major weights (1x1 kernels are one
-/// GEMM over the weights as stored).
-fn uses_tap_major(cout: usize, cin: usize, taps: usize) -> bool {
-    taps > 1 && conv_path(cout, cin, taps) == (false, false)
+fn conv_path(cout: usize, cin: usize, (kh, kw): (usize, usize), stride: usize) -> ConvPath {
+    if cout < DIRECT_BELOW_COUT && cin * kh * kw <= DIRECT_MAX_INPUTS {
+        ConvPath::Direct
+    } else if cin < GATHER_BELOW_CIN {
+        ConvPath::Gathered
+    } else if (kh, kw, stride) == (3, 3, 1) && cin.min(cout) >= super::winograd::MIN_CHANNELS && WINOGRAD.load(Ordering::Relaxed) {
+        ConvPath::Winograd
+    } else {
+        ConvPath::TapGemm
+    }
+}
+
+/// A layer's f32 weights in the layout of its convolution's path (made once, cached).
+#[derive(Clone)]
+enum F32Weights {
+    TapMajor(std::sync::Arc<TapMajor>),
+    Winograd(std::sync::Arc<WinogradWeights>),
+}
+
+impl F32Weights {
+    /// The values, when they are those `path` reads for weights of `shape` (else None: made per call).
+    fn values_for(this: &Option<Self>, path: ConvPath, shape: (usize, usize, usize, usize)) -> Option<&[f32]> {
+        match (this.as_ref()?, path) {
+            (F32Weights::TapMajor(t), ConvPath::TapGemm) if t.shape == shape => Some(&t.values),
+            (F32Weights::Winograd(u), ConvPath::Winograd) if u.shape() == shape => Some(u.values()),
+            _ => None,
+        }
+    }
 }
 
 /// The layer's cached value in `cell`, made by `make` on first use; an error if the cached
@@ -150,14 +189,17 @@ fn cached<T>(cell: &std::sync::OnceLock<std::sync::Arc<T>>, w: &Tensor, shape: (
     Ok(made)
 }
 
-/// The layer's tap-major weights (made on first use) when this convolution runs per-tap
-/// GEMMs in f32 and the layer keeps a cache; None otherwise (made per call, or not needed).
-fn tap_major_cached(cache: Option<&ConvCache>, w: &Tensor, shape: (usize, usize, usize, usize)) -> Result<Option<std::sync::Arc<TapMajor>>> {
+/// The layer's f32 weights in its path's layout (made on first use) when the layer keeps a
+/// cache and the path reads such a layout; None otherwise (made per call, or not needed).
+fn f32_weights_cached(cache: Option<&ConvCache>, w: &Tensor, shape: (usize, usize, usize, usize), stride: usize) -> Result<Option<F32Weights>> {
     let (cout, cin, kh, kw) = shape;
-    match cache {
-        Some(cache) if uses_tap_major(cout, cin, kh * kw) => Ok(Some(cached(&cache.tap_major, w, shape, |v| TapMajor::new(v, shape), |m| m.shape)?)),
-        _ => Ok(None),
-    }
+    let Some(cache) = cache else { return Ok(None) };
+    Ok(match conv_path(cout, cin, (kh, kw), stride) {
+        _ if (kh, kw) == (1, 1) => None,
+        ConvPath::TapGemm => Some(F32Weights::TapMajor(cached(&cache.tap_major, w, shape, |v| TapMajor::new(v, shape), |m| m.shape)?)),
+        ConvPath::Winograd => Some(F32Weights::Winograd(cached(&cache.winograd, w, shape, |v| WinogradWeights::new(v, shape), |m| m.shape())?)),
+        ConvPath::Direct | ConvPath::Gathered => None,
+    })
 }
 
 /// A tensor's CPU storage (an error naming `op` on another device).
@@ -184,12 +226,12 @@ pub fn conv2d_with(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, padding: usize
     let (kh, kw) = (w.dim(2)?, w.dim(3)?);
     let bf16 = precision() == Precision::Bf16 && cin >= AMX_MIN_CHANNELS && cout >= AMX_MIN_CHANNELS && kh * kw > 1;
     let shape = w.dims4()?;
-    let (prepared, tap_major) = match cache {
+    let (prepared, f32_weights) = match cache {
         Some(cache) if bf16 => (Some(cached(&cache.amx, w, shape, |v| super::amx::ConvWeights::new(v, shape), |m| m.shape())?), None),
-        _ => (None, tap_major_cached(cache, w, shape)?),
+        _ => (None, f32_weights_cached(cache, w, shape, stride)?),
     };
     let bias = bias_or_zeros(bias, cout, w)?;
-    x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: shape, bf16, prepared, tap_major, relu })
+    x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &bias, &TapGemmConv { padding, stride, weight_shape: shape, bf16, prepared, f32_weights, relu })
 }
 
 /// conv2d_act written over x itself: for a same-shaped convolution (stride 1, Cout = Cin,
@@ -204,9 +246,9 @@ pub fn conv2d_in_place(x: Tensor, w: &Tensor, bias: Option<&Tensor>, padding: us
         return conv2d_with(&x, w, bias, padding, 1, relu, cache);
     }
     let shape = (cout, cin, kh, kw);
-    let tap_major = tap_major_cached(cache, w, shape)?;
+    let f32_weights = f32_weights_cached(cache, w, shape, 1)?;
     let bias = bias_or_zeros(bias, cout, w)?;
-    x.inplace_op3(&w.contiguous()?, &bias, &InPlaceConv { padding, weight_shape: shape, tap_major, relu })?;
+    x.inplace_op3(&w.contiguous()?, &bias, &InPlaceConv { padding, weight_shape: shape, f32_weights, relu })?;
     Ok(x)
 }
 
@@ -214,14 +256,9 @@ pub fn conv2d_in_place(x: Tensor, w: &Tensor, bias: Option<&Tensor>, padding: us
 struct InPlaceConv {
     padding: usize,
     weight_shape: (usize, usize, usize, usize),
-    /// The weights tap-major, when the layer keeps them (else made per call).
-    tap_major: Option<std::sync::Arc<TapMajor>>,
+    /// The weights in the path's layout, when the layer keeps them (else made per call).
+    f32_weights: Option<F32Weights>,
     relu: bool,
-}
-
-/// `tap_major`'s values when they are those of `shape` (else None: made per call).
-fn tap_major_of(tap_major: &Option<std::sync::Arc<TapMajor>>, shape: (usize, usize, usize, usize)) -> Option<&[f32]> {
-    tap_major.as_deref().filter(|t| t.shape == shape).map(|t| t.values.as_slice())
 }
 
 impl candle_core::InplaceOp3 for InPlaceConv {
@@ -237,8 +274,9 @@ impl candle_core::InplaceOp3 for InPlaceConv {
             candle_core::bail!("stereoflow-conv2d-in-place: weights {:?} do not keep the shape of {cin} channels", self.weight_shape);
         }
         let x = f32_input_mut("stereoflow-conv2d-in-place", s1, l1)?;
-        let tap_major = tap_major_of(&self.tap_major, self.weight_shape);
-        conv_taps_io(Io::InPlace(x), weights, tap_major, bias, (n, cin, h, wd), (cout, kh, kw), self.padding, 1, self.relu, BAND_FLOATS);
+        let path = conv_path(cout, cin, (kh, kw), 1);
+        let prepared = F32Weights::values_for(&self.f32_weights, path, self.weight_shape);
+        conv_taps_io(Io::InPlace(x), path, weights, prepared, bias, (n, cin, h, wd), (cout, kh, kw), self.padding, 1, self.relu, BAND_FLOATS);
         Ok(())
     }
 }
@@ -572,8 +610,8 @@ struct TapGemmConv {
     bf16: bool,
     /// The weights in AMX's layout, when the layer keeps them (else made per call).
     prepared: Option<std::sync::Arc<super::amx::ConvWeights>>,
-    /// The weights tap-major, when the layer keeps them (else made per call).
-    tap_major: Option<std::sync::Arc<TapMajor>>,
+    /// The f32 weights in the path's layout, when the layer keeps them (else made per call).
+    f32_weights: Option<F32Weights>,
     /// ReLU on the output.
     relu: bool,
 }
@@ -614,8 +652,9 @@ impl CustomOp3 for TapGemmConv {
         if hp < kh || wp < kw {
             candle_core::bail!("stereoflow-conv2d: kernel {kh}x{kw} larger than the padded input {hp}x{wp}");
         }
-        let tap_major = tap_major_of(&self.tap_major, self.weight_shape);
-        let out = conv_taps_io(Io::Fresh(x), weights, tap_major, bias, (n, cin, h, wd), (cout, kh, kw), p, s, self.relu, BAND_FLOATS);
+        let path = conv_path(cout, cin, (kh, kw), s);
+        let prepared = F32Weights::values_for(&self.f32_weights, path, self.weight_shape);
+        let out = conv_taps_io(Io::Fresh(x), path, weights, prepared, bias, (n, cin, h, wd), (cout, kh, kw), p, s, self.relu, BAND_FLOATS);
         let (hout, wout) = ((hp - kh) / s + 1, (wp - kw) / s + 1);
         Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))))
     }
@@ -639,7 +678,8 @@ enum Io<'a> {
 #[cfg(test)]
 #[allow(clippy::too_many_arguments)]
 fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], dims: (usize, usize, usize, usize), kernel: (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
-    conv_taps_io(Io::Fresh(x), raw_weights, None, bias, dims, kernel, p, s, relu, band_floats)
+    let path = conv_path(kernel.0, dims.1, (kernel.1, kernel.2), s);
+    conv_taps_io(Io::Fresh(x), path, raw_weights, None, bias, dims, kernel, p, s, relu, band_floats)
 }
 
 /// conv2d in f32 by tap GEMMs (the module's notes), or by direct accumulation for few
@@ -651,7 +691,7 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], dims: (usize, usize, 
 /// needs stride 1, cout == cin and padding (k - 1) / 2). Bands hold about `band_floats`
 /// floats of planes (at least one output row). Returns the new buffer (empty in place).
 #[allow(clippy::too_many_arguments)]
-fn conv_taps_io(io: Io, raw_weights: &[f32], tap_major: Option<&[f32]>, bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
+fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[f32]>, bias: &[f32], (n, cin, h, wd): (usize, usize, usize, usize), (cout, kh, kw): (usize, usize, usize), p: usize, s: usize, relu: bool, band_floats: usize) -> Vec<f32> {
     let (hp, wp) = (h + 2 * p, wd + 2 * p);
     let (hout, wout) = ((hp - kh) / s + 1, (wp - kw) / s + 1);
     let wq = wp.div_ceil(s);
@@ -659,22 +699,30 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], tap_major: Option<&[f32]>, bias: &[
     // row that keeps every tap's shifted view of r * wq columns inside its plane.
     let reach = (kh - 1) / s;
     // The direct path reads each plane value once per strip: its bands stay cache-sized.
-    let (direct, gather) = conv_path(cout, cin, kh * kw);
+    assert!(path != ConvPath::Winograd || (kh, kw, s) == (3, 3, 1), "conv: Winograd needs a 3x3 stride-1 kernel");
+    let (direct, gather, winograd) = (path == ConvPath::Direct, path == ConvPath::Gathered, path == ConvPath::Winograd);
     let band_floats = if direct { band_floats.min(DIRECT_BAND_FLOATS) } else { band_floats };
     let in_place = matches!(io, Io::InPlace(_));
     // In place, a band is written once the next band's planes are filled: the bands after
     // that read from p rows above their first, so a band must be at least p rows.
     let min_rows = if in_place { p.max(1) } else { 1 };
     let band_rows = (band_floats / (s * s * cin * wq).max(1)).saturating_sub(reach + 1).max(min_rows).clamp(1, hout.max(1));
+    // Winograd's tiles are two rows: bands of whole tiles (a band of odd rows would compute
+    // half a tile more per band, and its outputs would round unlike the whole image's).
+    let band_rows = if winograd && band_rows < hout { (band_rows & !1).max(2).min(hout) } else { band_rows };
     let hq = band_rows + reach + 1;
     let plane = hq * wq;
     // The per-tap GEMMs read the weights tap-major (the gathered path reads them as stored,
     // the direct path its own packing): the layer's copy, or one made for this call.
     let taps = kh * kw;
     let made;
-    let weights: &[f32] = match tap_major {
+    let weights: &[f32] = match prepared {
         _ if gather || direct => &[],
         Some(t) => t,
+        None if winograd => {
+            made = WinogradWeights::new(raw_weights, (cout, cin, kh, kw)).into_values();
+            &made
+        }
         None => {
             made = TapMajor::new(raw_weights, (cout, cin, kh, kw)).values;
             &made
@@ -730,6 +778,11 @@ fn conv_taps_io(io: Io, raw_weights: &[f32], tap_major: Option<&[f32]>, bias: &[
             } else {
                 (SendPtr(unsafe { out.as_mut_ptr().add(b * cout * hout * wout) }), hout, r0)
             };
+            if winograd {
+                let band = super::winograd::Band { cin, hq, wq, rows, wout, dst: dst_at, dst_rows, row_off };
+                super::winograd::band(&planes, &band, weights, bias, relu);
+                continue;
+            }
             let wide = rows * wq;
             // Column blocks in parallel, each running every tap on its block with a
             // single-threaded GEMM: the block's input stays in cache across the taps, and the
@@ -1527,6 +1580,8 @@ pub(crate) mod tests {
             (2, 16, 8, 30, 13, 1, 1, 0, 2),
             (1, 20, 40, 31, 13, 3, 3, 1, 2),
             (1, 5, 36, 29, 11, 3, 3, 1, 1),
+            // Winograd (3x3 stride 1, 48+ channels): bands of whole tiles.
+            (1, 48, 50, 29, 13, 3, 3, 1, 1),
         ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&tall) {
             seed += 1;
@@ -1566,7 +1621,7 @@ pub(crate) mod tests {
                 for rows in [1, 2, 3, h] {
                     let band_floats = (rows + k) * c * wq;
                     let mut y = x.clone();
-                    let fresh = conv_taps_io(Io::InPlace(&mut y), &wt, None, &b, (n, c, h, w), (c, k, k), p, 1, relu, band_floats);
+                    let fresh = conv_taps_io(Io::InPlace(&mut y), conv_path(c, c, (k, k), 1), &wt, None, &b, (n, c, h, w), (c, k, k), p, 1, relu, band_floats);
                     assert!(fresh.is_empty());
                     assert_eq!(y, want, "case {:?}, relu {relu}, {rows} rows per band", (n, c, h, w, k));
                 }
@@ -1611,32 +1666,79 @@ pub(crate) mod tests {
         }
     }
 
-    /// An f32 convolution with its weights kept tap-major (a layer's ConvCache) gives exactly
-    /// what the per-call reordering gives, fresh and in place, on the first call and once
-    /// cached; tap-major weights of another shape are not used, and a cache filled by
-    /// another weight tensor is refused.
+    /// An f32 convolution with its weights kept in its path's layout (a layer's ConvCache:
+    /// tap-major for a 5x5 kernel, Winograd's for a 3x3 one) gives exactly what the per-call
+    /// reordering gives, fresh and in place, on the first call and once cached; weights of
+    /// another shape or path are not used, and a cache filled by another weight tensor is
+    /// refused.
     #[test]
-    fn f32_conv_with_cached_tap_major_weights_matches_per_call() {
+    fn f32_conv_with_cached_weights_matches_per_call() {
         let dev = Device::Cpu;
-        let (n, c, h, w) = (2, 40, 9, 11);
-        assert!(uses_tap_major(c, c, 9));
+        let (n, c, h, w) = (2, 48, 9, 11);
         let x = Tensor::from_vec(values(n * c * h * w, 3), (n, c, h, w), &dev).unwrap();
-        let wt = Tensor::from_vec(values(c * c * 9, 4), (c, c, 3, 3), &dev).unwrap();
         let b = Tensor::from_vec(values(c, 5), c, &dev).unwrap();
         let flat = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let per_call = flat(conv2d_with(&x, &wt, Some(&b), 1, 1, true, None).unwrap());
-        let cache = ConvCache::default();
-        for _ in 0..2 {
-            assert_eq!(flat(conv2d_with(&x, &wt, Some(&b), 1, 1, true, Some(&cache)).unwrap()), per_call);
-            let y = (x.clone() * 1.0).unwrap(); // a buffer of its own
-            assert_eq!(flat(conv2d_in_place(y, &wt, Some(&b), 1, true, Some(&cache)).unwrap()), per_call);
+        for (k, path) in [(5, ConvPath::TapGemm), (3, ConvPath::Winograd)] {
+            assert_eq!(conv_path(c, c, (k, k), 1), path);
+            let p = (k - 1) / 2;
+            let wt = Tensor::from_vec(values(c * c * k * k, 4), (c, c, k, k), &dev).unwrap();
+            let per_call = flat(conv2d_with(&x, &wt, Some(&b), p, 1, true, None).unwrap());
+            let cache = ConvCache::default();
+            for _ in 0..2 {
+                assert_eq!(flat(conv2d_with(&x, &wt, Some(&b), p, 1, true, Some(&cache)).unwrap()), per_call);
+                let y = (x.clone() * 1.0).unwrap(); // a buffer of its own
+                assert_eq!(flat(conv2d_in_place(y, &wt, Some(&b), p, true, Some(&cache)).unwrap()), per_call);
+            }
+            assert_eq!((cache.tap_major.get().is_some(), cache.winograd.get().is_some()), (path == ConvPath::TapGemm, path == ConvPath::Winograd));
+            // Another layer's weights: another shape in this path's layout, or the other path's.
+            let others = [
+                F32Weights::TapMajor(std::sync::Arc::new(TapMajor::new(&values(c * c * 49, 6), (c, c, 7, 7)))),
+                F32Weights::Winograd(std::sync::Arc::new(WinogradWeights::new(&values(c * 2 * c * 9, 6), (2 * c, c, 3, 3)))),
+                match path {
+                    ConvPath::TapGemm => F32Weights::Winograd(std::sync::Arc::new(WinogradWeights::new(&values(c * c * 9, 6), (c, c, 3, 3)))),
+                    _ => F32Weights::TapMajor(std::sync::Arc::new(TapMajor::new(&values(c * c * 9, 6), (c, c, 3, 3)))),
+                },
+            ];
+            for other in others {
+                let op = TapGemmConv { padding: p, stride: 1, weight_shape: (c, c, k, k), bf16: false, prepared: None, f32_weights: Some(other), relu: true };
+                assert_eq!(flat(x.apply_op3_no_bwd(&wt, &b, &op).unwrap()), per_call);
+            }
+            let wt7 = Tensor::from_vec(values(c * c * 49, 7), (c, c, 7, 7), &dev).unwrap();
+            let shared = if path == ConvPath::TapGemm { conv2d_with(&x, &wt7, Some(&b), 3, 1, true, Some(&cache)) } else { conv2d_with(&x, &Tensor::zeros((2 * c, c, 3, 3), DType::F32, &dev).unwrap(), None, 1, 1, true, Some(&cache)) };
+            assert!(shared.is_err());
         }
-        assert!(cache.tap_major.get().is_some());
-        let other = std::sync::Arc::new(TapMajor::new(&values(c * c * 25, 6), (c, c, 5, 5)));
-        let op = TapGemmConv { padding: 1, stride: 1, weight_shape: (c, c, 3, 3), bf16: false, prepared: None, tap_major: Some(other), relu: true };
-        assert_eq!(flat(x.apply_op3_no_bwd(&wt, &b, &op).unwrap()), per_call);
-        let wt5 = Tensor::from_vec(values(c * c * 25, 7), (c, c, 5, 5), &dev).unwrap();
-        assert!(conv2d_with(&x, &wt5, Some(&b), 2, 1, true, Some(&cache)).is_err());
+    }
+
+    /// Winograd F(2x2, 3x3) against the per-tap GEMMs it replaces: odd and even sizes (half
+    /// tiles at the right and bottom), paddings 0-2, one pixel, batches, channel counts from
+    /// the smallest it takes to the GRUs' 384 inputs, enough tiles for several blocks and
+    /// output-channel splits, fresh and in place, with and without ReLU; within 1e-5 of the
+    /// output's scale.
+    #[test]
+    fn winograd_matches_the_tap_gemms_over_random_shapes() {
+        let mut seed = 2500;
+        // (n, cin, cout, h, w, padding)
+        let cases = [(1, 32, 32, 7, 9, 1), (2, 40, 70, 11, 6, 1), (1, 33, 65, 5, 5, 0), (1, 64, 32, 13, 17, 2), (1, 32, 40, 1, 1, 1), (1, 48, 130, 2, 3, 1), (1, 32, 32, 40, 50, 1), (1, 384, 64, 6, 10, 1), (3, 32, 256, 3, 4, 1)];
+        for &(n, cin, cout, h, w, p) in &cases {
+            seed += 1;
+            let x = values(n * cin * h * w, seed);
+            let wt = values(cout * cin * 9, seed + 100);
+            let b = values(cout, seed + 200);
+            for relu in [false, true] {
+                let run = |path| conv_taps_io(Io::Fresh(&x), path, &wt, None, &b, (n, cin, h, w), (cout, 3, 3), p, 1, relu, BAND_FLOATS);
+                let (want, got) = (run(ConvPath::TapGemm), run(ConvPath::Winograd));
+                assert_eq!(got.len(), want.len());
+                let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+                let diff = want.iter().zip(&got).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(diff <= 1e-5 * scale, "case {:?}, relu {relu}: max diff {diff} (scale {scale})", (n, cin, cout, h, w, p));
+                if cin == cout && p == 1 {
+                    // In place, two-row bands.
+                    let mut y = x.clone();
+                    conv_taps_io(Io::InPlace(&mut y), ConvPath::Winograd, &wt, None, &b, (n, cin, h, w), (cout, 3, 3), p, 1, relu, 5 * cin * (w + 2));
+                    assert_eq!(y, got, "in place, case {:?}", (n, cin, cout, h, w, p));
+                }
+            }
+        }
     }
 
     /// A bf16 convolution with its weights made once (a layer's ConvCache) gives what the
@@ -1653,7 +1755,7 @@ pub(crate) mod tests {
         let wt = Tensor::from_vec(values(cout * cin * 9, 4), (cout, cin, 3, 3), &dev).unwrap();
         let b = Tensor::from_vec(values(cout, 5), cout, &dev).unwrap();
         let run = |prepared: Option<std::sync::Arc<super::super::amx::ConvWeights>>| {
-            let op = TapGemmConv { padding: 1, stride: 1, weight_shape: (cout, cin, 3, 3), bf16: true, prepared, tap_major: None, relu: true };
+            let op = TapGemmConv { padding: 1, stride: 1, weight_shape: (cout, cin, 3, 3), bf16: true, prepared, f32_weights: None, relu: true };
             x.apply_op3_no_bwd(&wt, &b, &op).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
         };
         let per_call = run(None);

@@ -30,6 +30,7 @@ pub mod taps;
 pub mod update;
 pub mod vit;
 pub mod weights;
+pub mod winograd;
 
 use std::path::Path;
 
