@@ -648,6 +648,20 @@ impl CustomOp3 for TapGemmConv {
         if (kh, kw, s, p) == (1, 1, 1, 0) {
             return Ok(conv1x1(x, weights, bias, n, cin, cout, h * wd, Shape::from((n, cout, h, wd)), self.relu));
         }
+        if (kh, kw, p) == (1, 1, 0) && h > 0 && wd > 0 {
+            // Strided 1x1 (the residual shortcuts): the pixels it reads gathered, then one
+            // GEMM. Through the phase planes it copied all s x s phases of the input for one.
+            let (hout, wout) = ((h - 1) / s + 1, (wd - 1) / s + 1);
+            let sub = fastmath::par_filled(n * cin * hout * wout, hout * wout, |plane, dst| {
+                let src = &x[plane * h * wd..(plane + 1) * h * wd];
+                for (oy, row) in dst.chunks_exact_mut(wout).enumerate() {
+                    for (d, &v) in row.iter_mut().zip(src[oy * s * wd..(oy * s + 1) * wd].iter().step_by(s)) {
+                        *d = v;
+                    }
+                }
+            });
+            return Ok(conv1x1(&sub, weights, bias, n, cin, cout, hout * wout, Shape::from((n, cout, hout, wout)), self.relu));
+        }
         let (hp, wp) = (h + 2 * p, wd + 2 * p);
         if hp < kh || wp < kw {
             candle_core::bail!("stereoflow-conv2d: kernel {kh}x{kw} larger than the padded input {hp}x{wp}");
@@ -1009,19 +1023,25 @@ fn direct_taps_portable(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[
 /// output: no planes, no crop; ReLU per block while it is in cache.
 #[allow(clippy::too_many_arguments)]
 fn conv1x1(x: &[f32], weights: &[f32], bias: &[f32], n: usize, cin: usize, cout: usize, pixels: usize, shape: Shape, relu: bool) -> (CpuStorage, Shape) {
-    let mut out = vec![0f32; n * cout * pixels];
+    // Not zeroed on this thread: every value is first written with its bias by the task
+    // that owns its columns (set_len below).
+    let out_len = n * cout * pixels;
+    let mut out: Vec<f32> = Vec::with_capacity(out_len);
     let block = (BLOCK_FLOATS / cin.max(1)).clamp(MIN_COLUMN_BLOCK, pixels.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(pixels);
     for b in 0..n {
         let xb = &x[b * cin * pixels..(b + 1) * cin * pixels];
-        let ob = &mut out[b * cout * pixels..(b + 1) * cout * pixels];
-        let dst_at = SendPtr(ob.as_mut_ptr());
+        // SAFETY: image b's cout x pixels values lie inside the allocation.
+        let dst_at = SendPtr(unsafe { out.as_mut_ptr().add(b * cout * pixels) });
         (0..pixels.div_ceil(block)).into_par_iter().for_each(|blk| {
             let c0 = blk * block;
             let cols = block.min(pixels - c0);
             // The bias first, by this block while its columns are about to be used.
             for (o, &bv) in bias.iter().enumerate() {
-                // SAFETY: row o's columns c0..c0+cols of this image, written only by this task.
-                unsafe { std::slice::from_raw_parts_mut(dst_at.get().add(o * pixels + c0), cols) }.fill(bv);
+                for i in 0..cols {
+                    // SAFETY: row o's column c0 + i of this image, written only by this task
+                    // (raw writes: the values are not initialised yet).
+                    unsafe { dst_at.get().add(o * pixels + c0 + i).write(bv) };
+                }
             }
             // SAFETY: this task writes only columns c0..c0+cols of the image's output (cout x
             // pixels); lhs is the cout x cin weights, rhs columns c0.. of the cin x pixels input.
@@ -1059,6 +1079,8 @@ fn conv1x1(x: &[f32], weights: &[f32], bias: &[f32], n: usize, cin: usize, cout:
             }
         });
     }
+    // SAFETY: every image's blocks wrote their columns of every output row (the bias).
+    unsafe { out.set_len(out_len) };
     (CpuStorage::F32(out), shape)
 }
 
@@ -1469,6 +1491,13 @@ pub(crate) mod tests {
             (1, 20, 32, 19, 21, 3, 3, 1, 2),
             // Few outputs from many inputs x taps: past DIRECT_MAX_INPUTS, the GEMMs again.
             (1, 64, 2, 9, 11, 3, 3, 1, 1),
+            // Strided 1x1 (gathered, then one GEMM): even and odd sizes, strides 2 and 3.
+            (2, 16, 40, 30, 13, 1, 1, 0, 2),
+            (1, 64, 96, 17, 23, 1, 1, 0, 2),
+            (1, 5, 7, 9, 8, 1, 1, 0, 3),
+            (1, 3, 4, 1, 1, 1, 1, 0, 2),
+            // Winograd: 48+ channels, odd sizes.
+            (1, 48, 64, 13, 17, 3, 3, 1, 1),
         ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&blocks) {
             seed += 1;
