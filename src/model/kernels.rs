@@ -676,7 +676,9 @@ impl CustomOp3 for TapGemmConv {
 
 /// Phase-plane floats a band of output rows aims at: large maps are convolved a band
 /// at a time, so the planes (a padded copy of the input) never hold the whole image.
-const BAND_FLOATS: usize = 4 << 20;
+/// 4 MB: with 16 MB bands the planes and the in-place band buffers were fresh pages on
+/// every call (stereoflow-s 512x256: 500K page faults, 385K now); 1 MB bands were slower.
+const BAND_FLOATS: usize = 1 << 20;
 
 /// Where a convolution reads its input and writes its output.
 enum Io<'a> {
@@ -752,7 +754,7 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
         }
         Io::InPlace(x) => {
             assert!(s == 1 && cout == cin && (hout, wout) == (h, wd) && x.len() == n * cin * h * wd, "conv in place: the output must have the input's shape");
-            (x.as_mut_ptr() as *const f32, Vec::new(), vec![vec![0f32; cout * band_rows * wout]; 2])
+            (x.as_mut_ptr() as *const f32, Vec::new(), (0..2).map(|_| fastmath::par_filled(cout * band_rows * wout, 1 << 16, |_, _| {})).collect())
         }
     };
     // Zeroed by all threads (the padding stays zero): on the calling thread alone, its
