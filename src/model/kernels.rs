@@ -714,9 +714,9 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
     // Plane rows a band of r output rows reads: r, the taps' reach below it, and one extra
     // row that keeps every tap's shifted view of r * wq columns inside its plane.
     let reach = (kh - 1) / s;
-    // The direct path reads each plane value once per strip: its bands stay cache-sized.
     assert!(path != ConvPath::Winograd || (kh, kw, s) == (3, 3, 1), "conv: Winograd needs a 3x3 stride-1 kernel");
     let (direct, gather, winograd) = (path == ConvPath::Direct, path == ConvPath::Gathered, path == ConvPath::Winograd);
+    // The direct path reads each plane value once per strip: its bands stay cache-sized.
     let band_floats = if direct { band_floats.min(DIRECT_BAND_FLOATS) } else { band_floats };
     let in_place = matches!(io, Io::InPlace(_));
     // In place, a band is written once the next band's planes are filled: the bands after
@@ -1740,16 +1740,17 @@ pub(crate) mod tests {
         }
     }
 
-    /// Winograd F(2x2, 3x3) against the per-tap GEMMs it replaces: odd and even sizes (half
-    /// tiles at the right and bottom), paddings 0-2, one pixel, batches, channel counts from
-    /// the smallest it takes to the GRUs' 384 inputs, enough tiles for several blocks and
-    /// output-channel splits, fresh and in place, with and without ReLU; within 1e-5 of the
-    /// output's scale.
+    /// Winograd F(2x2, 3x3) (the path forced, so below its channel threshold too) against the
+    /// per-tap GEMMs it replaces: odd and even sizes (half tiles at the right and bottom),
+    /// paddings 0-2, one pixel, batches, up to the GRUs' 384 inputs, several blocks of tiles
+    /// (256 channels on 40x50: 8 blocks whatever the thread count) and output-channel splits
+    /// (cout 65, 70, 130), fresh and in place (bands of 2 rows, and 3 asked for: rounded to
+    /// whole tiles; batch of two), with and without ReLU; within 1e-5 of the output's scale.
     #[test]
     fn winograd_matches_the_tap_gemms_over_random_shapes() {
         let mut seed = 2500;
         // (n, cin, cout, h, w, padding)
-        let cases = [(1, 32, 32, 7, 9, 1), (2, 40, 70, 11, 6, 1), (1, 33, 65, 5, 5, 0), (1, 64, 32, 13, 17, 2), (1, 32, 40, 1, 1, 1), (1, 48, 130, 2, 3, 1), (1, 32, 32, 40, 50, 1), (1, 384, 64, 6, 10, 1), (3, 32, 256, 3, 4, 1)];
+        let cases = [(1, 32, 32, 7, 9, 1), (2, 40, 70, 11, 6, 1), (1, 33, 65, 5, 5, 0), (1, 64, 32, 13, 17, 2), (1, 32, 40, 1, 1, 1), (1, 48, 130, 2, 3, 1), (1, 32, 32, 40, 50, 1), (1, 384, 64, 6, 10, 1), (3, 32, 256, 3, 4, 1), (1, 256, 256, 40, 50, 1), (2, 64, 64, 15, 21, 1)];
         for &(n, cin, cout, h, w, p) in &cases {
             seed += 1;
             let x = values(n * cin * h * w, seed);
@@ -1763,10 +1764,13 @@ pub(crate) mod tests {
                 let diff = want.iter().zip(&got).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
                 assert!(diff <= 1e-5 * scale, "case {:?}, relu {relu}: max diff {diff} (scale {scale})", (n, cin, cout, h, w, p));
                 if cin == cout && p == 1 {
-                    // In place, two-row bands.
-                    let mut y = x.clone();
-                    conv_taps_io(Io::InPlace(&mut y), ConvPath::Winograd, &wt, None, &b, (n, cin, h, w), (cout, 3, 3), p, 1, relu, 5 * cin * (w + 2));
-                    assert_eq!(y, got, "in place, case {:?}", (n, cin, cout, h, w, p));
+                    // In place, bands of 2 rows and of 3 asked for (rounded down to 2).
+                    for rows in [2, 3] {
+                        let mut y = x.clone();
+                        conv_taps_io(Io::InPlace(&mut y), ConvPath::Winograd, &wt, None, &b, (n, cin, h, w), (cout, 3, 3), p, 1, relu, (rows + 3) * cin * (w + 2));
+                        let diff = y.iter().zip(&got).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                        assert!(diff <= 1e-5 * scale, "in place, {rows} rows, case {:?}: {diff}", (n, cin, cout, h, w, p));
+                    }
                 }
             }
         }

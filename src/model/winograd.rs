@@ -27,8 +27,9 @@ const TASK_FLOATS: usize = 512 * 1024;
 const GEMM_TILE: usize = 64;
 /// Tasks per thread a band aims at before it splits the output channels too.
 const TASKS_PER_THREAD: usize = 4;
-/// Fewest input and output channels worth the transforms (below, the per-tap GEMMs): at
-/// 32 -> 32 on a 64x128 map Winograd was 15 % slower, from 64 on faster (examples/bench_ops).
+/// Fewest input and output channels worth the transforms (below, the per-tap GEMMs): on a
+/// 64x128 map, 2 threads, Winograd took 1.15x the per-tap time at 32 -> 32, 0.7-1.2x at
+/// 48 -> 48 (three runs), and was faster from 64 channels on.
 pub(super) const MIN_CHANNELS: usize = 48;
 
 /// A layer's 3x3 weights transformed, U = G g G^T per (output, input) channel pair, point
@@ -163,7 +164,7 @@ fn transform_input(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len: u
         // wq columns per channel, and V's size was checked above.
         return unsafe { input_avx512(planes, b, tile_cols, t0, len, v) };
     }
-    fastmath_input(planes, b, tile_cols, t0, len, v)
+    portable_input(planes, b, tile_cols, t0, len, v)
 }
 
 /// Columns of a run of n tiles from column 2tx that lie inside the plane's rows (the last
@@ -173,7 +174,7 @@ fn readable(wq: usize, tx: usize, n: usize) -> usize {
 }
 
 /// [`transform_input`] a tile at a time (CPUs without AVX-512).
-fn fastmath_input(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, v: &mut [f32]) {
+fn portable_input(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, v: &mut [f32]) {
     let (cin, wq, plane) = (b.cin, b.wq, b.hq * b.wq);
     for (j, ty, tx, n) in runs(tile_cols, t0, len) {
         let avail = readable(wq, tx, n);
@@ -265,7 +266,7 @@ fn transform_output(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize
         // band's rows and width of channels m0..m0 + rows_m of dst (the caller's contract).
         return unsafe { output_avx512(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu) };
     }
-    fastmath_output(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu)
+    portable_output(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu)
 }
 
 /// The 2x2 outputs of one tile from its 16 points, bias added, ReLU when asked.
@@ -275,7 +276,8 @@ fn tile_output(mm: impl Fn(usize) -> f32, bv: f32, relu: bool) -> [[f32; 2]; 2] 
     s.map(|r| {
         let y = [r[0] + r[1] + r[2] + bv, r[1] - r[2] - r[3] + bv];
         if relu {
-            y.map(|v| v.max(0.0))
+            // 0 for NaN and for -0, as the AVX-512 path's max(y, 0) gives.
+            y.map(|v| if v > 0.0 { v } else { 0.0 })
         } else {
             y
         }
@@ -284,7 +286,7 @@ fn tile_output(mm: impl Fn(usize) -> f32, bv: f32, relu: bool) -> [[f32; 2]; 2] 
 
 /// [`transform_output`] a tile at a time (CPUs without AVX-512).
 #[allow(clippy::too_many_arguments)]
-fn fastmath_output(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, (m0, rows_m): (usize, usize), bias: &[f32], relu: bool) {
+fn portable_output(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, (m0, rows_m): (usize, usize), bias: &[f32], relu: bool) {
     for (j, ty, tx, n) in runs(tile_cols, t0, len) {
         for (o, &bv) in bias.iter().enumerate() {
             for k in 0..n {
@@ -338,7 +340,7 @@ unsafe fn output_avx512(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: u
                 let mut y0 = _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(r[0], r[1]), r[2]), bias_v);
                 let mut y1 = _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(r[1], r[2]), r[3]), bias_v);
                 if relu {
-                    // max(y, 0) gives 0 for NaN, as f32::max(y, 0.0) does.
+                    // max(y, 0) gives +0 for NaN and -0 (the portable path likewise).
                     (y0, y1) = (_mm512_max_ps(y0, zero), _mm512_max_ps(y1, zero));
                 }
                 let at = b.dst.get().add(((m0 + o) * b.dst_rows + b.row_off + oy) * b.wout + 2 * tx);
@@ -348,7 +350,6 @@ unsafe fn output_avx512(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: u
         }
     }
 }
-
 
 #[cfg(test)]
 mod tests {
@@ -381,8 +382,8 @@ mod tests {
                     for (k, (vk, ok)) in v.iter_mut().zip(out.iter_mut()).enumerate() {
                         let b = Band { cin, hq, wq, rows, wout, dst: SendPtr(ok.as_mut_ptr()), dst_rows: rows, row_off: 0 };
                         if k == 0 {
-                            fastmath_input(&planes, &b, tile_cols, t0, len, vk);
-                            fastmath_output(&m, &b, tile_cols, t0, len, (m0, rows_m), &bias, relu);
+                            portable_input(&planes, &b, tile_cols, t0, len, vk);
+                            portable_output(&m, &b, tile_cols, t0, len, (m0, rows_m), &bias, relu);
                         } else {
                             // SAFETY: AVX-512F checked above; sizes as the kernels require.
                             unsafe {
