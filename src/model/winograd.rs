@@ -176,9 +176,9 @@ fn readable(wq: usize, tx: usize, n: usize) -> usize {
 /// [`transform_input`] a tile at a time (CPUs without AVX-512).
 fn portable_input(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, v: &mut [f32]) {
     let (cin, wq, plane) = (b.cin, b.wq, b.hq * b.wq);
-    for (j, ty, tx, n) in runs(tile_cols, t0, len) {
-        let avail = readable(wq, tx, n);
-        for c in 0..cin {
+    for c in 0..cin {
+        for (j, ty, tx, n) in runs(tile_cols, t0, len) {
+            let avail = readable(wq, tx, n);
             let at = c * plane + 2 * ty * wq + 2 * tx;
             for k in 0..n {
                 let d: [[f32; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|a| if 2 * k + a < avail { planes[at + r * wq + 2 * k + a] } else { 0.0 }));
@@ -221,11 +221,13 @@ unsafe fn input_avx512(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, le
     let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
     let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
     let vp = v.as_mut_ptr();
-    for (j, ty, tx, n) in runs(tile_cols, t0, len) {
-        let avail = readable(wq, tx, n);
-        let store = lanes(n);
-        let masks = [0usize, 16, 2, 18].map(|q| lanes(avail.saturating_sub(q)));
-        for c in 0..cin {
+    // A channel at a time, its runs in order: each plane row is read front to back (run by
+    // run with the channels inside, the loads jumped between planes and waited on memory).
+    for c in 0..cin {
+        for (j, ty, tx, n) in runs(tile_cols, t0, len) {
+            let avail = readable(wq, tx, n);
+            let store = lanes(n);
+            let masks = [0usize, 16, 2, 18].map(|q| lanes(avail.saturating_sub(q)));
             let at = planes.as_ptr().add(c * plane + 2 * ty * wq + 2 * tx);
             // x[r] = [E, O, E1, O1] of row r: columns 2k, 2k + 1, 2k + 2, 2k + 3.
             let mut x = [[_mm512_setzero_ps(); 4]; 4];
@@ -287,8 +289,8 @@ fn tile_output(mm: impl Fn(usize) -> f32, bv: f32, relu: bool) -> [[f32; 2]; 2] 
 /// [`transform_output`] a tile at a time (CPUs without AVX-512).
 #[allow(clippy::too_many_arguments)]
 fn portable_output(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, (m0, rows_m): (usize, usize), bias: &[f32], relu: bool) {
-    for (j, ty, tx, n) in runs(tile_cols, t0, len) {
-        for (o, &bv) in bias.iter().enumerate() {
+    for (o, &bv) in bias.iter().enumerate() {
+        for (j, ty, tx, n) in runs(tile_cols, t0, len) {
             for k in 0..n {
                 let y = tile_output(|p| m[(p * rows_m + o) * len + j + k], bv, relu);
                 for (dy, yr) in y.iter().enumerate() {
@@ -321,11 +323,13 @@ unsafe fn output_avx512(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: u
     let hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
     let zero = _mm512_setzero_ps();
     let mp = m.as_ptr();
-    for (j, ty, tx, n) in runs(tile_cols, t0, len) {
-        let load = lanes(n);
-        let cols = (b.wout - 2 * tx).min(2 * n);
-        let (store_lo, store_hi) = (lanes(cols), lanes(cols.saturating_sub(16)));
-        for (o, &bv) in bias.iter().enumerate() {
+    // An output channel at a time, its runs in order (M and the output rows read and
+    // written front to back).
+    for (o, &bv) in bias.iter().enumerate() {
+        for (j, ty, tx, n) in runs(tile_cols, t0, len) {
+            let load = lanes(n);
+            let cols = (b.wout - 2 * tx).min(2 * n);
+            let (store_lo, store_hi) = (lanes(cols), lanes(cols.saturating_sub(16)));
             let mm: [__m512; POINTS] = std::array::from_fn(|p| _mm512_maskz_loadu_ps(load, mp.add((p * rows_m + o) * len + j)));
             let s: [[__m512; 4]; 2] = [
                 std::array::from_fn(|a| _mm512_add_ps(_mm512_add_ps(mm[a], mm[4 + a]), mm[8 + a])),
