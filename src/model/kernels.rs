@@ -573,6 +573,21 @@ const MIN_COLUMN_BLOCK: usize = 256;
 const BLOCK_FLOATS: usize = 96 * 1024;
 /// Tasks per thread a convolution aims at before it splits output channels too.
 const TASKS_PER_THREAD: usize = 4;
+/// Rows of the GEMM kernel's tile (its 64-row microkernel): output-channel parts come in
+/// multiples of it.
+pub(super) const GEMM_TILE: usize = 64;
+
+/// Output channels per task of a convolution whose map makes `blocks` tasks: all of them
+/// when that keeps every thread busy, else parts (multiples of GEMM_TILE) so the small
+/// maps' few blocks still make TASKS_PER_THREAD tasks per thread.
+pub(super) fn output_channel_part(cout: usize, blocks: usize) -> usize {
+    let tasks = TASKS_PER_THREAD * rayon::current_num_threads();
+    if blocks >= tasks {
+        cout
+    } else {
+        cout.div_ceil(tasks.div_ceil(blocks.max(1))).next_multiple_of(GEMM_TILE).min(cout)
+    }
+}
 /// Below this many input channels the taps are gathered into one GEMM per block.
 const GATHER_BELOW_CIN: usize = 16;
 /// Below this many output channels a block accumulates its taps directly ([`direct_taps`]):
@@ -728,8 +743,9 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
     let band_rows = if winograd && band_rows < hout { (band_rows & !1).max(2).min(hout) } else { band_rows };
     let hq = band_rows + reach + 1;
     let plane = hq * wq;
-    // The per-tap GEMMs read the weights tap-major (the gathered path reads them as stored,
-    // the direct path its own packing): the layer's copy, or one made for this call.
+    // The per-tap GEMMs read the weights tap-major, Winograd transformed (the gathered path
+    // reads them as stored, the direct path its own packing): the layer's copy, or one made
+    // for this call.
     let taps = kh * kw;
     let made;
     let weights: &[f32] = match prepared {
@@ -810,11 +826,7 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
             // block of planes. The gathered and direct paths keep whole blocks (the im2col is
             // per task; the direct loop covers every output channel itself).
             let col_blocks = wide.div_ceil(block);
-            let m_rows = if gather || direct || col_blocks >= TASKS_PER_THREAD * threads {
-                cout
-            } else {
-                cout.div_ceil((TASKS_PER_THREAD * threads).div_ceil(col_blocks)).next_multiple_of(64).min(cout)
-            };
+            let m_rows = if gather || direct { cout } else { output_channel_part(cout, col_blocks) };
             let m_splits = cout.div_ceil(m_rows);
             let planes = &planes;
             (0..col_blocks * m_splits).into_par_iter().for_each_init(Vec::new, |buffers: &mut Vec<f32>, task| {

@@ -14,7 +14,7 @@
 
 use rayon::prelude::*;
 
-use super::kernels::SendPtr;
+use super::kernels::{output_channel_part, SendPtr, GEMM_TILE};
 
 /// Points of a transformed tile (4 x 4).
 const POINTS: usize = 16;
@@ -23,10 +23,6 @@ const LANES: usize = 16;
 /// Floats of V and M a task aims at (about L2): many tiles make long GEMMs, whose packed
 /// weights are reused over more columns; too many spill the task's buffers out of cache.
 const TASK_FLOATS: usize = 512 * 1024;
-/// The GEMM kernel's row tile: blocks of tiles come in multiples of it where they can.
-const GEMM_TILE: usize = 64;
-/// Tasks per thread a band aims at before it splits the output channels too.
-const TASKS_PER_THREAD: usize = 4;
 /// Fewest input and output channels worth the transforms (below, the per-tap GEMMs): on a
 /// 64x128 map, 2 threads, Winograd took 1.15x the per-tap time at 32 -> 32, 0.7-1.2x at
 /// 48 -> 48 (three runs), and was faster from 64 channels on.
@@ -111,7 +107,7 @@ pub(super) fn band(planes: &[f32], b: &Band, u: &[f32], bias: &[f32], relu: bool
     let blocks = tiles.div_ceil(block);
     // Few blocks (small maps): output channels split too, each part transforming the
     // block's patches again (cheap next to its GEMMs).
-    let m_rows = if blocks >= TASKS_PER_THREAD * threads { cout } else { cout.div_ceil((TASKS_PER_THREAD * threads).div_ceil(blocks)).next_multiple_of(GEMM_TILE).min(cout) };
+    let m_rows = output_channel_part(cout, blocks);
     let m_splits = cout.div_ceil(m_rows);
     (0..blocks * m_splits).into_par_iter().for_each_init(Vec::new, |buf: &mut Vec<f32>, task| {
         let (blk, m0) = (task / m_splits, (task % m_splits) * m_rows);
