@@ -588,6 +588,18 @@ pub(super) fn output_channel_part(cout: usize, blocks: usize) -> usize {
         cout.div_ceil(tasks.div_ceil(blocks.max(1))).next_multiple_of(GEMM_TILE).min(cout)
     }
 }
+/// A block size near `block` (a multiple of `align`) that cuts `len` items into a multiple
+/// of the thread count: three column blocks of a band on two threads kept one thread idle
+/// for a third of it (the small models' full-resolution convolutions, band after band).
+/// One block stays one block.
+pub(super) fn whole_rounds(len: usize, block: usize, align: usize) -> usize {
+    let blocks = len.div_ceil(block.max(1));
+    if blocks <= 1 {
+        return block;
+    }
+    let rounded = blocks.next_multiple_of(rayon::current_num_threads().max(1));
+    len.div_ceil(rounded).next_multiple_of(align.max(1))
+}
 /// Below this many input channels the taps are gathered into one GEMM per block.
 const GATHER_BELOW_CIN: usize = 16;
 /// Below this many output channels a block accumulates its taps directly ([`direct_taps`]):
@@ -821,6 +833,7 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
             // threads never wait on each other inside a GEMM.
             let threads = rayon::current_num_threads();
             let block = (BLOCK_FLOATS / k_rows.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(threads).max(MIN_COLUMN_BLOCK)).min(wide);
+            let block = whole_rounds(wide, block, DIRECT_COLUMNS).min(wide);
             // Small maps have few column blocks: output channels are split too (in multiples of
             // the GEMM's 64-row tiles), so every thread has work; each split reads the same
             // block of planes. The gathered and direct paths keep whole blocks (the im2col is
@@ -1042,6 +1055,7 @@ fn conv1x1(x: &[f32], weights: &[f32], bias: &[f32], n: usize, cin: usize, cout:
     let out_len = n * cout * pixels;
     let mut out: Vec<f32> = Vec::with_capacity(out_len);
     let block = (BLOCK_FLOATS / cin.max(1)).clamp(MIN_COLUMN_BLOCK, pixels.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(pixels);
+    let block = whole_rounds(pixels, block, DIRECT_COLUMNS).min(pixels);
     for b in 0..n {
         let xb = &x[b * cin * pixels..(b + 1) * cin * pixels];
         // SAFETY: image b's cout x pixels values lie inside the allocation.

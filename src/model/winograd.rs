@@ -104,6 +104,7 @@ pub(super) fn band(planes: &[f32], b: &Band, u: &[f32], bias: &[f32], relu: bool
     let fit = (TASK_FLOATS / (POINTS * (cin + cout))).max(LANES);
     let fit = if fit >= GEMM_TILE { fit / GEMM_TILE * GEMM_TILE } else { fit / LANES * LANES };
     let block = fit.min(tiles.div_ceil(threads).next_multiple_of(LANES)).max(LANES);
+    let block = super::kernels::whole_rounds(tiles, block, LANES);
     let blocks = tiles.div_ceil(block);
     // Few blocks (small maps): output channels split too, each part transforming the
     // block's patches again (cheap next to its GEMMs).
