@@ -65,11 +65,11 @@ impl Attention {
         let (b, l, c) = x.dims3()?;
         let hd = c / self.heads;
         let qkv = self.qkv.forward(x)?.reshape((b, l, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
-        let q = apply_rope(&qkv.get(0)?.contiguous()?, cos, sin)?;
-        let k = apply_rope(&qkv.get(1)?.contiguous()?, cos, sin)?;
-        let v = qkv.get(2)?.contiguous()?;
+        let q = apply_rope(&super::movement::contiguous(&qkv.get(0)?)?, cos, sin)?;
+        let k = apply_rope(&super::movement::contiguous(&qkv.get(1)?)?, cos, sin)?;
+        let v = super::movement::contiguous(&qkv.get(2)?)?;
         let out = attention(&(q * (hd as f64).powf(-0.5))?, &k, &v)?;
-        let out = out.transpose(1, 2)?.contiguous()?.reshape((b, l, c))?;
+        let out = super::movement::contiguous(&out.transpose(1, 2)?)?.reshape((b, l, c))?;
         self.proj.forward(&out)
     }
 }
@@ -290,7 +290,7 @@ impl StereoDit {
         let l = gh * gw;
         let dev = x.device();
         let xs = (x / self.s_d)?;
-        let mut tok = self.x_embed.forward(&xs)?.flatten_from(2)?.transpose(1, 2)?.contiguous()?; // (B, L, h)
+        let mut tok = super::movement::contiguous(&self.x_embed.forward(&xs)?.flatten_from(2)?.transpose(1, 2)?)?; // (B, L, h)
         let tfeat = timestep_features(t as f32, self.t_freq_dim, self.t_scale as f32, dev)?;
         let c =
             self.t_mlp2.forward(&self.t_mlp0.forward(&tfeat)?.silu()?)?.broadcast_as((b, self.hidden))?.contiguous()?;
@@ -336,7 +336,7 @@ impl StereoDit {
             }
         }
         let v = (Tensor::cat(&parts, 0)? * self.s_d)?; // (B*L, P*P, 1)
-        v.reshape((b, gh, gw, p, p))?.permute((0, 1, 3, 2, 4))?.contiguous()?.reshape((b, 1, h, w))
+        super::movement::contiguous(&v.reshape((b, gh, gw, p, p))?.permute((0, 1, 3, 2, 4))?)?.reshape((b, 1, h, w))
     }
 }
 

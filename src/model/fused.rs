@@ -155,6 +155,100 @@ pub fn cat_channels(parts: &[Tensor]) -> Result<Tensor> {
     Tensor::from_vec(out, (b, total, h, w), parts[0].device())
 }
 
+/// The group-wise correlation volume (B, G, D, H, W) of fl, fr (B, C, H, W): the mean over
+/// each group's C / G channels of fl(x) * fr(x - d), zero where x < d, in one parallel
+/// pass (one task per (b, g, d) plane) with candle's arithmetic (products summed from zero
+/// in channel order, then times 1 / (C / G)), so equal to ops::groupwise_volume's
+/// composition, which made ~5 tensors per candidate disparity on the calling thread.
+/// None off the CPU or in another dtype (the caller's composition).
+pub fn groupwise_volume(fl: &Tensor, fr: &Tensor, max_disp: usize, groups: usize) -> Result<Option<Tensor>> {
+    let (b, c, h, w) = fl.dims4()?;
+    if !fused_cpu(fl) || !fused_cpu(fr) || fr.dims() != fl.dims() || groups == 0 || c % groups != 0 || b * c * h * w * max_disp == 0 {
+        return Ok(None);
+    }
+    let (fl, fr) = (fl.contiguous()?, fr.contiguous()?);
+    Ok(Some(fl.apply_op2_no_bwd(&fr, &GroupwiseVolume { max_disp, groups })?))
+}
+
+struct GroupwiseVolume {
+    max_disp: usize,
+    groups: usize,
+}
+
+impl CustomOp2 for GroupwiseVolume {
+    fn name(&self) -> &'static str {
+        "stereoflow-groupwise-volume"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [fl, fr] = f32_inputs("stereoflow-groupwise-volume", [(s1, l1), (s2, l2)])?;
+        let (b, c, h, w) = l1.shape().dims4()?;
+        let (g, dmax) = (self.groups, self.max_disp);
+        let cpg = c / g;
+        // candle's mean: the sum times the f64 reciprocal taken to f32 (an affine, plus 0).
+        let scale = (1.0 / cpg as f64) as f32;
+        let plane = h * w;
+        let out = fastmath::par_filled(b * g * dmax * plane, plane, |i, dst| {
+            let (bg, d) = (i / dmax, i % dmax);
+            let (bi, gi) = (bg / g, bg % g);
+            if d >= w {
+                return; // no x >= d: zeros
+            }
+            for (y, row) in dst.chunks_exact_mut(w).enumerate() {
+                let acc = &mut row[d..];
+                for ci in 0..cpg {
+                    let at = ((bi * c + gi * cpg + ci) * h + y) * w;
+                    let (l, r) = (&fl[at + d..at + w], &fr[at..at + w - d]);
+                    for ((a, &lv), &rv) in acc.iter_mut().zip(l).zip(r) {
+                        *a += lv * rv;
+                    }
+                }
+                for a in acc.iter_mut() {
+                    *a = *a * scale + 0.0;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, g, dmax, h, w))))
+    }
+}
+
+/// Average pooling by 2 along the last axis (kernel 2, stride 2, floor) in one parallel
+/// pass, as ops::pool_last's composition computes it ((0 + a + b) * 0.5); None off the
+/// CPU or in another dtype.
+pub fn pool_last(v: &Tensor) -> Result<Option<Tensor>> {
+    if !fused_cpu(v) || v.rank() == 0 || v.elem_count() == 0 || v.dims()[v.rank() - 1] < 2 {
+        return Ok(None);
+    }
+    Ok(Some(v.contiguous()?.apply_op1_no_bwd(&PoolLast)?))
+}
+
+struct PoolLast;
+
+impl candle_core::CustomOp1 for PoolLast {
+    fn name(&self) -> &'static str {
+        "stereoflow-pool-last"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [v] = f32_inputs("stereoflow-pool-last", [(s, l)])?;
+        let mut dims = l.dims().to_vec();
+        let w = *dims.last().unwrap();
+        let n = w / 2;
+        *dims.last_mut().unwrap() = n;
+        let rows = v.len() / w;
+        let per_task = (16 * 1024 / n).max(1);
+        let out = fastmath::par_filled(rows * n, per_task * n, |task, dst| {
+            for (k, row) in dst.chunks_exact_mut(n).enumerate() {
+                let src = &v[(task * per_task + k) * w..][..2 * n];
+                for (d, pair) in row.iter_mut().zip(src.chunks_exact(2)) {
+                    *d = (0.0 + pair[0] + pair[1]) * 0.5 + 0.0;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from(dims)))
+    }
+}
+
 /// avg_pool2d(kernel 3, stride 2, padding 1) with the zero padding counted (RAFT-Stereo's
 /// pool2x) in one parallel pass, summed in candle's order (so equal to the composition);
 /// None off the CPU or in another dtype (the caller's composition).
@@ -790,6 +884,40 @@ mod tests {
         let a = Tensor::zeros((1, 2, 3, 4), DType::F32, &dev).unwrap();
         let other = Tensor::zeros((1, 2, 3, 5), DType::F32, &dev).unwrap();
         assert!(cat_channels(&[a, other]).is_err());
+    }
+
+    #[test]
+    fn groupwise_volume_matches_the_composition_exactly() {
+        let dev = candle_core::Device::Cpu;
+        for (seed, &((b, c, h, w), d, g)) in [((1, 8, 3, 7), 4, 2), ((2, 6, 2, 5), 8, 3), ((1, 4, 1, 1), 2, 4), ((1, 4, 4, 9), 9, 1), ((2, 12, 3, 6), 3, 4)].iter().enumerate() {
+            let fl = Tensor::from_vec(values(b * c * h * w, seed as u64 + 31), (b, c, h, w), &dev).unwrap();
+            let fr = Tensor::from_vec(values(b * c * h * w, seed as u64 + 41), (b, c, h, w), &dev).unwrap();
+            let want = crate::model::ops::groupwise_volume_composed(&fl, &fr, d, g).unwrap();
+            let got = groupwise_volume(&fl, &fr, d, g).unwrap().unwrap();
+            assert_eq!(got.dims(), want.dims());
+            assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w, d, g));
+            // Strided inputs.
+            let flt = fl.transpose(2, 3).unwrap().contiguous().unwrap().transpose(2, 3).unwrap();
+            assert_eq!(max_diff(&groupwise_volume(&flt, &fr, d, g).unwrap().unwrap(), &want), 0.0);
+        }
+        // Shapes the composition takes instead: groups that do not divide the channels.
+        let x = Tensor::zeros((1, 6, 2, 2), DType::F32, &dev).unwrap();
+        assert!(groupwise_volume(&x, &x, 2, 4).unwrap().is_none());
+    }
+
+    #[test]
+    fn pool_last_matches_the_composition_exactly() {
+        let dev = candle_core::Device::Cpu;
+        for (seed, dims) in [vec![3usize, 4, 9], vec![2, 8], vec![5, 2], vec![1, 1, 3], vec![4, 3000]].into_iter().enumerate() {
+            let n: usize = dims.iter().product();
+            let v = Tensor::from_vec(values(n, seed as u64 + 51), dims.clone(), &dev).unwrap();
+            let want = crate::model::ops::pool_last_composed(&v).unwrap();
+            let got = pool_last(&v).unwrap().unwrap();
+            assert_eq!(got.dims(), want.dims());
+            assert_eq!(max_diff(&got, &want), 0.0, "{dims:?}");
+        }
+        let one = Tensor::zeros((2, 1), DType::F32, &dev).unwrap();
+        assert!(pool_last(&one).unwrap().is_none());
     }
 
     #[test]

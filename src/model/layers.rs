@@ -154,7 +154,7 @@ impl ConvTranspose2d {
 /// Folds (B, C, D, H, W) into (B*D, C, H, W).
 fn fold_depth(x: &Tensor) -> Result<(Tensor, usize, usize)> {
     let (b, c, d, h, w) = x.dims5()?;
-    let folded = x.permute((0, 2, 1, 3, 4))?.contiguous()?.reshape((b * d, c, h, w))?;
+    let folded = super::movement::contiguous(&x.permute((0, 2, 1, 3, 4))?)?.reshape((b * d, c, h, w))?;
     Ok((folded, b, d))
 }
 
@@ -225,26 +225,14 @@ impl Conv3d {
 
     /// x (B, C, D, H, W) -> (B, O, D', H', W').
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, c, d, h, w) = x.dims5()?;
+        let (b, _, d, _, _) = x.dims5()?;
         let (s, p, k) = (self.stride, self.padding, self.depth);
-        if d + 2 * p < k {
-            candle_core::bail!("conv3d: depth {d} with padding {p} is shorter than the kernel ({k})");
-        }
+        // (B * D', k * C, H, W); it refuses a depth shorter than the kernel and stride 0.
+        let stacked = super::movement::depth_taps(x, k, s, p)?;
         let d_out = (d + 2 * p - k) / s + 1;
-        // (B, D + 2p, C, H, W): depth outside the input reads zeros.
-        let by_depth = x.permute((0, 2, 1, 3, 4))?.contiguous()?;
-        let padded = if p > 0 {
-            let zeros = Tensor::zeros((b, p, c, h, w), x.dtype(), x.device())?;
-            Tensor::cat(&[&zeros, &by_depth, &zeros], 1)?
-        } else {
-            by_depth
-        };
-        let index: Vec<u32> = (0..d_out).flat_map(|od| (0..k).map(move |kz| (od * s + kz) as u32)).collect();
-        let index = Tensor::from_vec(index, d_out * k, x.device())?;
-        let stacked = padded.index_select(&index, 1)?.reshape((b * d_out, k * c, h, w))?;
         let y = super::kernels::conv2d_with(&stacked, &self.weight, self.bias.as_ref(), p, s, false, Some(&self.cache))?;
         let (_, o, ho, wo) = y.dims4()?;
-        y.reshape((b, d_out, o, ho, wo))?.permute((0, 2, 1, 3, 4))?.contiguous()
+        super::movement::contiguous(&y.reshape((b, d_out, o, ho, wo))?.permute((0, 2, 1, 3, 4))?)
     }
 }
 
@@ -290,7 +278,7 @@ impl ConvTranspose3d {
             .into_iter()
             .map(|t| t.ok_or_else(|| candle_core::Error::Msg("conv_transpose3d: empty output depth".into())))
             .collect::<Result<Vec<_>>>()?;
-        let out = Tensor::cat(&slices, 1)?.permute((0, 2, 1, 3, 4))?.contiguous()?;
+        let out = super::movement::contiguous(&Tensor::cat(&slices, 1)?.permute((0, 2, 1, 3, 4))?)?;
         add_channel_bias(&out, bias, 5)
     }
 }

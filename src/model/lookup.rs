@@ -48,7 +48,7 @@ impl Lookup {
     /// Stage-1 lookup over the GEV (B, C, D, H, W) and the correlation of fl, fr (B, C, H, W).
     pub fn geo(gev: &Tensor, fl: &Tensor, fr: &Tensor, radius: usize, levels: usize) -> Result<Self> {
         let (b, c, d, h, w) = gev.dims5()?;
-        let g = gev.permute((0, 3, 4, 1, 2))?.contiguous()?.reshape((b * h * w, c, d))?;
+        let g = super::movement::contiguous(&gev.permute((0, 3, 4, 1, 2))?)?.reshape((b * h * w, c, d))?;
         // Stage 1 keeps its correlation stored (1/8 scale: an eighth of stage 2's at most).
         let corr = allpairs_corr(fl, fr)?.reshape((b * h * w, 1, w))?;
         let mut lookup = Self { gev: None, corr: Correlation::Stored(Pyramid::new(corr, levels)?), radius, b, h, w };
@@ -65,7 +65,7 @@ impl Lookup {
             Correlation::Stored(Pyramid::new(corr, levels)?)
         } else {
             let left = fl.permute((0, 2, 3, 1))?.affine(1.0 / (c as f64).sqrt(), 0.0)?.reshape((b * h * w, c))?;
-            let mut right = vec![fr.permute((0, 2, 3, 1))?.contiguous()?.reshape((b * h, w, c))?];
+            let mut right = vec![super::movement::contiguous(&fr.permute((0, 2, 3, 1))?)?.reshape((b * h, w, c))?];
             for _ in 1..levels {
                 let prev = right.last().unwrap();
                 let n = prev.dim(1)? / 2;
@@ -140,7 +140,7 @@ impl Lookup {
         }
         let out = Tensor::cat(&out, 1)?;
         let ch = out.dim(1)?;
-        out.reshape((b, h, w, ch))?.permute((0, 3, 1, 2))?.contiguous()
+        super::movement::contiguous(&out.reshape((b, h, w, ch))?.permute((0, 3, 1, 2))?)
     }
 }
 

@@ -23,6 +23,7 @@ pub mod fused;
 pub mod kernels;
 pub mod layers;
 pub mod lookup;
+pub mod movement;
 pub mod ops;
 pub mod sampler;
 pub mod stage1;

@@ -93,9 +93,9 @@ pub fn warp_right_to_left(img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = img_r.dims4()?;
     let xs = Tensor::arange(0f32, w as f32, img_r.device())?.reshape((1, 1, w))?;
     let pos = xs.broadcast_sub(&disp.squeeze(1)?)?.reshape((b * h, w))?;
-    let rows = img_r.permute((0, 2, 1, 3))?.contiguous()?.reshape((b * h, c, w))?;
+    let rows = super::movement::contiguous(&img_r.permute((0, 2, 1, 3))?)?.reshape((b * h, c, w))?;
     let out = super::kernels::sample1d(&rows, &pos)?;
-    out.reshape((b, h, c, w))?.permute((0, 2, 1, 3))?.contiguous()
+    super::movement::contiguous(&out.reshape((b, h, c, w))?.permute((0, 2, 1, 3))?)
 }
 
 /// U = mean over RGB of |I_l - warp(I_r, d)| on [0, 1] images (inputs 0..255).
@@ -107,6 +107,14 @@ pub fn warp_uncertainty(img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result
 
 /// (B, G, D, H, W): mean over each group's channels of fl(x) * fr(x - d), zero where x < d.
 pub fn groupwise_volume(fl: &Tensor, fr: &Tensor, max_disp: usize, groups: usize) -> Result<Tensor> {
+    match super::fused::groupwise_volume(fl, fr, max_disp, groups)? {
+        Some(v) => Ok(v),
+        None => groupwise_volume_composed(fl, fr, max_disp, groups),
+    }
+}
+
+/// groupwise_volume from candle's ops (other devices and dtypes; the fused pass's reference).
+pub(super) fn groupwise_volume_composed(fl: &Tensor, fr: &Tensor, max_disp: usize, groups: usize) -> Result<Tensor> {
     let (b, c, h, w) = fl.dims4()?;
     let cpg = c / groups;
     let mut slices = Vec::with_capacity(max_disp);
@@ -124,6 +132,14 @@ pub fn groupwise_volume(fl: &Tensor, fr: &Tensor, max_disp: usize, groups: usize
 
 /// (B, 2C, D, H, W): [pl(x); pr(x - d)], zero where x < d (both halves).
 pub fn concat_volume(pl: &Tensor, pr: &Tensor, max_disp: usize) -> Result<Tensor> {
+    match super::movement::concat_volume(pl, pr, max_disp)? {
+        Some(v) => Ok(v),
+        None => concat_volume_composed(pl, pr, max_disp),
+    }
+}
+
+/// concat_volume from candle's ops (other devices and dtypes; the parallel copy's reference).
+pub(super) fn concat_volume_composed(pl: &Tensor, pr: &Tensor, max_disp: usize) -> Result<Tensor> {
     let (b, c, h, w) = pl.dims4()?;
     let mut slices = Vec::with_capacity(max_disp);
     for d in 0..max_disp {
@@ -141,19 +157,27 @@ pub fn concat_volume(pl: &Tensor, pr: &Tensor, max_disp: usize) -> Result<Tensor
 /// (B, H, W, W'): sum_c fl(c, y, x) * fr(c, y, x') / sqrt(C).
 pub fn allpairs_corr(fl: &Tensor, fr: &Tensor) -> Result<Tensor> {
     let c = fl.dim(1)?;
-    let l = fl.permute((0, 2, 3, 1))?.contiguous()?; // (B, H, W, C)
-    let r = fr.permute((0, 2, 1, 3))?.contiguous()?; // (B, H, C, W')
+    let l = super::movement::contiguous(&fl.permute((0, 2, 3, 1))?)?; // (B, H, W, C)
+    let r = super::movement::contiguous(&fr.permute((0, 2, 1, 3))?)?; // (B, H, C, W')
     l.matmul(&r)? / (c as f64).sqrt()
 }
 
 /// Average pooling by 2 along the last axis (kernel 2, stride 2, floor).
 pub fn pool_last(v: &Tensor) -> Result<Tensor> {
+    match super::fused::pool_last(v)? {
+        Some(p) => Ok(p),
+        None => pool_last_composed(v),
+    }
+}
+
+/// pool_last from candle's ops (other devices and dtypes; the fused pass's reference).
+pub(super) fn pool_last_composed(v: &Tensor) -> Result<Tensor> {
     let mut shape = v.dims().to_vec();
     let n = *shape.last().unwrap() / 2;
     let trimmed = v.narrow(D::Minus1, 0, 2 * n)?;
     *shape.last_mut().unwrap() = n;
     shape.push(2);
-    trimmed.contiguous()?.reshape(shape)?.mean(D::Minus1)
+    super::movement::contiguous(&trimmed)?.reshape(shape)?.mean(D::Minus1)
 }
 
 /// Source taps (i0, i1) and weights (w0, w1) of 1D linear resizing with align_corners=True,
@@ -229,7 +253,7 @@ pub fn avg_pool(x: &Tensor, k: usize) -> Result<Tensor> {
 /// Nearest upsampling by an integer factor (each pixel repeated f x f).
 pub fn nearest_up(x: &Tensor, f: usize) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
-    x.reshape((b, c, h, 1, w, 1))?.broadcast_as((b, c, h, f, w, f))?.contiguous()?.reshape((b, c, h * f, w * f))
+    super::movement::contiguous(&x.reshape((b, c, h, 1, w, 1))?.broadcast_as((b, c, h, f, w, f))?)?.reshape((b, c, h * f, w * f))
 }
 
 /// RAFT convex upsampling of disp (B, 1, H, W) with mask (B, 9*f*f, H, W):
@@ -255,5 +279,5 @@ pub fn convex_upsample_composed(disp: &Tensor, mask: &Tensor, f: usize) -> Resul
     }
     let neighbours = Tensor::stack(&neighbours, 1)?.reshape((b, 9, 1, 1, h, w))?;
     let up = weights.broadcast_mul(&neighbours)?.sum(1)?; // (B, f, f, H, W)
-    up.permute((0, 3, 1, 4, 2))?.contiguous()?.reshape((b, 1, f * h, f * w))
+    super::movement::contiguous(&up.permute((0, 3, 1, 4, 2))?)?.reshape((b, 1, f * h, f * w))
 }

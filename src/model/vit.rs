@@ -50,10 +50,10 @@ impl Block {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.heads;
         let qkv = self.qkv.forward(x)?.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
-        let q = (qkv.get(0)? * (hd as f64).powf(-0.5))?.contiguous()?;
-        let k = qkv.get(1)?.contiguous()?;
-        let v = qkv.get(2)?.contiguous()?;
-        let out = attention(&q, &k, &v)?.transpose(1, 2)?.contiguous()?.reshape((b, n, c))?;
+        let q = super::movement::contiguous(&(qkv.get(0)? * (hd as f64).powf(-0.5))?)?;
+        let k = super::movement::contiguous(&qkv.get(1)?)?;
+        let v = super::movement::contiguous(&qkv.get(2)?)?;
+        let out = super::movement::contiguous(&attention(&q, &k, &v)?.transpose(1, 2)?)?.reshape((b, n, c))?;
         self.proj.forward(&out)
     }
 
@@ -153,7 +153,7 @@ impl DinoVit {
             t = blk.forward(&t)?;
             if self.layers.contains(&i) {
                 let o = self.norm.forward(&t)?.narrow(1, 1, gh * gw)?;
-                let o = o.transpose(1, 2)?.contiguous()?.reshape((n, c, gh, gw))?;
+                let o = super::movement::contiguous(&o.transpose(1, 2)?)?.reshape((n, c, gh, gw))?;
                 taps.put(&format!("vit.block{i}"), &o);
                 outs.push(o);
             }
