@@ -1424,6 +1424,51 @@ impl CustomOp2 for Sample1d {
     }
 }
 
+/// The sampler's warp uncertainty in one parallel pass: U(b, 0, y, x) = mean over the
+/// channels of |l / 255 - warp(r / 255)(x - disp)|, with sample1d's linear taps and
+/// candle's arithmetic (divisions as affines by the f32 reciprocal, the mean a sum from zero
+/// in channel order times 1 / C), so equal to ops::warp_uncertainty's composition, which
+/// made six image-sized tensors on the calling thread per sampler step. img_l, img_r (B,
+/// C, H, W), disp (B, 1, H, W); None off the CPU or in another dtype.
+pub fn warp_uncertainty(img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Option<Tensor>> {
+    let (b, c, h, w) = img_l.dims4()?;
+    let cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
+    if !(cpu(img_l) && cpu(img_r) && cpu(disp)) || img_r.dims() != img_l.dims() || disp.dims() != [b, 1, h, w] || b * c * h * w == 0 {
+        return Ok(None);
+    }
+    Ok(Some(img_l.contiguous()?.apply_op3_no_bwd(&img_r.contiguous()?, &disp.contiguous()?, &WarpUncertainty)?))
+}
+
+struct WarpUncertainty;
+
+impl CustomOp3 for WarpUncertainty {
+    fn name(&self) -> &'static str {
+        "stereoflow-warp-uncertainty"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [il, ir, disp] = f32_inputs("stereoflow-warp-uncertainty", [(s1, l1), (s2, l2), (s3, l3)])?;
+        let (b, c, h, w) = l1.shape().dims4()?;
+        let inv255 = (1.0 / 255.0f64) as f32;
+        let inv_c = (1.0 / c as f64) as f32;
+        let last = (w - 1) as f32;
+        let out = fastmath::par_filled(b * h * w, w, |row, dst| {
+            let (bi, y) = (row / h, row % h);
+            for (x, u) in dst.iter_mut().enumerate() {
+                let taps = LinearTaps::at(x as f32 - disp[row * w + x], last);
+                let mut sum = 0.0f32;
+                for ch in 0..c {
+                    let at = ((bi * c + ch) * h + y) * w;
+                    let warped = taps.mix(|t| ir[at + t] * inv255 + 0.0);
+                    sum += (il[at + x] * inv255 + 0.0 - warped).abs();
+                }
+                *u = sum * inv_c + 0.0;
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, 1, h, w))))
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -1444,6 +1489,25 @@ pub(crate) mod tests {
     pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         assert_eq!(a.dims(), b.dims());
         (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    #[test]
+    fn warp_uncertainty_matches_the_composition_exactly() {
+        let dev = Device::Cpu;
+        for (seed, &(b, c, h, w)) in [(1, 3, 4, 9), (2, 3, 3, 17), (1, 1, 1, 1), (1, 3, 2, 2)].iter().enumerate() {
+            let img = |s: u64| Tensor::from_vec(values(b * c * h * w, s).iter().map(|v| ((v + 1.0) * 127.5).round()).collect::<Vec<f32>>(), (b, c, h, w), &dev).unwrap();
+            let (l, r) = (img(seed as u64 + 81), img(seed as u64 + 91));
+            // Disparities through the row and past both ends, fractional, plus a NaN.
+            let mut d: Vec<f32> = values(b * h * w, seed as u64 + 7).iter().map(|v| v * (w as f32 + 2.0)).collect();
+            d[0] = f32::NAN;
+            let disp = Tensor::from_vec(d, (b, 1, h, w), &dev).unwrap();
+            let want = crate::model::ops::warp_uncertainty_composed(&l, &r, &disp).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let got = warp_uncertainty(&l, &r, &disp).unwrap().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(got.len(), want.len());
+            for (g, e) in got.iter().zip(&want) {
+                assert!(g.to_bits() == e.to_bits() || (g.is_nan() && e.is_nan()), "{g} vs {e} (case {:?})", (b, c, h, w));
+            }
+        }
     }
 
     #[test]

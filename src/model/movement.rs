@@ -119,6 +119,45 @@ impl candle_core::CustomOp1 for DepthTaps {
     }
 }
 
+/// Replicate padding of x (B, C, H, W) by [top, bottom, left, right], one task per output
+/// row; None off the CPU or in another dtype (ops::pad_replicate's composition).
+pub fn pad_replicate(x: &Tensor, [top, bottom, left, right]: [usize; 4]) -> Result<Option<Tensor>> {
+    let (b, c, h, w) = x.dims4()?;
+    if !cpu_f32(x) || b * c * h * w == 0 {
+        return Ok(None);
+    }
+    let op = PadReplicate { top, bottom, left, right };
+    Ok(Some(x.contiguous()?.apply_op1_no_bwd(&op)?))
+}
+
+struct PadReplicate {
+    top: usize,
+    bottom: usize,
+    left: usize,
+    right: usize,
+}
+
+impl candle_core::CustomOp1 for PadReplicate {
+    fn name(&self) -> &'static str {
+        "stereoflow-pad-replicate"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [x] = f32_inputs("stereoflow-pad-replicate", [(storage, layout)])?;
+        let (b, c, h, w) = layout.shape().dims4()?;
+        let (ho, wo) = (h + self.top + self.bottom, w + self.left + self.right);
+        let out = fastmath::par_filled(b * c * ho * wo, wo, |row, dst| {
+            let (plane, oy) = (row / ho, row % ho);
+            let iy = oy.saturating_sub(self.top).min(h - 1);
+            let src = &x[(plane * h + iy) * w..][..w];
+            dst[..self.left].fill(src[0]);
+            dst[self.left..self.left + w].copy_from_slice(src);
+            dst[self.left + w..].fill(src[w - 1]);
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
+    }
+}
+
 /// The concatenation volume (B, 2C, D, H, W) of pl, pr (B, C, H, W): [pl(x); pr(x - d)],
 /// zero where x < d (both halves), one task per output plane; None off the CPU or in
 /// another dtype (ops::concat_volume's composition).
@@ -195,6 +234,18 @@ mod tests {
         assert_eq!(max_diff(&contiguous(&x).unwrap(), &x), 0.0);
         let empty = Tensor::zeros((2, 0, 3), DType::F32, &dev).unwrap().transpose(0, 2).unwrap();
         assert_eq!(contiguous(&empty).unwrap().dims(), &[3, 0, 2]);
+    }
+
+    #[test]
+    fn pad_replicate_matches_the_composition() {
+        let dev = candle_core::Device::Cpu;
+        for (seed, &((b, c, h, w), pads)) in [((1, 3, 5, 7), [1, 2, 0, 3]), ((2, 1, 1, 1), [3, 4, 2, 5]), ((1, 2, 4, 4), [0, 0, 0, 0]), ((1, 3, 6, 2), [0, 2, 4, 0])].iter().enumerate() {
+            let x = Tensor::from_vec(values(b * c * h * w, seed as u64 + 101), (b, c, h, w), &dev).unwrap();
+            let want = crate::model::ops::pad_replicate_composed(&x, pads).unwrap();
+            let got = pad_replicate(&x, pads).unwrap().unwrap();
+            assert_eq!(got.dims(), want.dims());
+            assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w, pads));
+        }
     }
 
     #[test]

@@ -12,6 +12,14 @@ pub fn pad_amounts(h: usize, w: usize, multiple: usize) -> [usize; 4] {
 
 /// Replicate padding of (B, C, H, W).
 pub fn pad_replicate(x: &Tensor, pads: [usize; 4]) -> Result<Tensor> {
+    match super::movement::pad_replicate(x, pads)? {
+        Some(p) => Ok(p),
+        None => pad_replicate_composed(x, pads),
+    }
+}
+
+/// pad_replicate from candle's ops (other devices and dtypes; the parallel copy's reference).
+pub(super) fn pad_replicate_composed(x: &Tensor, pads: [usize; 4]) -> Result<Tensor> {
     let [t, b, l, r] = pads;
     x.pad_with_same(3, l, r)?.pad_with_same(2, t, b)
 }
@@ -100,6 +108,14 @@ pub fn warp_right_to_left(img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
 
 /// U = mean over RGB of |I_l - warp(I_r, d)| on [0, 1] images (inputs 0..255).
 pub fn warp_uncertainty(img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
+    match super::kernels::warp_uncertainty(img_l, img_r, disp)? {
+        Some(u) => Ok(u),
+        None => warp_uncertainty_composed(img_l, img_r, disp),
+    }
+}
+
+/// warp_uncertainty from candle's ops (other devices and dtypes; the fused pass's reference).
+pub(super) fn warp_uncertainty_composed(img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
     let il = (img_l / 255.0)?;
     let ir = (img_r / 255.0)?;
     (il - warp_right_to_left(&ir, disp)?)?.abs()?.mean_keepdim(1)
