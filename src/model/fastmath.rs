@@ -118,6 +118,36 @@ pub fn vectorized<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// `n` floats made in parallel like [`par_filled`], but not zeroed first: for the copies
+/// (permutes, padding, stacking), which write every value once, zeroing doubled the writes.
+///
+/// # Safety
+/// `f(i, chunk)` must initialise every element of its chunk (the buffer is returned as
+/// initialised floats).
+pub unsafe fn par_written(n: usize, chunk: usize, f: impl Fn(usize, &mut [std::mem::MaybeUninit<f32>]) + Sync + Send) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut out: Vec<f32> = Vec::with_capacity(n);
+    out.spare_capacity_mut()[..n].par_chunks_mut(chunk.max(1)).enumerate().for_each(|(i, dst)| f(i, dst));
+    // SAFETY: the chunks cover 0..n, and the caller's f initialised each of them.
+    unsafe { out.set_len(n) };
+    out
+}
+
+/// Copies `src` into `dst` (equal lengths), initialising it.
+pub fn write_slice(dst: &mut [std::mem::MaybeUninit<f32>], src: &[f32]) {
+    assert_eq!(dst.len(), src.len(), "write_slice: lengths differ");
+    // SAFETY: both hold dst.len() floats; MaybeUninit<f32> has f32's layout; a fresh
+    // output never overlaps its input.
+    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr() as *mut f32, src.len()) };
+}
+
+/// Sets every element of `dst` to `v`.
+pub fn write_fill(dst: &mut [std::mem::MaybeUninit<f32>], v: f32) {
+    for d in dst {
+        d.write(v);
+    }
+}
+
 /// `n` floats made in parallel, `f(i, chunk)` writing chunk i (`chunk` floats, the last
 /// one fewer), each chunk zeroed by the task that then fills it. `vec![0.0; n]` first
 /// zeroes (and faults in) the whole buffer on the calling thread while the others wait:

@@ -237,14 +237,15 @@ impl candle_core::CustomOp1 for PoolLast {
         *dims.last_mut().unwrap() = n;
         let rows = v.len() / w;
         let per_task = (16 * 1024 / n).max(1);
-        let out = fastmath::par_filled(rows * n, per_task * n, |task, dst| {
+        // SAFETY: each task writes every value of its rows (n pairs, n values).
+        let out = unsafe { fastmath::par_written(rows * n, per_task * n, |task, dst| {
             for (k, row) in dst.chunks_exact_mut(n).enumerate() {
                 let src = &v[(task * per_task + k) * w..][..2 * n];
                 for (d, pair) in row.iter_mut().zip(src.chunks_exact(2)) {
-                    *d = (0.0 + pair[0] + pair[1]) * 0.5 + 0.0;
+                    d.write((0.0 + pair[0] + pair[1]) * 0.5 + 0.0);
                 }
             }
-        });
+        }) };
         Ok((CpuStorage::F32(out), Shape::from(dims)))
     }
 }

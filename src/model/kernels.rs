@@ -1452,7 +1452,8 @@ impl CustomOp3 for WarpUncertainty {
         let inv255 = (1.0 / 255.0f64) as f32;
         let inv_c = (1.0 / c as f64) as f32;
         let last = (w - 1) as f32;
-        let out = fastmath::par_filled(b * h * w, w, |row, dst| {
+        // SAFETY: each task writes every pixel of its row.
+        let out = unsafe { fastmath::par_written(b * h * w, w, |row, dst| {
             let (bi, y) = (row / h, row % h);
             for (x, u) in dst.iter_mut().enumerate() {
                 let taps = LinearTaps::at(x as f32 - disp[row * w + x], last);
@@ -1462,9 +1463,9 @@ impl CustomOp3 for WarpUncertainty {
                     let warped = taps.mix(|t| ir[at + t] * inv255 + 0.0);
                     sum += (il[at + x] * inv255 + 0.0 - warped).abs();
                 }
-                *u = sum * inv_c + 0.0;
+                u.write(sum * inv_c + 0.0);
             }
-        });
+        }) };
         Ok((CpuStorage::F32(out), Shape::from((b, 1, h, w))))
     }
 }

@@ -44,7 +44,8 @@ impl candle_core::CustomOp1 for StridedCopy {
             candle_core::bail!("stereoflow-contiguous: view {dims:?} / {strides:?} from {start} outside {} values", src.len());
         }
         let rows_per_task = (TASK_FLOATS / row).max(1);
-        let out = fastmath::par_filled(layout.shape().elem_count(), rows_per_task * row, |task, dst| {
+        // SAFETY: each task writes every value of its rows (a whole row per iteration).
+        let out = unsafe { fastmath::par_written(layout.shape().elem_count(), rows_per_task * row, |task, dst| {
             for (k, out_row) in dst.chunks_exact_mut(row).enumerate() {
                 // Row r's first value: r's index over the leading axes, innermost first.
                 let (mut r, mut at) = (task * rows_per_task + k, start);
@@ -53,14 +54,14 @@ impl candle_core::CustomOp1 for StridedCopy {
                     r /= d;
                 }
                 if row_stride == 1 {
-                    out_row.copy_from_slice(&src[at..at + row]);
+                    fastmath::write_slice(out_row, &src[at..at + row]);
                 } else {
                     for (j, v) in out_row.iter_mut().enumerate() {
-                        *v = src[at + j * row_stride];
+                        v.write(src[at + j * row_stride]);
                     }
                 }
             }
-        });
+        }) };
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }
@@ -107,14 +108,16 @@ impl candle_core::CustomOp1 for DepthTaps {
         let (b, c, d, h, w) = layout.shape().dims5()?;
         let (k, s, p, d_out) = (self.k, self.s, self.p, self.d_out);
         let plane = h * w;
-        let out = fastmath::par_filled(b * d_out * k * c * plane, plane, |i, dst| {
+        // SAFETY: each task writes its whole plane (a copy, or zeros in the depth padding).
+        let out = unsafe { fastmath::par_written(b * d_out * k * c * plane, plane, |i, dst| {
             let (bo, j) = (i / (k * c), i % (k * c));
             let (bi, od, kz, ci) = (bo / d_out, bo % d_out, j / c, j % c);
-            // Depth od * s + kz of the padded input; the padding stays zero (par_filled).
-            if let Some(z) = (od * s + kz).checked_sub(p).filter(|&z| z < d) {
-                dst.copy_from_slice(&x[((bi * c + ci) * d + z) * plane..][..plane]);
+            // Depth od * s + kz of the padded input.
+            match (od * s + kz).checked_sub(p).filter(|&z| z < d) {
+                Some(z) => fastmath::write_slice(dst, &x[((bi * c + ci) * d + z) * plane..][..plane]),
+                None => fastmath::write_fill(dst, 0.0),
             }
-        });
+        }) };
         Ok((CpuStorage::F32(out), Shape::from((b * d_out, k * c, h, w))))
     }
 }
@@ -146,14 +149,15 @@ impl candle_core::CustomOp1 for PadReplicate {
         let [x] = f32_inputs("stereoflow-pad-replicate", [(storage, layout)])?;
         let (b, c, h, w) = layout.shape().dims4()?;
         let (ho, wo) = (h + self.top + self.bottom, w + self.left + self.right);
-        let out = fastmath::par_filled(b * c * ho * wo, wo, |row, dst| {
+        // SAFETY: each task writes its whole row (left padding, the input row, right padding).
+        let out = unsafe { fastmath::par_written(b * c * ho * wo, wo, |row, dst| {
             let (plane, oy) = (row / ho, row % ho);
             let iy = oy.saturating_sub(self.top).min(h - 1);
             let src = &x[(plane * h + iy) * w..][..w];
-            dst[..self.left].fill(src[0]);
-            dst[self.left..self.left + w].copy_from_slice(src);
-            dst[self.left + w..].fill(src[w - 1]);
-        });
+            fastmath::write_fill(&mut dst[..self.left], src[0]);
+            fastmath::write_slice(&mut dst[self.left..self.left + w], src);
+            fastmath::write_fill(&mut dst[self.left + w..], src[w - 1]);
+        }) };
         Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
     }
 }
@@ -183,18 +187,20 @@ impl candle_core::CustomOp2 for ConcatVolume {
         let (b, c, h, w) = l1.shape().dims4()?;
         let dmax = self.max_disp;
         let plane = h * w;
-        let out = fastmath::par_filled(b * 2 * c * dmax * plane, plane, |i, dst| {
+        // SAFETY: each task writes its whole plane (zeros where x < d, a copy after).
+        let out = unsafe { fastmath::par_written(b * 2 * c * dmax * plane, plane, |i, dst| {
             let (bc, d) = (i / dmax, i % dmax);
             let (bi, ch) = (bc / (2 * c), bc % (2 * c));
             if d >= w {
-                return; // zeros
+                return fastmath::write_fill(dst, 0.0);
             }
-            // Left half: pl at x; right half: pr at x - d; columns x < d stay zero.
+            // Left half: pl at x; right half: pr at x - d; columns x < d zero.
             let (src, shift) = if ch < c { (&pl[(bi * c + ch) * plane..][..plane], d) } else { (&pr[(bi * c + ch - c) * plane..][..plane], 0) };
             for (row, src_row) in dst.chunks_exact_mut(w).zip(src.chunks_exact(w)) {
-                row[d..].copy_from_slice(&src_row[shift..shift + w - d]);
+                fastmath::write_fill(&mut row[..d], 0.0);
+                fastmath::write_slice(&mut row[d..], &src_row[shift..shift + w - d]);
             }
-        });
+        }) };
         Ok((CpuStorage::F32(out), Shape::from((b, 2 * c, dmax, h, w))))
     }
 }
