@@ -833,7 +833,8 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
             // threads never wait on each other inside a GEMM.
             let threads = rayon::current_num_threads();
             let block = (BLOCK_FLOATS / k_rows.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(threads).max(MIN_COLUMN_BLOCK)).min(wide);
-            let block = whole_rounds(wide, block, DIRECT_COLUMNS).min(wide);
+            // Not below MIN_COLUMN_BLOCK: on many threads the rounding would make tiny GEMMs.
+            let block = whole_rounds(wide, block, DIRECT_COLUMNS).max(MIN_COLUMN_BLOCK).min(wide);
             // Small maps have few column blocks: output channels are split too (in multiples of
             // the GEMM's 64-row tiles), so every thread has work; each split reads the same
             // block of planes. The gathered and direct paths keep whole blocks (the im2col is
@@ -1055,7 +1056,7 @@ fn conv1x1(x: &[f32], weights: &[f32], bias: &[f32], n: usize, cin: usize, cout:
     let out_len = n * cout * pixels;
     let mut out: Vec<f32> = Vec::with_capacity(out_len);
     let block = (BLOCK_FLOATS / cin.max(1)).clamp(MIN_COLUMN_BLOCK, pixels.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(pixels);
-    let block = whole_rounds(pixels, block, DIRECT_COLUMNS).min(pixels);
+    let block = whole_rounds(pixels, block, DIRECT_COLUMNS).max(MIN_COLUMN_BLOCK).min(pixels);
     for b in 0..n {
         let xb = &x[b * cin * pixels..(b + 1) * cin * pixels];
         // SAFETY: image b's cout x pixels values lie inside the allocation.
