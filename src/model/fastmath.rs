@@ -153,19 +153,15 @@ pub fn write_fill(dst: &mut [std::mem::MaybeUninit<f32>], v: f32) {
 /// zeroes (and faults in) the whole buffer on the calling thread while the others wait:
 /// about a third of the serial time of stereoflow-s's stage 2 on 2 threads.
 pub fn par_filled(n: usize, chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) -> Vec<f32> {
-    use rayon::prelude::*;
-    let mut out: Vec<f32> = Vec::with_capacity(n);
-    out.spare_capacity_mut()[..n].par_chunks_mut(chunk.max(1)).enumerate().for_each(|(i, dst)| {
-        for v in dst.iter_mut() {
-            v.write(0.0);
-        }
-        // SAFETY: every element of dst was just initialised; MaybeUninit<f32> has f32's layout.
-        let dst = unsafe { &mut *(dst as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
-        f(i, dst);
-    });
-    // SAFETY: the chunks cover 0..n, each initialised above.
-    unsafe { out.set_len(n) };
-    out
+    // SAFETY: each chunk is zeroed before f sees it, so every element is initialised.
+    unsafe {
+        par_written(n, chunk, |i, dst| {
+            write_fill(dst, 0.0);
+            // SAFETY: every element of dst was just initialised; MaybeUninit<f32> has f32's layout.
+            let dst = &mut *(dst as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]);
+            f(i, dst);
+        })
+    }
 }
 
 multiversioned_map!(map1, a);

@@ -4,7 +4,7 @@
 //! dtypes take the candle composition, which the tests compare against.
 
 use super::fastmath;
-use super::kernels::{cpu_storage, f32_input_mut, f32_inputs};
+use super::kernels::{cpu_f32, cpu_storage, f32_input_mut, f32_inputs};
 use candle_core::{CpuStorage, CustomOp2, DType, InplaceOp2, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -116,16 +116,12 @@ fn lane_sum(values: &[f32], f: impl Fn(f32) -> f32) -> f64 {
     total
 }
 
-fn fused_cpu(x: &Tensor) -> bool {
-    x.device().is_cpu() && x.dtype() == DType::F32
-}
-
 /// cat(parts, 1) of (B, Ci, H, W) maps, one task per output plane. candle copies the parts
 /// on the calling thread: with the ConvGRU's cat(h, x) at every iteration that was a
 /// serial tenth of stage 2's time on 2 threads. Other devices, dtypes and ranks: candle's.
 pub fn cat_channels(parts: &[Tensor]) -> Result<Tensor> {
     let dims: Option<Vec<_>> = parts.iter().map(|t| t.dims4().ok()).collect();
-    let fits = |d: &Vec<(usize, usize, usize, usize)>| !d.is_empty() && parts.iter().all(fused_cpu) && d.iter().all(|&(b, _, h, w)| (b, h, w) == (d[0].0, d[0].2, d[0].3));
+    let fits = |d: &Vec<(usize, usize, usize, usize)>| !d.is_empty() && parts.iter().all(cpu_f32) && d.iter().all(|&(b, _, h, w)| (b, h, w) == (d[0].0, d[0].2, d[0].3));
     let Some(dims) = dims.filter(fits) else {
         return Tensor::cat(parts, 1);
     };
@@ -163,7 +159,7 @@ pub fn cat_channels(parts: &[Tensor]) -> Result<Tensor> {
 /// None off the CPU or in another dtype (the caller's composition).
 pub fn groupwise_volume(fl: &Tensor, fr: &Tensor, max_disp: usize, groups: usize) -> Result<Option<Tensor>> {
     let (b, c, h, w) = fl.dims4()?;
-    if !fused_cpu(fl) || !fused_cpu(fr) || fr.dims() != fl.dims() || groups == 0 || c % groups != 0 || b * c * h * w * max_disp == 0 {
+    if !cpu_f32(fl) || !cpu_f32(fr) || fr.dims() != fl.dims() || groups == 0 || c % groups != 0 || b * c * h * w * max_disp == 0 {
         return Ok(None);
     }
     let (fl, fr) = (fl.contiguous()?, fr.contiguous()?);
@@ -216,7 +212,7 @@ impl CustomOp2 for GroupwiseVolume {
 /// pass, as ops::pool_last's composition computes it ((0 + a + b) * 0.5); None off the
 /// CPU or in another dtype.
 pub fn pool_last(v: &Tensor) -> Result<Option<Tensor>> {
-    if !fused_cpu(v) || v.rank() == 0 || v.elem_count() == 0 || v.dims()[v.rank() - 1] < 2 {
+    if !cpu_f32(v) || v.rank() == 0 || v.elem_count() == 0 || v.dims()[v.rank() - 1] < 2 {
         return Ok(None);
     }
     Ok(Some(v.contiguous()?.apply_op1_no_bwd(&PoolLast)?))
@@ -254,7 +250,7 @@ impl candle_core::CustomOp1 for PoolLast {
 /// pool2x) in one parallel pass, summed in candle's order (so equal to the composition);
 /// None off the CPU or in another dtype (the caller's composition).
 pub fn pool2x(x: &Tensor) -> Result<Option<Tensor>> {
-    if !fused_cpu(x) || x.rank() != 4 || x.elem_count() == 0 {
+    if !cpu_f32(x) || x.rank() != 4 || x.elem_count() == 0 {
         return Ok(None);
     }
     Ok(Some(x.contiguous()?.apply_op1_no_bwd(&Pool2x)?))
@@ -310,7 +306,7 @@ fn affine(len: usize, scale: Option<&Tensor>, shift: Option<&Tensor>, like: &Ten
 
 /// LayerNorm over the last axis, with optional (weight, bias) of that length.
 pub fn layer_norm(x: &Tensor, affine_wb: Option<(&Tensor, &Tensor)>, eps: f64) -> Result<Tensor> {
-    if !fused_cpu(x) {
+    if !cpu_f32(x) {
         return layer_norm_composed(x, affine_wb, eps);
     }
     let len = x.dim(D::Minus1)?;
@@ -331,7 +327,7 @@ fn layer_norm_composed(x: &Tensor, affine_wb: Option<(&Tensor, &Tensor)>, eps: f
 
 /// RMSNorm over the last axis times `weight`.
 pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
-    if !fused_cpu(x) {
+    if !cpu_f32(x) {
         return rms_norm_composed(x, weight, eps);
     }
     let len = x.dim(D::Minus1)?;
@@ -347,7 +343,7 @@ fn rms_norm_composed(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
 /// InstanceNorm2d without affine of (B, C, H, W) (biased variance over H, W), then ReLU
 /// when `relu` (in the same pass on the CPU).
 pub fn instance_norm_act(x: &Tensor, eps: f64, relu: bool) -> Result<Tensor> {
-    if !fused_cpu(x) {
+    if !cpu_f32(x) {
         let y = instance_norm_composed(x, eps)?;
         return if relu { y.relu() } else { Ok(y) };
     }
@@ -360,7 +356,7 @@ pub fn instance_norm_act(x: &Tensor, eps: f64, relu: bool) -> Result<Tensor> {
 /// else holds (a convolution's fresh output): its storage is overwritten. Saves the
 /// full-resolution copy that the encoders' trunks would otherwise hold beside it.
 pub fn instance_norm_act_in_place(x: Tensor, eps: f64, relu: bool) -> Result<Tensor> {
-    if !fused_cpu(&x) || !x.is_contiguous() {
+    if !cpu_f32(&x) || !x.is_contiguous() {
         return instance_norm_act(&x, eps, relu);
     }
     let (_, _, h, w) = x.dims4()?;
@@ -379,7 +375,7 @@ fn instance_norm_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
 /// Softmax along `dim`, max-subtracted: one pass per row over the last axis
 /// on the CPU (fastmath's exp), candle's composition otherwise.
 pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
-    if dim + 1 == x.rank() && fused_cpu(x) {
+    if dim + 1 == x.rank() && cpu_f32(x) {
         x.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)
     } else {
         candle_nn::ops::softmax(x, dim)
@@ -418,7 +414,7 @@ impl candle_core::CustomOp1 for SoftmaxLastDim {
 /// is the softmax over the 9 logits mask[k f f + i f + j] at (y, x) applied to f times the
 /// zero-padded 3x3 neighbours of (y, x), k = 3 ky + kx. None elsewhere (the composition).
 pub fn convex_upsample(disp: &Tensor, mask: &Tensor, f: usize) -> Result<Option<Tensor>> {
-    if !fused_cpu(disp) || !fused_cpu(mask) {
+    if !cpu_f32(disp) || !cpu_f32(mask) {
         return Ok(None);
     }
     let (b, one, h, w) = disp.dims4()?;
@@ -498,7 +494,7 @@ impl CustomOp2 for ConvexUpsample {
 /// relu(a + b) of two tensors of one shape in one pass (a residual block's
 /// end): one output instead of the sum and its ReLU.
 pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    if !fused_cpu(a) || !fused_cpu(b) || a.dims() != b.dims() {
+    if !cpu_f32(a) || !cpu_f32(b) || a.dims() != b.dims() {
         return (a + b)?.relu();
     }
     a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &AddRelu)
@@ -507,7 +503,7 @@ pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// relu(y + shortcut) written over y's own values on the CPU. y must be a tensor no one
 /// else holds (a residual branch's fresh output): its storage is overwritten.
 pub fn add_relu_in_place(y: Tensor, shortcut: &Tensor) -> Result<Tensor> {
-    if !fused_cpu(&y) || !fused_cpu(shortcut) || y.dims() != shortcut.dims() || !y.is_contiguous() {
+    if !cpu_f32(&y) || !cpu_f32(shortcut) || y.dims() != shortcut.dims() || !y.is_contiguous() {
         return add_relu(shortcut, &y);
     }
     y.inplace_op2(&shortcut.contiguous()?, &AddRelu)?;
@@ -574,7 +570,7 @@ impl Activation {
 
 /// `act` applied to every value of x.
 pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
-    if !fused_cpu(x) {
+    if !cpu_f32(x) {
         return act.composed(x);
     }
     x.contiguous()?.apply_op1_no_bwd(&ActivationOp(act))
@@ -610,7 +606,7 @@ impl candle_core::CustomOp1 for ActivationOp {
 /// patch does it all in cache: candle's composition writes eight tensors of
 /// up to P*P*hx*r values per patch.
 pub fn nerf_block(x: &Tensor, params: &Tensor, rms_weight: &Tensor, hx: usize, ratio: usize, eps: f64) -> Result<Tensor> {
-    if !fused_cpu(x) || params.dtype() != DType::F32 {
+    if !cpu_f32(x) || params.dtype() != DType::F32 {
         return nerf_block_composed(x, params, rms_weight, hx, ratio, eps);
     }
     let packed = rms_weight.to_dtype(DType::F32)?.contiguous()?;
@@ -711,7 +707,7 @@ pub fn pixel_embed(xu: &Tensor, cost: &Tensor, table: &Tensor, patch: usize) -> 
     if two != 2 || bc != b || hx == 0 || patch == 0 || h % patch != 0 || w % patch != 0 || f == 0 || hs * f != h || ws * f != w || table.dims2()? != (2 + patch * patch, hx) {
         candle_core::bail!("pixel_embed: inputs {:?} {:?} {:?} do not fit patch {patch}", xu.dims(), cost.dims(), table.dims());
     }
-    if !fused_cpu(xu) || !fused_cpu(cost) || !fused_cpu(table) {
+    if !cpu_f32(xu) || !cpu_f32(cost) || !cpu_f32(table) {
         return pixel_embed_composed(xu, cost, table, patch);
     }
     xu.contiguous()?.apply_op3_no_bwd(&cost.permute((0, 2, 3, 1))?.contiguous()?, &table.contiguous()?, &PixelEmbed { patch, b, h, w, f })
@@ -773,7 +769,7 @@ impl candle_core::CustomOp3 for PixelEmbed {
 /// the rest is what [`gru_update`] needs. One pass instead of six tensors.
 pub fn gru_gates(zr: &Tensor, c: &Tensor, hx: &Tensor) -> Result<Tensor> {
     let n = zr.dim(1)? / 2;
-    if !fused_cpu(zr) || !fused_cpu(c) || !fused_cpu(hx) {
+    if !cpu_f32(zr) || !cpu_f32(c) || !cpu_f32(hx) {
         let h = hx.narrow(1, 0, n)?;
         let z = candle_nn::ops::sigmoid(&(zr.narrow(1, 0, n)? + c.narrow(1, 0, n)?)?)?;
         let r = candle_nn::ops::sigmoid(&(zr.narrow(1, n, n)? + c.narrow(1, n, n)?)?)?;
@@ -787,7 +783,7 @@ pub fn gru_gates(zr: &Tensor, c: &Tensor, hx: &Tensor) -> Result<Tensor> {
 /// context terms (B, 3n, H, W) and `gates` the output of [`gru_gates`].
 pub fn gru_update(q: &Tensor, c: &Tensor, gates: &Tensor) -> Result<Tensor> {
     let n = q.dim(1)?;
-    if !fused_cpu(q) || !fused_cpu(c) || !fused_cpu(gates) {
+    if !cpu_f32(q) || !cpu_f32(c) || !cpu_f32(gates) {
         let width = gates.dim(1)?;
         let (z, h) = (gates.narrow(1, width - 2 * n, n)?, gates.narrow(1, width - n, n)?);
         let qt = (q + c.narrow(1, 2 * n, n)?)?.tanh()?;

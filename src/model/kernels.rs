@@ -203,6 +203,11 @@ fn f32_weights_cached(cache: Option<&ConvCache>, w: &Tensor, shape: (usize, usiz
 }
 
 /// A tensor's CPU storage (an error naming `op` on another device).
+/// Whether a tensor takes the engine's own CPU f32 kernels (else candle's ops).
+pub(super) fn cpu_f32(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == DType::F32
+}
+
 pub(super) fn cpu_storage<'a>(op: &str, storage: &'a candle_core::Storage) -> Result<&'a CpuStorage> {
     match storage {
         candle_core::Storage::Cpu(s) => Ok(s),
@@ -600,6 +605,13 @@ pub(super) fn whole_rounds(len: usize, block: usize, align: usize) -> usize {
     let rounded = blocks.next_multiple_of(rayon::current_num_threads().max(1));
     len.div_ceil(rounded).next_multiple_of(align.max(1))
 }
+/// Columns per task of a convolution over `len` columns reading `k_rows` input rows per
+/// column: about BLOCK_FLOATS of input, at least MIN_COLUMN_BLOCK (on many threads the
+/// rounding would otherwise make tiny GEMMs), at most a thread's share, in whole rounds.
+fn column_block(len: usize, k_rows: usize) -> usize {
+    let block = (BLOCK_FLOATS / k_rows.max(1)).clamp(MIN_COLUMN_BLOCK, len.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(len);
+    whole_rounds(len, block, DIRECT_COLUMNS).max(MIN_COLUMN_BLOCK).min(len)
+}
 /// Below this many input channels the taps are gathered into one GEMM per block.
 const GATHER_BELOW_CIN: usize = 16;
 /// Below this many output channels a block accumulates its taps directly ([`direct_taps`]):
@@ -831,10 +843,7 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
             // Column blocks in parallel, each running every tap on its block with a
             // single-threaded GEMM: the block's input stays in cache across the taps, and the
             // threads never wait on each other inside a GEMM.
-            let threads = rayon::current_num_threads();
-            let block = (BLOCK_FLOATS / k_rows.max(1)).clamp(MIN_COLUMN_BLOCK, wide.div_ceil(threads).max(MIN_COLUMN_BLOCK)).min(wide);
-            // Not below MIN_COLUMN_BLOCK: on many threads the rounding would make tiny GEMMs.
-            let block = whole_rounds(wide, block, DIRECT_COLUMNS).max(MIN_COLUMN_BLOCK).min(wide);
+            let block = column_block(wide, k_rows);
             // Small maps have few column blocks: output channels are split too (in multiples of
             // the GEMM's 64-row tiles), so every thread has work; each split reads the same
             // block of planes. The gathered and direct paths keep whole blocks (the im2col is
@@ -1055,8 +1064,7 @@ fn conv1x1(x: &[f32], weights: &[f32], bias: &[f32], n: usize, cin: usize, cout:
     // that owns its columns (set_len below).
     let out_len = n * cout * pixels;
     let mut out: Vec<f32> = Vec::with_capacity(out_len);
-    let block = (BLOCK_FLOATS / cin.max(1)).clamp(MIN_COLUMN_BLOCK, pixels.div_ceil(rayon::current_num_threads()).max(MIN_COLUMN_BLOCK)).min(pixels);
-    let block = whole_rounds(pixels, block, DIRECT_COLUMNS).max(MIN_COLUMN_BLOCK).min(pixels);
+    let block = column_block(pixels, cin);
     for b in 0..n {
         let xb = &x[b * cin * pixels..(b + 1) * cin * pixels];
         // SAFETY: image b's cout x pixels values lie inside the allocation.
@@ -1433,8 +1441,7 @@ impl CustomOp2 for Sample1d {
 /// C, H, W), disp (B, 1, H, W); None off the CPU or in another dtype.
 pub fn warp_uncertainty(img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Option<Tensor>> {
     let (b, c, h, w) = img_l.dims4()?;
-    let cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
-    if !(cpu(img_l) && cpu(img_r) && cpu(disp)) || img_r.dims() != img_l.dims() || disp.dims() != [b, 1, h, w] || b * c * h * w == 0 {
+    if !(cpu_f32(img_l) && cpu_f32(img_r) && cpu_f32(disp)) || img_r.dims() != img_l.dims() || disp.dims() != [b, 1, h, w] || b * c * h * w == 0 {
         return Ok(None);
     }
     Ok(Some(img_l.contiguous()?.apply_op3_no_bwd(&img_r.contiguous()?, &disp.contiguous()?, &WarpUncertainty)?))

@@ -5,15 +5,11 @@
 //! thread ran alone). CPU f32 only; elsewhere candle's ops, which the tests compare against.
 
 use super::fastmath;
-use super::kernels::f32_inputs;
-use candle_core::{CpuStorage, DType, Layout, Result, Shape, Tensor};
+use super::kernels::{cpu_f32, f32_inputs};
+use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 
 /// Floats one task copies (whole rows of the output's last axis).
 const TASK_FLOATS: usize = 16 * 1024;
-
-fn cpu_f32(x: &Tensor) -> bool {
-    x.device().is_cpu() && x.dtype() == DType::F32
-}
 
 /// `x.contiguous()`, the copy split across the thread pool by rows of the last axis.
 pub fn contiguous(x: &Tensor) -> Result<Tensor> {
@@ -71,24 +67,30 @@ impl candle_core::CustomOp1 for StridedCopy {
 /// kz * C + c) = x(b, c, od * s + kz - p), zero outside the depth. One pass instead of a
 /// permute, a concatenation with zeros and an index_select.
 pub fn depth_taps(x: &Tensor, k: usize, s: usize, p: usize) -> Result<Tensor> {
-    let (b, c, d, h, w) = x.dims5()?;
+    let (_, _, d, _, _) = x.dims5()?;
     if d + 2 * p < k || s == 0 {
         candle_core::bail!("conv3d: depth {d} with padding {p} is shorter than the kernel ({k})");
     }
     let d_out = (d + 2 * p - k) / s + 1;
     if !cpu_f32(x) || x.elem_count() == 0 {
-        let by_depth = x.permute((0, 2, 1, 3, 4))?.contiguous()?;
-        let padded = if p > 0 {
-            let zeros = Tensor::zeros((b, p, c, h, w), x.dtype(), x.device())?;
-            Tensor::cat(&[&zeros, &by_depth, &zeros], 1)?
-        } else {
-            by_depth
-        };
-        let index: Vec<u32> = (0..d_out).flat_map(|od| (0..k).map(move |kz| (od * s + kz) as u32)).collect();
-        let index = Tensor::from_vec(index, d_out * k, x.device())?;
-        return padded.index_select(&index, 1)?.reshape((b * d_out, k * c, h, w));
+        return depth_taps_composed(x, k, s, p, d_out);
     }
     x.contiguous()?.apply_op1_no_bwd(&DepthTaps { k, s, p, d_out })
+}
+
+/// depth_taps from candle's ops (other devices and dtypes; the parallel pass's reference).
+fn depth_taps_composed(x: &Tensor, k: usize, s: usize, p: usize, d_out: usize) -> Result<Tensor> {
+    let (b, c, _, h, w) = x.dims5()?;
+    let by_depth = x.permute((0, 2, 1, 3, 4))?.contiguous()?;
+    let padded = if p > 0 {
+        let zeros = Tensor::zeros((b, p, c, h, w), x.dtype(), x.device())?;
+        Tensor::cat(&[&zeros, &by_depth, &zeros], 1)?
+    } else {
+        by_depth
+    };
+    let index: Vec<u32> = (0..d_out).flat_map(|od| (0..k).map(move |kz| (od * s + kz) as u32)).collect();
+    let index = Tensor::from_vec(index, d_out * k, x.device())?;
+    padded.index_select(&index, 1)?.reshape((b * d_out, k * c, h, w))
 }
 
 struct DepthTaps {
@@ -208,6 +210,7 @@ impl candle_core::CustomOp2 for ConcatVolume {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::DType;
     use crate::model::kernels::tests::{max_diff, values};
 
     #[test]
@@ -267,25 +270,13 @@ mod tests {
         }
     }
 
-    /// The composition depth_taps replaces (the non-CPU path), run on the CPU.
-    fn depth_taps_composed(x: &Tensor, k: usize, s: usize, p: usize) -> Tensor {
-        let (b, c, d, h, w) = x.dims5().unwrap();
-        let d_out = (d + 2 * p - k) / s + 1;
-        let by_depth = x.permute((0, 2, 1, 3, 4)).unwrap().contiguous().unwrap();
-        let zeros = Tensor::zeros((b, p, c, h, w), x.dtype(), x.device()).unwrap();
-        let padded = if p > 0 { Tensor::cat(&[&zeros, &by_depth, &zeros], 1).unwrap() } else { by_depth };
-        let index: Vec<u32> = (0..d_out).flat_map(|od| (0..k).map(move |kz| (od * s + kz) as u32)).collect();
-        let index = Tensor::from_vec(index, d_out * k, x.device()).unwrap();
-        padded.index_select(&index, 1).unwrap().reshape((b * d_out, k * c, h, w)).unwrap()
-    }
-
     #[test]
     fn depth_taps_match_the_composition() {
         let dev = candle_core::Device::Cpu;
         for (seed, &((b, c, d, h, w), k, s, p)) in [((1, 2, 5, 3, 4), 3, 1, 1), ((2, 3, 6, 2, 5), 3, 2, 1), ((1, 1, 3, 1, 1), 3, 1, 0), ((1, 4, 4, 3, 3), 1, 1, 0), ((2, 2, 7, 4, 2), 3, 2, 2), ((1, 2, 1, 2, 2), 3, 1, 1)].iter().enumerate() {
             let x = Tensor::from_vec(values(b * c * d * h * w, seed as u64 + 21), (b, c, d, h, w), &dev).unwrap();
             let got = depth_taps(&x, k, s, p).unwrap();
-            let want = depth_taps_composed(&x, k, s, p);
+            let want = depth_taps_composed(&x, k, s, p, (d + 2 * p - k) / s + 1).unwrap();
             assert_eq!(got.dims(), want.dims(), "{:?}", (b, c, d, h, w, k, s, p));
             assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, d, h, w, k, s, p));
             // A strided input (made contiguous first).
