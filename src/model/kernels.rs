@@ -130,7 +130,7 @@ impl TapMajor {
 /// How [`conv_taps_io`] runs a convolution, and which layout of the weights it reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum ConvPath {
-    /// Few output channels: taps accumulated in registers ([`direct_taps`]), weights packed per call.
+    /// Few output channels: taps accumulated in registers (`super::direct`), weights packed per call.
     Direct,
     /// Few input channels: one GEMM per block over its gathered taps, weights as stored.
     Gathered,
@@ -614,7 +614,7 @@ fn column_block(len: usize, k_rows: usize) -> usize {
 }
 /// Below this many input channels the taps are gathered into one GEMM per block.
 const GATHER_BELOW_CIN: usize = 16;
-/// Below this many output channels a block accumulates its taps directly ([`direct_taps`]):
+/// Below this many output channels a block accumulates its taps directly (`super::direct`):
 /// the GEMM's 64-row tiles would be mostly padding (the built-in model's 8-channel trunk ran
 /// at 23 GFLOP/s through them).
 const DIRECT_BELOW_COUT: usize = 32;
@@ -622,8 +622,7 @@ const DIRECT_BELOW_COUT: usize = 32;
 /// (stereoflow-s's heads, 256 channels into 1-2, ran 1.5x slower direct), and its
 /// cache-sized bands would be a row or two, their planes refilled for each.
 const DIRECT_MAX_INPUTS: usize = 512;
-/// Output channels and columns [`direct_taps`] keeps in registers at once.
-const DIRECT_CHANNELS: usize = 8;
+/// Columns the direct path's strips cover (column blocks come in multiples of it).
 const DIRECT_COLUMNS: usize = 16;
 /// Phase-plane floats a band of the direct path aims at (about L2's size).
 const DIRECT_BAND_FLOATS: usize = 256 << 10;
@@ -720,7 +719,7 @@ impl CustomOp3 for TapGemmConv {
 const BAND_FLOATS: usize = 1 << 20;
 
 /// Where a convolution reads its input and writes its output.
-enum Io<'a> {
+pub(super) enum Io<'a> {
     /// From `x` into a new buffer.
     Fresh(&'a [f32]),
     /// Over the input itself (same shape in and out): each band is computed into one of two
@@ -738,7 +737,7 @@ fn conv_taps(x: &[f32], raw_weights: &[f32], bias: &[f32], dims: (usize, usize, 
 }
 
 /// conv2d in f32 by tap GEMMs (the module's notes), or by direct accumulation for few
-/// output channels ([`direct_taps`]), a band of output rows at a time:
+/// output channels (`super::direct`; at stride 1 without planes), a band of output rows at a time:
 /// each band's phase planes are filled from the input (with the rows its taps reach
 /// beyond it), and each column block of the band accumulates its taps in a buffer of
 /// its own, then writes its valid columns (bias added, ReLU when `relu`) to the output.
@@ -757,6 +756,10 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
     let (direct, gather, winograd) = (path == ConvPath::Direct, path == ConvPath::Gathered, path == ConvPath::Winograd);
     // The direct path reads each plane value once per strip: its bands stay cache-sized.
     let band_floats = if direct { band_floats.min(DIRECT_BAND_FLOATS) } else { band_floats };
+    if direct && s == 1 && super::direct::covers(kw) {
+        // Stride 1 reads the unpadded input itself: no planes, no crop, no band copies.
+        return super::direct::conv(io, raw_weights, bias, (n, cin, h, wd), (cout, kh, kw), p, relu, band_floats);
+    }
     let in_place = matches!(io, Io::InPlace(_));
     // In place, a band is written once the next band's planes are filled: the bands after
     // that read from p rows above their first, so a band must be at least p rows.
@@ -784,7 +787,7 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
             &made
         }
     };
-    let packed_direct = if direct { pack_direct(raw_weights, cout, cin * taps) } else { Vec::new() };
+    let packed_direct = if direct { super::direct::pack(raw_weights, cout, cin * taps) } else { Vec::new() };
     let out_len = n * cout * hout * wout;
     let (x_at, mut out, mut band_bufs) = match io {
         Io::Fresh(x) => {
@@ -876,7 +879,7 @@ fn conv_taps_io(io: Io, path: ConvPath, raw_weights: &[f32], prepared: Option<&[
                 };
                 if direct {
                     let offsets: Vec<usize> = (0..cin).flat_map(|c| (0..taps).map(move |t| tap_offset(t / kw, t % kw) + c * plane)).collect();
-                    direct_taps(dst, cols, &packed_direct, planes, &offsets);
+                    super::direct::taps_over_planes(dst, cols, &packed_direct, planes, &offsets);
                 } else if gather {
                     // Few input channels: one GEMM with K = cin x taps over this block's gathered
                     // columns, instead of taps GEMMs with a tiny K each.
@@ -945,115 +948,6 @@ pub(super) fn output_runs(start: usize, end: usize, wq: usize, wout: usize) -> i
         }
         None
     })
-}
-
-/// Weights (cout, k) regrouped for [`direct_taps`]: per block of DIRECT_CHANNELS output
-/// channels, k rows of DIRECT_CHANNELS values (zero past cout).
-fn pack_direct(weights: &[f32], cout: usize, k: usize) -> Vec<f32> {
-    let blocks = cout.div_ceil(DIRECT_CHANNELS);
-    let mut packed = vec![0f32; blocks * k * DIRECT_CHANNELS];
-    for o in 0..cout {
-        let (blk, lane) = (o / DIRECT_CHANNELS, o % DIRECT_CHANNELS);
-        for (i, &v) in weights[o * k..(o + 1) * k].iter().enumerate() {
-            packed[(blk * k + i) * DIRECT_CHANNELS + lane] = v;
-        }
-    }
-    packed
-}
-
-/// dst (rows x cols, row-major, rows = the output channels of `packed`) += the sum over i of
-/// weight i times the cols values of `planes` from `offsets[i]` (one per input channel and
-/// tap): a strip of DIRECT_COLUMNS columns for DIRECT_CHANNELS output channels at a time
-/// in registers, each plane value loaded once per strip and used by all of them.
-fn direct_taps(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f32], offsets: &[usize]) {
-    let k = offsets.len();
-    let rows = dst.len() / cols.max(1);
-    // What the unchecked loads and stores of the AVX-512 loop rely on.
-    let fits = cols > 0
-        && k > 0
-        && dst.len() == rows * cols
-        && packed.len() == rows.div_ceil(DIRECT_CHANNELS) * k * DIRECT_CHANNELS
-        && offsets.iter().all(|&o| o + cols <= planes.len());
-    #[cfg(target_arch = "x86_64")]
-    if fits && std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: AVX-512F is present, and `fits` bounds every access (see direct_taps_avx512).
-        return unsafe { direct_taps_avx512(dst, cols, packed, planes, offsets) };
-    }
-    if k == 0 || cols == 0 {
-        return; // no taps: dst keeps its bias
-    }
-    // Elsewhere (AVX2 or older) the portable loop, compiled for the widest vectors there.
-    fastmath::vectorized(#[inline(always)] || direct_taps_portable(dst, cols, packed, planes, offsets))
-}
-
-/// [`direct_taps`] in AVX-512 registers: 8 accumulators of 16 columns, one FMA per output
-/// channel and plane vector, masked loads and stores for a partial last strip. (The
-/// portable loop vectorized this way only as long as inlining allowed it.)
-/// Safety: the CPU has AVX-512F; dst is rows x cols, packed holds rows.div_ceil(8) blocks
-/// of offsets.len() x 8 weights, and offsets[i] + cols <= planes.len() for every i.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn direct_taps_avx512(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f32], offsets: &[usize]) {
-    use std::arch::x86_64::*;
-    const C: usize = DIRECT_CHANNELS;
-    const W: usize = DIRECT_COLUMNS;
-    let rows = dst.len() / cols;
-    let k = offsets.len();
-    let (pp, dp) = (planes.as_ptr(), dst.as_mut_ptr());
-    for blk in 0..rows.div_ceil(C) {
-        let wb = packed.as_ptr().add(blk * k * C);
-        let live = C.min(rows - blk * C);
-        for j0 in (0..cols).step_by(W) {
-            let width = W.min(cols - j0);
-            let mask: __mmask16 = if width == W { !0 } else { (1u16 << width) - 1 };
-            let mut acc = [_mm512_setzero_ps(); C];
-            for (i, &off) in offsets.iter().enumerate() {
-                let v = _mm512_maskz_loadu_ps(mask, pp.add(off + j0));
-                let w = wb.add(i * C);
-                for (c, a) in acc.iter_mut().enumerate() {
-                    *a = _mm512_fmadd_ps(_mm512_set1_ps(*w.add(c)), v, *a);
-                }
-            }
-            for (c, a) in acc.iter().enumerate().take(live) {
-                let d = dp.add((blk * C + c) * cols + j0);
-                _mm512_mask_storeu_ps(d, mask, _mm512_add_ps(_mm512_maskz_loadu_ps(mask, d), *a));
-            }
-        }
-    }
-}
-
-fn direct_taps_portable(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f32], offsets: &[usize]) {
-    const C: usize = DIRECT_CHANNELS;
-    const W: usize = DIRECT_COLUMNS;
-    let rows = dst.len() / cols.max(1);
-    let k = offsets.len();
-    for (blk, wb) in packed.chunks_exact(k * C).enumerate() {
-        let o0 = blk * C;
-        let live = C.min(rows - o0);
-        for j0 in (0..cols).step_by(W) {
-            let width = W.min(cols - j0);
-            let mut acc = [[0f32; W]; C];
-            for (&off, wv) in offsets.iter().zip(wb.chunks_exact(C)) {
-                let mut v = [0f32; W];
-                if width == W {
-                    v.copy_from_slice(&planes[off + j0..off + j0 + W]);
-                } else {
-                    v[..width].copy_from_slice(&planes[off + j0..off + j0 + width]);
-                }
-                for (a, &w) in acc.iter_mut().zip(wv) {
-                    for (a, &x) in a.iter_mut().zip(&v) {
-                        *a += w * x;
-                    }
-                }
-            }
-            for (o, a) in acc.iter().enumerate().take(live) {
-                let row = &mut dst[(o0 + o) * cols + j0..(o0 + o) * cols + j0 + width];
-                for (d, &a) in row.iter_mut().zip(a) {
-                    *d += a;
-                }
-            }
-        }
-    }
 }
 
 /// A 1x1 convolution is one GEMM per image straight from the input into the
@@ -1623,31 +1517,6 @@ pub(crate) mod tests {
             let want_nb = x.conv2d(&wt, p, s, 1, 1).unwrap();
             let diff = max_diff(&no_bias, &want_nb);
             assert!(diff <= 1e-4, "no-bias case: {diff}");
-        }
-    }
-
-    /// The direct path's portable loop against its AVX-512 one (the conv tests above run
-    /// whichever this CPU takes): partial channel blocks and strips, offsets into a plane.
-    #[test]
-    fn direct_taps_paths_agree() {
-        for (i, &(rows, cols, k)) in [(8, 64, 9), (5, 37, 27), (21, 15, 4), (3, 1, 2)].iter().enumerate() {
-            let seed = 700 + 5 * i as u64;
-            let planes = values(cols * 3 + k * 7 + 40, seed);
-            let offsets: Vec<usize> = (0..k).map(|t| (t * 7) % 40 + t).collect();
-            let weights = values(rows * k, seed + 1);
-            let packed = pack_direct(&weights, rows, k);
-            let start = values(rows * cols, seed + 2);
-            let (mut fast, mut portable) = (start.clone(), start.clone());
-            direct_taps(&mut fast, cols, &packed, &planes, &offsets);
-            direct_taps_portable(&mut portable, cols, &packed, &planes, &offsets);
-            for (r, (f, p)) in fast.chunks(cols).zip(portable.chunks(cols)).enumerate() {
-                for (j, (a, b)) in f.iter().zip(p).enumerate() {
-                    // Plain definition: start + sum over taps of weight times plane value.
-                    let want: f64 = start[r * cols + j] as f64 + (0..k).map(|t| weights[r * k + t] as f64 * planes[offsets[t] + j] as f64).sum::<f64>();
-                    assert!((*a as f64 - want).abs() <= 1e-5 * (1.0 + want.abs()), "case {i} ({r},{j}): {a} vs {want}");
-                    assert!((*b as f64 - want).abs() <= 1e-5 * (1.0 + want.abs()), "portable case {i} ({r},{j}): {b} vs {want}");
-                }
-            }
         }
     }
 

@@ -15,6 +15,7 @@
 
 pub mod amx;
 pub mod config;
+pub mod direct;
 pub mod dit;
 pub mod dpt;
 pub mod encoders;
