@@ -16,36 +16,9 @@
 //! conv2d.
 
 use rayon::prelude::*;
-
-/// Which loops run: the widest the CPU has (tests run each one the CPU has).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Isa {
-    Avx512,
-    Avx2,
-    Portable,
-}
-
-impl Isa {
-    fn available() -> Vec<Isa> {
-        let mut isas = Vec::new();
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx512f") {
-                isas.push(Isa::Avx512);
-            }
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                isas.push(Isa::Avx2);
-            }
-        }
-        isas.push(Isa::Portable);
-        isas
-    }
-
-    fn best() -> Isa {
-        static BEST: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
-        *BEST.get_or_init(|| Isa::available()[0])
-    }
-}
+use super::fastmath::Isa;
+#[cfg(target_arch = "x86_64")]
+use super::fastmath::{lanes8, write_lanes8};
 
 /// Output channels each pass keeps in registers.
 pub(super) const CHANNELS: usize = 8;
@@ -264,35 +237,41 @@ unsafe fn rows_avx512(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f
 }
 
 /// [`output_rows`] with 8 columns per strip in AVX2 registers (8 accumulators: two FMA
-/// pipes of 4-cycle latency); edge strips load under per-tap lane masks.
+/// pipes of 4-cycle latency); edge strips read their rows through a zero-padded segment on
+/// the stack (AVX2's masked loads may fault on masked-off lanes: fastmath::lanes8).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rows_avx2(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32], relu: bool, ys: std::ops::Range<usize>, dst: Rows) {
     use std::arch::x86_64::*;
     const L: usize = 8;
     let (taps, k) = (g.kh * g.kw, g.cin * g.kh * g.kw);
-    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let lanes_in = |lo: usize, hi: usize| _mm256_and_si256(_mm256_cmpgt_epi32(_mm256_set1_epi32(hi as i32), lane), _mm256_cmpgt_epi32(lane, _mm256_set1_epi32(lo as i32 - 1)));
     for y in ys {
         let tap_rows = g.tap_rows(y);
         for x0 in (0..g.wout).step_by(L) {
             let width = L.min(g.wout - x0);
             let interior = g.interior(x0, L);
-            let mut masks = [_mm256_setzero_si256(); MAX_KERNEL_WIDTH];
-            for (kx, m) in masks.iter_mut().enumerate().take(g.kw) {
-                let (lo, hi) = g.valid_lanes(x0, kx, width);
-                *m = lanes_in(lo, hi);
-            }
-            let store_mask = lanes_in(0, width);
+            // Edge strips: each input row's columns x0 - pad .. under the strip's taps copied
+            // into a zeroed segment (zero where they fall outside the image), read from there.
+            let mut segment = [0f32; L + MAX_KERNEL_WIDTH - 1];
+            let (seg_lo, seg_hi) = g.valid_lanes(x0, 0, L + g.kw - 1);
             for blk in 0..g.cout.div_ceil(CHANNELS) {
                 let b = block_bias(bias, blk);
                 let mut acc: [__m256; CHANNELS] = std::array::from_fn(|c| _mm256_set1_ps(b[c]));
                 for c in 0..g.cin {
                     for ky in tap_rows.clone() {
                         let row = x.wrapping_add((c * g.h + y + ky - g.pad) * g.w + x0).wrapping_sub(g.pad);
+                        let src = if interior {
+                            row
+                        } else {
+                            for (i, s) in (seg_lo..).zip(&mut segment[seg_lo..seg_hi]) {
+                                // Column x0 + i - pad of the row, inside the image (valid_lanes).
+                                *s = *row.wrapping_add(i);
+                            }
+                            segment.as_ptr()
+                        };
                         let wrow = packed.add((blk * k + c * taps + ky * g.kw) * CHANNELS);
                         for kx in 0..g.kw {
-                            let v = if interior { _mm256_loadu_ps(row.add(kx)) } else { _mm256_maskload_ps(row.wrapping_add(kx), masks[kx]) };
+                            let v = _mm256_loadu_ps(src.add(kx));
                             let wv = wrow.add(kx * CHANNELS);
                             for (cc, a) in acc.iter_mut().enumerate() {
                                 *a = _mm256_fmadd_ps(_mm256_broadcast_ss(&*wv.add(cc)), v, *a);
@@ -306,7 +285,7 @@ unsafe fn rows_avx2(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32
                     if width == L {
                         _mm256_storeu_ps(d, v);
                     } else {
-                        _mm256_maskstore_ps(d, store_mask, v);
+                        write_lanes8(d, &std::mem::transmute::<__m256, [f32; 8]>(v), width);
                     }
                 }
             }
@@ -418,16 +397,14 @@ unsafe fn planes_avx2(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f3
     let rows = dst.len() / cols;
     let k = offsets.len();
     let (pp, dp) = (planes.as_ptr(), dst.as_mut_ptr());
-    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     for blk in 0..rows.div_ceil(CHANNELS) {
         let wb = packed.as_ptr().add(blk * k * CHANNELS);
         let live = CHANNELS.min(rows - blk * CHANNELS);
         for j0 in (0..cols).step_by(L) {
             let width = L.min(cols - j0);
-            let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(width as i32), lane);
             let mut acc = [_mm256_setzero_ps(); CHANNELS];
             for (i, &off) in offsets.iter().enumerate() {
-                let v = if width == L { _mm256_loadu_ps(pp.add(off + j0)) } else { _mm256_maskload_ps(pp.add(off + j0), mask) };
+                let v = if width == L { _mm256_loadu_ps(pp.add(off + j0)) } else { _mm256_loadu_ps(lanes8(pp.add(off + j0), 0, width).as_ptr()) };
                 let w = wb.add(i * CHANNELS);
                 for (c, a) in acc.iter_mut().enumerate() {
                     *a = _mm256_fmadd_ps(_mm256_broadcast_ss(&*w.add(c)), v, *a);
@@ -438,7 +415,7 @@ unsafe fn planes_avx2(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f3
                 if width == L {
                     _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), *a));
                 } else {
-                    _mm256_maskstore_ps(d, mask, _mm256_add_ps(_mm256_maskload_ps(d, mask), *a));
+                    write_lanes8(d, &std::mem::transmute::<__m256, [f32; 8]>(_mm256_add_ps(_mm256_loadu_ps(lanes8(d, 0, width).as_ptr()), *a)), width);
                 }
             }
         }

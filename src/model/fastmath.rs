@@ -90,6 +90,60 @@ macro_rules! multiversioned_map {
     (@f32 $input:ident) => { f32 };
 }
 
+/// Which hand-written vector loops a kernel runs: the widest this CPU has (the tests run
+/// each one it has against the others).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+    Portable,
+}
+
+impl Isa {
+    pub fn available() -> Vec<Isa> {
+        let mut isas = Vec::new();
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                isas.push(Isa::Avx512);
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                isas.push(Isa::Avx2);
+            }
+        }
+        isas.push(Isa::Portable);
+        isas
+    }
+
+    pub fn best() -> Isa {
+        static BEST: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+        *BEST.get_or_init(|| Isa::available()[0])
+    }
+}
+
+/// Lanes lo..hi of 8 floats from p, zero elsewhere; only those lanes' addresses are read.
+/// AVX2's masked load (VMASKMOVPS) is not promised by AMD's manual to leave masked-off
+/// lanes unread (page faults are "implementation dependent"), so the partial vectors at
+/// rows' ends are built on the stack instead (few: one per row or run).
+/// Safety: p + lo .. p + hi are readable floats, lo <= hi <= 8.
+#[inline(always)]
+pub unsafe fn lanes8(p: *const f32, lo: usize, hi: usize) -> [f32; 8] {
+    let mut lanes = [0f32; 8];
+    for (j, l) in (lo..).zip(&mut lanes[lo.min(8)..hi.min(8)]) {
+        // SAFETY: the caller's contract (lane j in lo..hi).
+        *l = unsafe { *p.wrapping_add(j) };
+    }
+    lanes
+}
+
+/// Writes the first n (at most 8) of `lanes` to p; the other addresses are not touched.
+/// Safety: p .. p + n are writable floats.
+#[inline(always)]
+pub unsafe fn write_lanes8(p: *mut f32, lanes: &[f32; 8], n: usize) {
+    // SAFETY: the caller's contract for p .. p + n; `lanes` holds 8 floats.
+    unsafe { std::ptr::copy_nonoverlapping(lanes.as_ptr(), p, n.min(8)) };
+}
+
 /// Runs f in a frame compiled for AVX-512 (or AVX2+FMA) when this CPU has it: the loops
 /// that f's body inlines (the maps below, a kernel's per-task work) vectorize at that width
 /// instead of the baseline's SSE2. f must be an `#[inline(always)]` closure: a closure

@@ -14,6 +14,9 @@
 
 use rayon::prelude::*;
 
+use super::fastmath::Isa;
+#[cfg(target_arch = "x86_64")]
+use super::fastmath::{lanes8, write_lanes8};
 use super::kernels::{output_channel_part, SendPtr, GEMM_TILE};
 
 /// Points of a transformed tile (4 x 4).
@@ -155,13 +158,19 @@ fn runs(tile_cols: usize, t0: usize, len: usize) -> impl Iterator<Item = (usize,
 /// for bit, tested).
 fn transform_input(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, v: &mut [f32]) {
     assert!(v.len() == POINTS * b.cin * len, "winograd: V has the wrong size");
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: AVX-512F is present; band() checked that the planes hold rows + 3 rows of
-        // wq columns per channel, and V's size was checked above.
-        return unsafe { input_avx512(planes, b, tile_cols, t0, len, v) };
+    input_on(Isa::best(), planes, b, tile_cols, t0, len, v)
+}
+
+fn input_on(isa: Isa, planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, v: &mut [f32]) {
+    match isa {
+        // SAFETY: the CPU has the features (Isa::available); band() checked that the planes
+        // hold rows + 3 rows of wq columns per channel, and V's size was checked by the caller.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { input_avx512(planes, b, tile_cols, t0, len, v) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { input_avx2(planes, b, tile_cols, t0, len, v) },
+        _ => portable_input(planes, b, tile_cols, t0, len, v),
     }
-    portable_input(planes, b, tile_cols, t0, len, v)
 }
 
 /// Columns of a run of n tiles from column 2tx that lie inside the plane's rows (the last
@@ -170,7 +179,7 @@ fn readable(wq: usize, tx: usize, n: usize) -> usize {
     (wq - 2 * tx).min(2 * n + 2)
 }
 
-/// [`transform_input`] a tile at a time (CPUs without AVX-512).
+/// [`transform_input`] a tile at a time (CPUs without AVX2).
 fn portable_input(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, v: &mut [f32]) {
     let (cin, wq, plane) = (b.cin, b.wq, b.hq * b.wq);
     for c in 0..cin {
@@ -259,13 +268,21 @@ unsafe fn input_avx512(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, le
 #[allow(clippy::too_many_arguments)]
 fn transform_output(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, (m0, rows_m): (usize, usize), bias: &[f32], relu: bool) {
     assert!(m.len() == POINTS * rows_m * len && bias.len() == rows_m, "winograd: M has the wrong size");
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: AVX-512F is present, M's size checked above; the writes stay inside the
-        // band's rows and width of channels m0..m0 + rows_m of dst (the caller's contract).
-        return unsafe { output_avx512(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu) };
+    output_on(Isa::best(), m, b, tile_cols, t0, len, (m0, rows_m), bias, relu)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn output_on(isa: Isa, m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, (m0, rows_m): (usize, usize), bias: &[f32], relu: bool) {
+    match isa {
+        // SAFETY: the CPU has the features (Isa::available), M's size was checked by the
+        // caller; the writes stay inside the band's rows and width of channels m0..m0 + rows_m
+        // of dst (the caller's contract).
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { output_avx512(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { output_avx2(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu) },
+        _ => portable_output(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu),
     }
-    portable_output(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu)
 }
 
 /// The 2x2 outputs of one tile from its 16 points, bias added, ReLU when asked.
@@ -283,7 +300,7 @@ fn tile_output(mm: impl Fn(usize) -> f32, bv: f32, relu: bool) -> [[f32; 2]; 2] 
     })
 }
 
-/// [`transform_output`] a tile at a time (CPUs without AVX-512).
+/// [`transform_output`] a tile at a time (CPUs without AVX2).
 #[allow(clippy::too_many_arguments)]
 fn portable_output(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, (m0, rows_m): (usize, usize), bias: &[f32], relu: bool) {
     for (o, &bv) in bias.iter().enumerate() {
@@ -352,54 +369,149 @@ unsafe fn output_avx512(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: u
     }
 }
 
+/// [`transform_input`] 8 tiles at a time in AVX2 registers: per row, the even and odd
+/// columns of 16 (from two loads, a shuffle and a lane permute each; partial ones at a
+/// row's end through the stack), at the run's start and two columns on, then the same
+/// combinations as the other paths.
+/// Safety: AVX2; as [`input_avx512`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn input_avx2(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, v: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (cin, wq, plane) = (b.cin, b.wq, b.hq * b.wq);
+    // Even and odd lanes of a:b (16 columns), each in column order.
+    let split = |a: __m256, b: __m256| {
+        let (e, o) = (_mm256_shuffle_ps::<0x88>(a, b), _mm256_shuffle_ps::<0xDD>(a, b));
+        (_mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(e))), _mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(o))))
+    };
+    let vp = v.as_mut_ptr();
+    for c in 0..cin {
+        for (j, ty, tx, n) in runs(tile_cols, t0, len) {
+            for k0 in (0..n).step_by(8) {
+                let n8 = 8.min(n - k0);
+                let avail = readable(wq, tx + k0, n8);
+                let at = planes.as_ptr().add(c * plane + 2 * ty * wq + 2 * (tx + k0));
+                let mut x = [[_mm256_setzero_ps(); 4]; 4];
+                for (r, xr) in x.iter_mut().enumerate() {
+                    // Only the row's `avail` columns are read (zero past them).
+                    let row = at.add(r * wq);
+                    let ld = |q: usize| {
+                        let n = avail.saturating_sub(q).min(8);
+                        if n == 8 { _mm256_loadu_ps(row.add(q)) } else { _mm256_loadu_ps(lanes8(row.wrapping_add(q), 0, n).as_ptr()) }
+                    };
+                    let ((e, o), (e1, o1)) = (split(ld(0), ld(8)), split(ld(2), ld(10)));
+                    *xr = [e, o, e1, o1];
+                }
+                let t: [[__m256; 4]; 4] = [
+                    std::array::from_fn(|a| _mm256_sub_ps(x[0][a], x[2][a])),
+                    std::array::from_fn(|a| _mm256_add_ps(x[1][a], x[2][a])),
+                    std::array::from_fn(|a| _mm256_sub_ps(x[2][a], x[1][a])),
+                    std::array::from_fn(|a| _mm256_sub_ps(x[1][a], x[3][a])),
+                ];
+                for (i, ti) in t.iter().enumerate() {
+                    let vals = [_mm256_sub_ps(ti[0], ti[2]), _mm256_add_ps(ti[1], ti[2]), _mm256_sub_ps(ti[2], ti[1]), _mm256_sub_ps(ti[1], ti[3])];
+                    for (jj, val) in vals.into_iter().enumerate() {
+                        let d = vp.add(((i * 4 + jj) * cin + c) * len + j + k0);
+                        if n8 == 8 { _mm256_storeu_ps(d, val) } else { write_lanes8(d, &std::mem::transmute::<__m256, [f32; 8]>(val), n8) }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// [`transform_output`] 8 tiles at a time in AVX2 registers: each output row's two columns
+/// per tile interleaved (unpack, then a lane permute) into 16 consecutive outputs, stored
+/// up to the width. Safety: AVX2; as [`output_avx512`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn output_avx2(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usize, (m0, rows_m): (usize, usize), bias: &[f32], relu: bool) {
+    use std::arch::x86_64::*;
+    let zero = _mm256_setzero_ps();
+    let mp = m.as_ptr();
+    for (o, &bv) in bias.iter().enumerate() {
+        for (j, ty, tx, n) in runs(tile_cols, t0, len) {
+            for k0 in (0..n).step_by(8) {
+                let n8 = 8.min(n - k0);
+                let cols = (b.wout - 2 * (tx + k0)).min(2 * n8);
+                let mm: [__m256; POINTS] = std::array::from_fn(|p| {
+                    let at = mp.add((p * rows_m + o) * len + j + k0);
+                    if n8 == 8 { _mm256_loadu_ps(at) } else { _mm256_loadu_ps(lanes8(at, 0, n8).as_ptr()) }
+                });
+                let s: [[__m256; 4]; 2] = [
+                    std::array::from_fn(|a| _mm256_add_ps(_mm256_add_ps(mm[a], mm[4 + a]), mm[8 + a])),
+                    std::array::from_fn(|a| _mm256_sub_ps(_mm256_sub_ps(mm[4 + a], mm[8 + a]), mm[12 + a])),
+                ];
+                let bias_v = _mm256_set1_ps(bv);
+                for (dy, r) in s.iter().enumerate() {
+                    let oy = 2 * ty + dy;
+                    if oy >= b.rows {
+                        break;
+                    }
+                    let mut y0 = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(r[0], r[1]), r[2]), bias_v);
+                    let mut y1 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(r[1], r[2]), r[3]), bias_v);
+                    if relu {
+                        // max(y, 0) gives +0 for NaN and -0 (the portable path likewise).
+                        (y0, y1) = (_mm256_max_ps(y0, zero), _mm256_max_ps(y1, zero));
+                    }
+                    let (ul, uh) = (_mm256_unpacklo_ps(y0, y1), _mm256_unpackhi_ps(y0, y1));
+                    let at = b.dst.get().add(((m0 + o) * b.dst_rows + b.row_off + oy) * b.wout + 2 * (tx + k0));
+                    let (lo, hi) = (_mm256_permute2f128_ps::<0x20>(ul, uh), _mm256_permute2f128_ps::<0x31>(ul, uh));
+                    if cols == 16 {
+                        _mm256_storeu_ps(at, lo);
+                        _mm256_storeu_ps(at.add(8), hi);
+                    } else {
+                        write_lanes8(at, &std::mem::transmute::<__m256, [f32; 8]>(lo), cols);
+                        if cols > 8 {
+                            write_lanes8(at.add(8), &std::mem::transmute::<__m256, [f32; 8]>(hi), cols - 8);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::model::kernels::tests::values;
 
-    /// The AVX-512 transforms against the portable ones (the convolution tests run whichever
-    /// this CPU takes), bit for bit: runs of 1-16 tiles, odd widths (the last tile's column
-    /// past the row), blocks starting mid-row, output channel parts, with and without ReLU.
+    /// Each vector path this CPU has against the portable transforms (the convolution
+    /// tests run whichever this CPU takes), bit for bit: runs of 1-16 tiles, odd widths (the
+    /// last tile's column past the row), blocks starting mid-row, output channel parts, with
+    /// and without ReLU.
     #[test]
     fn transform_paths_agree() {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if !std::is_x86_feature_detected!("avx512f") {
-                eprintln!("skipped: this CPU has no AVX-512");
-                return;
-            }
-            // (cin, rows, wout, t0, len, rows_m, m0)
-            for (i, &(cin, rows, wout, t0, len, rows_m, m0)) in [(3, 6, 37, 0, 57, 5, 0), (2, 5, 9, 3, 12, 4, 2), (1, 2, 1, 0, 1, 1, 0), (4, 8, 40, 17, 60, 3, 1)].iter().enumerate() {
-                let (hq, wq) = (rows + 3, wout + 2);
-                let planes = values(cin * hq * wq, 10 + i as u64);
-                let cout = m0 + rows_m;
-                let mut out = [vec![f32::NAN; cout * rows * wout], vec![f32::NAN; cout * rows * wout]];
-                let tile_cols = wout.div_ceil(2);
-                let len = len.min(rows.div_ceil(2) * tile_cols - t0);
-                let mut v = [vec![0f32; POINTS * cin * len], vec![0f32; POINTS * cin * len]];
-                let m = values(POINTS * rows_m * len, 20 + i as u64);
-                let bias = values(rows_m, 30 + i as u64);
-                for relu in [false, true] {
-                    for (k, (vk, ok)) in v.iter_mut().zip(out.iter_mut()).enumerate() {
-                        let b = Band { cin, hq, wq, rows, wout, dst: SendPtr(ok.as_mut_ptr()), dst_rows: rows, row_off: 0 };
-                        if k == 0 {
-                            portable_input(&planes, &b, tile_cols, t0, len, vk);
-                            portable_output(&m, &b, tile_cols, t0, len, (m0, rows_m), &bias, relu);
-                        } else {
-                            // SAFETY: AVX-512F checked above; sizes as the kernels require.
-                            unsafe {
-                                input_avx512(&planes, &b, tile_cols, t0, len, vk);
-                                output_avx512(&m, &b, tile_cols, t0, len, (m0, rows_m), &bias, relu);
-                            }
-                        }
-                    }
-                    assert_eq!(v[0], v[1], "input transform, case {i}");
-                    let same = out[0].iter().zip(&out[1]).all(|(a, b)| a.to_bits() == b.to_bits());
-                    assert!(same, "output transform, case {i}, relu {relu}");
-                    // Only the block's tiles were written, and all of them.
-                    let written = out[1].iter().filter(|v| !v.is_nan()).count();
-                    let tiles: usize = (t0..t0 + len).map(|t| (2.min(rows - 2 * (t / tile_cols))) * (2.min(wout - 2 * (t % tile_cols)))).sum();
-                    assert_eq!(written, tiles * rows_m, "case {i}");
+        // (cin, rows, wout, t0, len, rows_m, m0)
+        for (i, &(cin, rows, wout, t0, len, rows_m, m0)) in [(3, 6, 37, 0, 57, 5, 0), (2, 5, 9, 3, 12, 4, 2), (1, 2, 1, 0, 1, 1, 0), (4, 8, 40, 17, 60, 3, 1), (2, 4, 15, 1, 20, 2, 0)].iter().enumerate() {
+            let (hq, wq) = (rows + 3, wout + 2);
+            let planes = values(cin * hq * wq, 10 + i as u64);
+            let cout = m0 + rows_m;
+            let tile_cols = wout.div_ceil(2);
+            let len = len.min(rows.div_ceil(2) * tile_cols - t0);
+            let m = values(POINTS * rows_m * len, 20 + i as u64);
+            let bias = values(rows_m, 30 + i as u64);
+            for relu in [false, true] {
+                let run = |isa: Isa| {
+                    let mut out = vec![f32::NAN; cout * rows * wout];
+                    let mut v = vec![0f32; POINTS * cin * len];
+                    let b = Band { cin, hq, wq, rows, wout, dst: SendPtr(out.as_mut_ptr()), dst_rows: rows, row_off: 0 };
+                    input_on(isa, &planes, &b, tile_cols, t0, len, &mut v);
+                    output_on(isa, &m, &b, tile_cols, t0, len, (m0, rows_m), &bias, relu);
+                    (v, out)
+                };
+                let (v0, out0) = run(Isa::Portable);
+                // Only the block's tiles were written, and all of them.
+                let written = out0.iter().filter(|v| !v.is_nan()).count();
+                let tiles: usize = (t0..t0 + len).map(|t| (2.min(rows - 2 * (t / tile_cols))) * (2.min(wout - 2 * (t % tile_cols)))).sum();
+                assert_eq!(written, tiles * rows_m, "case {i}");
+                for isa in Isa::available() {
+                    let (v1, out1) = run(isa);
+                    assert_eq!(v0, v1, "{isa:?} input transform, case {i}");
+                    let same = out0.iter().zip(&out1).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{isa:?} output transform, case {i}, relu {relu}");
                 }
             }
         }
