@@ -130,7 +130,7 @@ fn conv_on(isa: Isa, io: super::kernels::Io, raw_weights: &[f32], bias: &[f32], 
         super::kernels::Io::InPlace(x) => {
             assert!(cout == cin && (g.hout, g.wout) == (h, w) && x.len() == n * image_in, "direct conv in place: the output must have the input's shape");
             // A band must cover the pad rows the next band reads above its first (see below).
-            let band_rows = (band_floats / (cout * w).max(1)).max(pad).max(1).min(h);
+            let band_rows = (band_floats / (cout * w).max(1)).max(pad).clamp(1, h.max(1));
             let mut buffers: Vec<Vec<f32>> = (0..2).map(|_| super::fastmath::par_filled(cout * band_rows * w, 1 << 16, |_, _| {})).collect();
             let x_at = super::kernels::SendPtr(x.as_mut_ptr());
             // Writes a computed band (rows r0.. of image b, `len` rows) over the input.
@@ -487,10 +487,12 @@ mod tests {
         out
     }
 
-    /// Every loop this CPU has against the definition: 3x3 with padding 0-2, 1x5 / 5x1, 7x7,
-    /// widths below, at and past a strip (1, 7, 8, 9, 16, 17, 40 columns), maps narrower than
-    /// the kernel's reach, partial channel blocks (1, 5, 13 outputs), two images, with and
-    /// without ReLU; and in place, bands of one row up to the whole map, equal to the fresh output.
+    /// Every loop this CPU has against the definition: 3x3 with padding 0-3, 1x5 / 5x1, 5x5,
+    /// 7x7, 1x16 and 3x16 (the widest taken), widths below, at and past a strip (1, 2, 5-9,
+    /// 16, 17, 20, 40 columns), maps narrower than the kernel's reach, kernel rows wholly in
+    /// the padding, partial channel blocks (1, 2, 3, 5, 9, 13 outputs), two images, with and
+    /// without ReLU; and in place (padding 1-3, bands of one row, i.e. of `pad` rows, up to
+    /// the whole map), equal to the fresh output.
     #[test]
     fn stride1_matches_the_definition_on_every_isa() {
         // (n, cin, cout, h, w, kh, kw, pad)
@@ -505,6 +507,15 @@ mod tests {
             (1, 2, 4, 1, 1, 3, 3, 1),
             (1, 4, 4, 1, 1, 3, 3, 1),
             (1, 16, 16, 6, 33, 3, 3, 1),
+            // In place at padding 2 and 3 (bands of exactly `pad` rows), two images.
+            (1, 5, 5, 9, 7, 5, 5, 2),
+            (1, 3, 3, 10, 11, 7, 7, 3),
+            (2, 4, 4, 7, 13, 3, 3, 1),
+            // Kernel rows wholly in the padding; widths 2-6; the widest kernel taken.
+            (1, 2, 3, 5, 6, 3, 3, 3),
+            (1, 3, 2, 3, 2, 3, 3, 1),
+            (1, 2, 3, 4, 20, 1, 16, 0),
+            (1, 2, 9, 3, 5, 3, 16, 8),
         ];
         let mut seed = 3000;
         for &(n, cin, cout, h, w, kh, kw, pad) in &cases {
