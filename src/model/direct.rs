@@ -3,8 +3,9 @@
 //!
 //! Stride 1 ([`conv`]): each output row is computed straight from the unpadded input,
 //! 8 output channels x one vector of columns in registers, every tap a load of the input
-//! row at the tap's shift (masked at the image's edges and the row's end, so the padding
-//! is never materialised) and one FMA per output channel; the accumulators start at the
+//! row at the tap's shift (at the image's edges and the row's end masked in AVX-512, read
+//! through a zero-padded segment in AVX2, so the padding is never materialised) and one
+//! FMA per output channel; the accumulators start at the
 //! bias and are written once, ReLU applied, to the output row. Through padded planes the
 //! full-resolution 8-24-channel convolutions spent about three quarters of their time
 //! copying (the padded input, the crop of the wide rows, the in-place bands).
@@ -18,7 +19,7 @@
 use rayon::prelude::*;
 use super::fastmath::Isa;
 #[cfg(target_arch = "x86_64")]
-use super::fastmath::{lanes8, write_lanes8};
+use super::fastmath::{load_first8, store_first8};
 
 /// Output channels each pass keeps in registers.
 pub(super) const CHANNELS: usize = 8;
@@ -85,6 +86,15 @@ struct Rows {
     first_row: usize,
 }
 
+impl Rows {
+    /// Where output row y of `channel` starts (rows of `wout` floats).
+    /// Safety: the channel and row lie inside the buffer `at` points to.
+    unsafe fn row(&self, channel: usize, y: usize, wout: usize) -> *mut f32 {
+        // SAFETY: the caller's contract.
+        unsafe { self.at.get().add(channel * self.channel_stride + (y - self.first_row) * wout) }
+    }
+}
+
 /// Whether [`conv`] takes a stride-1 convolution of this kernel width (any padding: taps
 /// that fall wholly in the padding add nothing).
 pub(super) fn covers(kw: usize) -> bool {
@@ -121,7 +131,7 @@ fn conv_on(isa: Isa, io: super::kernels::Io, raw_weights: &[f32], bias: &[f32], 
                 // row y of it (every channel), read by no one until set_len below.
                 let rows = Rows { at: super::kernels::SendPtr(unsafe { at.get().add(b * image_out) }), channel_stride: g.hout * g.wout, first_row: 0 };
                 // SAFETY: x holds n images of image_in floats; rows has the output's layout.
-                unsafe { output_rows(isa, &g, x.as_ptr().add(b * image_in), &packed, bias, relu, y..y + 1, rows) };
+                unsafe { output_row(isa, &g, x.as_ptr().add(b * image_in), &packed, bias, relu, y, rows) };
             });
             // SAFETY: the tasks wrote every row of every channel of every image.
             unsafe { out.set_len(n * image_out) };
@@ -152,7 +162,7 @@ fn conv_on(isa: Isa, io: super::kernels::Io, raw_weights: &[f32], bias: &[f32], 
                     let xb = super::kernels::SendPtr(unsafe { x_at.get().add(b * image_in) });
                     (r0..r0 + len).into_par_iter().with_min_len(min_rows).for_each(|y| {
                         // SAFETY: as above; row y of this band's buffer is this task's alone.
-                        unsafe { output_rows(isa, &g, xb.get(), &packed, bias, relu, y..y + 1, rows) }
+                        unsafe { output_row(isa, &g, xb.get(), &packed, bias, relu, y, rows) }
                     });
                     if let Some((i, pr, plen)) = pending.replace((k % 2, r0, len)) {
                         flush(&buffers[i], b, pr, plen);
@@ -168,20 +178,20 @@ fn conv_on(isa: Isa, io: super::kernels::Io, raw_weights: &[f32], bias: &[f32], 
     }
 }
 
-/// Output rows `ys` of one image (every channel) into `dst`, in the widest loop the CPU has.
+/// Output row `y` of one image (every channel) into `dst`, in the widest loop the CPU has.
 /// Safety: `x` points to the image's cin x h x w floats, `packed` is [`pack`]'s layout for
-/// the geometry, `dst` has room for rows `ys` of every output channel.
+/// the geometry, `dst` has room for row `y` of every output channel.
 #[allow(clippy::too_many_arguments)]
-unsafe fn output_rows(isa: Isa, g: &Geometry, x: *const f32, packed: &[f32], bias: &[f32], relu: bool, ys: std::ops::Range<usize>, dst: Rows) {
+unsafe fn output_row(isa: Isa, g: &Geometry, x: *const f32, packed: &[f32], bias: &[f32], relu: bool, y: usize, dst: Rows) {
     assert_eq!(packed.len(), g.cout.div_ceil(CHANNELS) * g.cin * g.kh * g.kw * CHANNELS, "direct conv: packed weights");
     match isa {
         // SAFETY: Isa::available found the CPU's features; the caller's contract bounds every access.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { rows_avx512(g, x, packed.as_ptr(), bias, relu, ys, dst) },
+        Isa::Avx512 => unsafe { rows_avx512(g, x, packed.as_ptr(), bias, relu, y, dst) },
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { rows_avx2(g, x, packed.as_ptr(), bias, relu, ys, dst) },
+        Isa::Avx2 => unsafe { rows_avx2(g, x, packed.as_ptr(), bias, relu, y, dst) },
         // SAFETY: the caller's contract.
-        _ => unsafe { rows_portable(g, x, packed, bias, relu, ys, dst) },
+        _ => unsafe { rows_portable(g, x, packed, bias, relu, y, dst) },
     }
 }
 
@@ -190,136 +200,126 @@ fn block_bias(bias: &[f32], blk: usize) -> [f32; CHANNELS] {
     std::array::from_fn(|c| bias.get(blk * CHANNELS + c).copied().unwrap_or(0.0))
 }
 
-/// [`output_rows`] with 16 columns per strip in AVX-512 registers; edge strips load under
+/// [`output_row`] with 16 columns per strip in AVX-512 registers; edge strips load under
 /// a per-tap mask (masked lanes read nothing), so no padding is ever read.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn rows_avx512(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32], relu: bool, ys: std::ops::Range<usize>, dst: Rows) {
+unsafe fn rows_avx512(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32], relu: bool, y: usize, dst: Rows) {
     use std::arch::x86_64::*;
     const L: usize = 16;
     let (taps, k) = (g.kh * g.kw, g.cin * g.kh * g.kw);
-    for y in ys {
-        let tap_rows = g.tap_rows(y);
-        for x0 in (0..g.wout).step_by(L) {
-            let width = L.min(g.wout - x0);
-            let interior = g.interior(x0, L);
-            let mut masks = [0u16; MAX_KERNEL_WIDTH];
-            for (kx, m) in masks.iter_mut().enumerate().take(g.kw) {
-                let (lo, hi) = g.valid_lanes(x0, kx, width);
-                *m = (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as u16;
-            }
-            let store_mask: __mmask16 = ((1u32 << width) - 1) as u16;
-            for blk in 0..g.cout.div_ceil(CHANNELS) {
-                let b = block_bias(bias, blk);
-                let mut acc: [__m512; CHANNELS] = std::array::from_fn(|c| _mm512_set1_ps(b[c]));
-                for c in 0..g.cin {
-                    for ky in tap_rows.clone() {
-                        // Input row y + ky - pad of channel c, at column x0 - pad (kx added below).
-                        let row = x.wrapping_add((c * g.h + y + ky - g.pad) * g.w + x0).wrapping_sub(g.pad);
-                        let wrow = packed.add((blk * k + c * taps + ky * g.kw) * CHANNELS);
-                        for kx in 0..g.kw {
-                            let v = if interior { _mm512_loadu_ps(row.add(kx)) } else { _mm512_maskz_loadu_ps(masks[kx], row.wrapping_add(kx)) };
-                            let wv = wrow.add(kx * CHANNELS);
-                            for (cc, a) in acc.iter_mut().enumerate() {
-                                *a = _mm512_fmadd_ps(_mm512_set1_ps(*wv.add(cc)), v, *a);
-                            }
+    let tap_rows = g.tap_rows(y);
+    for x0 in (0..g.wout).step_by(L) {
+        let width = L.min(g.wout - x0);
+        let interior = g.interior(x0, L);
+        let mut masks = [0u16; MAX_KERNEL_WIDTH];
+        for (kx, m) in masks.iter_mut().enumerate().take(g.kw) {
+            let (lo, hi) = g.valid_lanes(x0, kx, width);
+            *m = (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as u16;
+        }
+        let store_mask: __mmask16 = ((1u32 << width) - 1) as u16;
+        for blk in 0..g.cout.div_ceil(CHANNELS) {
+            let b = block_bias(bias, blk);
+            let mut acc: [__m512; CHANNELS] = std::array::from_fn(|c| _mm512_set1_ps(b[c]));
+            for c in 0..g.cin {
+                for ky in tap_rows.clone() {
+                    // Input row y + ky - pad of channel c, at column x0 - pad (kx added below).
+                    let row = x.wrapping_add((c * g.h + y + ky - g.pad) * g.w + x0).wrapping_sub(g.pad);
+                    let wrow = packed.add((blk * k + c * taps + ky * g.kw) * CHANNELS);
+                    for kx in 0..g.kw {
+                        let v = if interior { _mm512_loadu_ps(row.add(kx)) } else { _mm512_maskz_loadu_ps(masks[kx], row.wrapping_add(kx)) };
+                        let wv = wrow.add(kx * CHANNELS);
+                        for (cc, a) in acc.iter_mut().enumerate() {
+                            *a = _mm512_fmadd_ps(_mm512_set1_ps(*wv.add(cc)), v, *a);
                         }
                     }
                 }
-                for (cc, a) in acc.iter().enumerate().take(g.cout.saturating_sub(blk * CHANNELS)) {
-                    let v = if relu { _mm512_max_ps(*a, _mm512_setzero_ps()) } else { *a };
-                    let d = dst.at.get().add((blk * CHANNELS + cc) * dst.channel_stride + (y - dst.first_row) * g.wout + x0);
-                    _mm512_mask_storeu_ps(d, store_mask, v);
-                }
+            }
+            for (cc, a) in acc.iter().enumerate().take(g.cout.saturating_sub(blk * CHANNELS)) {
+                let v = if relu { _mm512_max_ps(*a, _mm512_setzero_ps()) } else { *a };
+                let d = dst.row(blk * CHANNELS + cc, y, g.wout).add(x0);
+                _mm512_mask_storeu_ps(d, store_mask, v);
             }
         }
     }
 }
 
-/// [`output_rows`] with 8 columns per strip in AVX2 registers (8 accumulators: two FMA
+/// [`output_row`] with 8 columns per strip in AVX2 registers (8 accumulators: two FMA
 /// pipes of 4-cycle latency); edge strips read their rows through a zero-padded segment on
-/// the stack (AVX2's masked loads may fault on masked-off lanes: fastmath::lanes8).
+/// the stack (AVX2's masked loads may fault on masked-off lanes: fastmath::load_first8).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn rows_avx2(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32], relu: bool, ys: std::ops::Range<usize>, dst: Rows) {
+unsafe fn rows_avx2(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32], relu: bool, y: usize, dst: Rows) {
     use std::arch::x86_64::*;
     const L: usize = 8;
     let (taps, k) = (g.kh * g.kw, g.cin * g.kh * g.kw);
-    for y in ys {
-        let tap_rows = g.tap_rows(y);
-        for x0 in (0..g.wout).step_by(L) {
-            let width = L.min(g.wout - x0);
-            let interior = g.interior(x0, L);
-            // Edge strips: each input row's columns x0 - pad .. under the strip's taps copied
-            // into a zeroed segment (zero where they fall outside the image), read from there.
-            let mut segment = [0f32; L + MAX_KERNEL_WIDTH - 1];
-            let (seg_lo, seg_hi) = g.valid_lanes(x0, 0, L + g.kw - 1);
-            for blk in 0..g.cout.div_ceil(CHANNELS) {
-                let b = block_bias(bias, blk);
-                let mut acc: [__m256; CHANNELS] = std::array::from_fn(|c| _mm256_set1_ps(b[c]));
-                for c in 0..g.cin {
-                    for ky in tap_rows.clone() {
-                        let row = x.wrapping_add((c * g.h + y + ky - g.pad) * g.w + x0).wrapping_sub(g.pad);
-                        let src = if interior {
-                            row
-                        } else {
-                            for (i, s) in (seg_lo..).zip(&mut segment[seg_lo..seg_hi]) {
-                                // Column x0 + i - pad of the row, inside the image (valid_lanes).
-                                *s = *row.wrapping_add(i);
-                            }
-                            segment.as_ptr()
-                        };
-                        let wrow = packed.add((blk * k + c * taps + ky * g.kw) * CHANNELS);
-                        for kx in 0..g.kw {
-                            let v = _mm256_loadu_ps(src.add(kx));
-                            let wv = wrow.add(kx * CHANNELS);
-                            for (cc, a) in acc.iter_mut().enumerate() {
-                                *a = _mm256_fmadd_ps(_mm256_broadcast_ss(&*wv.add(cc)), v, *a);
-                            }
+    let tap_rows = g.tap_rows(y);
+    for x0 in (0..g.wout).step_by(L) {
+        let width = L.min(g.wout - x0);
+        let interior = g.interior(x0, L);
+        // Edge strips: each input row's columns x0 - pad .. under the strip's taps copied
+        // into a zeroed segment (zero where they fall outside the image), read from there.
+        let mut segment = [0f32; L + MAX_KERNEL_WIDTH - 1];
+        let (seg_lo, seg_hi) = g.valid_lanes(x0, 0, L + g.kw - 1);
+        for blk in 0..g.cout.div_ceil(CHANNELS) {
+            let b = block_bias(bias, blk);
+            let mut acc: [__m256; CHANNELS] = std::array::from_fn(|c| _mm256_set1_ps(b[c]));
+            for c in 0..g.cin {
+                for ky in tap_rows.clone() {
+                    let row = x.wrapping_add((c * g.h + y + ky - g.pad) * g.w + x0).wrapping_sub(g.pad);
+                    let src = if interior {
+                        row
+                    } else {
+                        for (i, s) in (seg_lo..).zip(&mut segment[seg_lo..seg_hi]) {
+                            // Column x0 + i - pad of the row, inside the image (valid_lanes).
+                            *s = *row.wrapping_add(i);
+                        }
+                        segment.as_ptr()
+                    };
+                    let wrow = packed.add((blk * k + c * taps + ky * g.kw) * CHANNELS);
+                    for kx in 0..g.kw {
+                        let v = _mm256_loadu_ps(src.add(kx));
+                        let wv = wrow.add(kx * CHANNELS);
+                        for (cc, a) in acc.iter_mut().enumerate() {
+                            *a = _mm256_fmadd_ps(_mm256_broadcast_ss(&*wv.add(cc)), v, *a);
                         }
                     }
                 }
-                for (cc, a) in acc.iter().enumerate().take(g.cout.saturating_sub(blk * CHANNELS)) {
-                    let v = if relu { _mm256_max_ps(*a, _mm256_setzero_ps()) } else { *a };
-                    let d = dst.at.get().add((blk * CHANNELS + cc) * dst.channel_stride + (y - dst.first_row) * g.wout + x0);
-                    if width == L {
-                        _mm256_storeu_ps(d, v);
-                    } else {
-                        write_lanes8(d, &std::mem::transmute::<__m256, [f32; 8]>(v), width);
-                    }
-                }
+            }
+            for (cc, a) in acc.iter().enumerate().take(g.cout.saturating_sub(blk * CHANNELS)) {
+                let v = if relu { _mm256_max_ps(*a, _mm256_setzero_ps()) } else { *a };
+                let d = dst.row(blk * CHANNELS + cc, y, g.wout).add(x0);
+                store_first8(d, width, v);
             }
         }
     }
 }
 
-/// [`output_rows`] one column at a time (CPUs without AVX2; the tests' second opinion).
-unsafe fn rows_portable(g: &Geometry, x: *const f32, packed: &[f32], bias: &[f32], relu: bool, ys: std::ops::Range<usize>, dst: Rows) {
+/// [`output_row`] one column at a time (CPUs without AVX2; the tests' second opinion).
+unsafe fn rows_portable(g: &Geometry, x: *const f32, packed: &[f32], bias: &[f32], relu: bool, y: usize, dst: Rows) {
     let (taps, k) = (g.kh * g.kw, g.cin * g.kh * g.kw);
     // SAFETY (all reads): the caller's contract: x holds the image.
     let image = unsafe { std::slice::from_raw_parts(x, g.cin * g.h * g.w) };
-    for y in ys {
-        for blk in 0..g.cout.div_ceil(CHANNELS) {
-            let wb = &packed[blk * k * CHANNELS..(blk + 1) * k * CHANNELS];
-            for ox in 0..g.wout {
-                let mut acc = block_bias(bias, blk);
-                for c in 0..g.cin {
-                    for ky in g.tap_rows(y) {
-                        let row = &image[(c * g.h + y + ky - g.pad) * g.w..][..g.w];
-                        for kx in 0..g.kw {
-                            let Some(&v) = (ox + kx).checked_sub(g.pad).and_then(|ix| row.get(ix)) else { continue };
-                            let wv = &wb[(c * taps + ky * g.kw + kx) * CHANNELS..][..CHANNELS];
-                            for (a, &wt) in acc.iter_mut().zip(wv) {
-                                *a += wt * v;
-                            }
+    for blk in 0..g.cout.div_ceil(CHANNELS) {
+        let wb = &packed[blk * k * CHANNELS..(blk + 1) * k * CHANNELS];
+        for ox in 0..g.wout {
+            let mut acc = block_bias(bias, blk);
+            for c in 0..g.cin {
+                for ky in g.tap_rows(y) {
+                    let row = &image[(c * g.h + y + ky - g.pad) * g.w..][..g.w];
+                    for kx in 0..g.kw {
+                        let Some(&v) = (ox + kx).checked_sub(g.pad).and_then(|ix| row.get(ix)) else { continue };
+                        let wv = &wb[(c * taps + ky * g.kw + kx) * CHANNELS..][..CHANNELS];
+                        for (a, &wt) in acc.iter_mut().zip(wv) {
+                            *a += wt * v;
                         }
                     }
                 }
-                for (cc, a) in acc.iter().enumerate().take(g.cout.saturating_sub(blk * CHANNELS)) {
-                    let v = if relu { a.max(0.0) } else { *a };
-                    // SAFETY: the caller's contract: dst has room for row y of every channel.
-                    unsafe { *dst.at.get().add((blk * CHANNELS + cc) * dst.channel_stride + (y - dst.first_row) * g.wout + ox) = v };
-                }
+            }
+            for (cc, a) in acc.iter().enumerate().take(g.cout.saturating_sub(blk * CHANNELS)) {
+                let v = if relu { a.max(0.0) } else { *a };
+                // SAFETY: the caller's contract: dst has room for row y of every channel.
+                unsafe { *dst.row(blk * CHANNELS + cc, y, g.wout).add(ox) = v };
             }
         }
     }
@@ -404,7 +404,7 @@ unsafe fn planes_avx2(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f3
             let width = L.min(cols - j0);
             let mut acc = [_mm256_setzero_ps(); CHANNELS];
             for (i, &off) in offsets.iter().enumerate() {
-                let v = if width == L { _mm256_loadu_ps(pp.add(off + j0)) } else { _mm256_loadu_ps(lanes8(pp.add(off + j0), 0, width).as_ptr()) };
+                let v = load_first8(pp.add(off + j0), width);
                 let w = wb.add(i * CHANNELS);
                 for (c, a) in acc.iter_mut().enumerate() {
                     *a = _mm256_fmadd_ps(_mm256_broadcast_ss(&*w.add(c)), v, *a);
@@ -412,11 +412,7 @@ unsafe fn planes_avx2(dst: &mut [f32], cols: usize, packed: &[f32], planes: &[f3
             }
             for (c, a) in acc.iter().enumerate().take(live) {
                 let d = dp.add((blk * CHANNELS + c) * cols + j0);
-                if width == L {
-                    _mm256_storeu_ps(d, _mm256_add_ps(_mm256_loadu_ps(d), *a));
-                } else {
-                    write_lanes8(d, &std::mem::transmute::<__m256, [f32; 8]>(_mm256_add_ps(_mm256_loadu_ps(lanes8(d, 0, width).as_ptr()), *a)), width);
-                }
+                store_first8(d, width, _mm256_add_ps(load_first8(d, width), *a));
             }
         }
     }

@@ -121,27 +121,44 @@ impl Isa {
     }
 }
 
-/// Lanes lo..hi of 8 floats from p, zero elsewhere; only those lanes' addresses are read.
-/// AVX2's masked load (VMASKMOVPS) is not promised by AMD's manual to leave masked-off
-/// lanes unread (page faults are "implementation dependent"), so the partial vectors at
-/// rows' ends are built on the stack instead (few: one per row or run).
-/// Safety: p + lo .. p + hi are readable floats, lo <= hi <= 8.
-#[inline(always)]
-pub unsafe fn lanes8(p: *const f32, lo: usize, hi: usize) -> [f32; 8] {
-    let mut lanes = [0f32; 8];
-    for (j, l) in (lo..).zip(&mut lanes[lo.min(8)..hi.min(8)]) {
-        // SAFETY: the caller's contract (lane j in lo..hi).
-        *l = unsafe { *p.wrapping_add(j) };
+/// The first n floats from p as one AVX vector (all 8 when n >= 8), zero past them; only
+/// those n addresses are read. AVX2's masked load (VMASKMOVPS) is not promised by AMD's
+/// manual to leave masked-off lanes unread (page faults are "implementation dependent"),
+/// so a partial vector at a row's end goes through the stack instead (few: one per row or
+/// run). Safety: AVX; p .. p + min(n, 8) are readable floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+pub unsafe fn load_first8(p: *const f32, n: usize) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::_mm256_loadu_ps;
+    if n >= 8 {
+        // SAFETY: the caller's contract (8 readable floats).
+        return unsafe { _mm256_loadu_ps(p) };
     }
-    lanes
+    let mut lanes = [0f32; 8];
+    // SAFETY: the caller's contract (n readable floats); `lanes` holds 8.
+    unsafe {
+        std::ptr::copy_nonoverlapping(p, lanes.as_mut_ptr(), n);
+        _mm256_loadu_ps(lanes.as_ptr())
+    }
 }
 
-/// Writes the first n (at most 8) of `lanes` to p; the other addresses are not touched.
-/// Safety: p .. p + n are writable floats.
-#[inline(always)]
-pub unsafe fn write_lanes8(p: *mut f32, lanes: &[f32; 8], n: usize) {
-    // SAFETY: the caller's contract for p .. p + n; `lanes` holds 8 floats.
-    unsafe { std::ptr::copy_nonoverlapping(lanes.as_ptr(), p, n.min(8)) };
+/// Writes the first n lanes of v to p (all 8 when n >= 8); the other addresses are not
+/// touched ([`load_first8`]'s counterpart). Safety: AVX; p .. p + min(n, 8) are writable.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+pub unsafe fn store_first8(p: *mut f32, n: usize, v: std::arch::x86_64::__m256) {
+    use std::arch::x86_64::_mm256_storeu_ps;
+    // SAFETY: the caller's contract for p; `lanes` holds 8 floats.
+    unsafe {
+        if n >= 8 {
+            return _mm256_storeu_ps(p, v);
+        }
+        let mut lanes = [0f32; 8];
+        _mm256_storeu_ps(lanes.as_mut_ptr(), v);
+        std::ptr::copy_nonoverlapping(lanes.as_ptr(), p, n);
+    }
 }
 
 /// Runs f in a frame compiled for AVX-512 (or AVX2+FMA) when this CPU has it: the loops
@@ -160,13 +177,12 @@ pub fn vectorized<R>(f: impl FnOnce() -> R) -> R {
         unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
             f()
         }
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F (checked just now).
-            return unsafe { wide(f) };
-        }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has AVX2 and FMA (checked just now).
-            return unsafe { avx2(f) };
+        match Isa::best() {
+            // SAFETY: the CPU has AVX-512F (Isa::available checked it).
+            Isa::Avx512 => return unsafe { wide(f) },
+            // SAFETY: the CPU has AVX2 and FMA (Isa::available checked them).
+            Isa::Avx2 => return unsafe { avx2(f) },
+            Isa::Portable => {}
         }
     }
     f()

@@ -202,12 +202,12 @@ fn f32_weights_cached(cache: Option<&ConvCache>, w: &Tensor, shape: (usize, usiz
     })
 }
 
-/// A tensor's CPU storage (an error naming `op` on another device).
 /// Whether a tensor takes the engine's own CPU f32 kernels (else candle's ops).
 pub(super) fn cpu_f32(x: &Tensor) -> bool {
     x.device().is_cpu() && x.dtype() == DType::F32
 }
 
+/// A tensor's CPU storage (an error naming `op` on another device).
 pub(super) fn cpu_storage<'a>(op: &str, storage: &'a candle_core::Storage) -> Result<&'a CpuStorage> {
     match storage {
         candle_core::Storage::Cpu(s) => Ok(s),

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use super::fastmath::Isa;
 #[cfg(target_arch = "x86_64")]
-use super::fastmath::{lanes8, write_lanes8};
+use super::fastmath::{load_first8, store_first8};
 use super::kernels::{output_channel_part, SendPtr, GEMM_TILE};
 
 /// Points of a transformed tile (4 x 4).
@@ -395,10 +395,7 @@ unsafe fn input_avx2(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len:
                 for (r, xr) in x.iter_mut().enumerate() {
                     // Only the row's `avail` columns are read (zero past them).
                     let row = at.add(r * wq);
-                    let ld = |q: usize| {
-                        let n = avail.saturating_sub(q).min(8);
-                        if n == 8 { _mm256_loadu_ps(row.add(q)) } else { _mm256_loadu_ps(lanes8(row.wrapping_add(q), 0, n).as_ptr()) }
-                    };
+                    let ld = |q: usize| load_first8(row.wrapping_add(q), avail.saturating_sub(q));
                     let ((e, o), (e1, o1)) = (split(ld(0), ld(8)), split(ld(2), ld(10)));
                     *xr = [e, o, e1, o1];
                 }
@@ -412,7 +409,7 @@ unsafe fn input_avx2(planes: &[f32], b: &Band, tile_cols: usize, t0: usize, len:
                     let vals = [_mm256_sub_ps(ti[0], ti[2]), _mm256_add_ps(ti[1], ti[2]), _mm256_sub_ps(ti[2], ti[1]), _mm256_sub_ps(ti[1], ti[3])];
                     for (jj, val) in vals.into_iter().enumerate() {
                         let d = vp.add(((i * 4 + jj) * cin + c) * len + j + k0);
-                        if n8 == 8 { _mm256_storeu_ps(d, val) } else { write_lanes8(d, &std::mem::transmute::<__m256, [f32; 8]>(val), n8) }
+                        store_first8(d, n8, val);
                     }
                 }
             }
@@ -435,10 +432,7 @@ unsafe fn output_avx2(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usi
             for k0 in (0..n).step_by(8) {
                 let n8 = 8.min(n - k0);
                 let cols = (b.wout - 2 * (tx + k0)).min(2 * n8);
-                let mm: [__m256; POINTS] = std::array::from_fn(|p| {
-                    let at = mp.add((p * rows_m + o) * len + j + k0);
-                    if n8 == 8 { _mm256_loadu_ps(at) } else { _mm256_loadu_ps(lanes8(at, 0, n8).as_ptr()) }
-                });
+                let mm: [__m256; POINTS] = std::array::from_fn(|p| load_first8(mp.add((p * rows_m + o) * len + j + k0), n8));
                 let s: [[__m256; 4]; 2] = [
                     std::array::from_fn(|a| _mm256_add_ps(_mm256_add_ps(mm[a], mm[4 + a]), mm[8 + a])),
                     std::array::from_fn(|a| _mm256_sub_ps(_mm256_sub_ps(mm[4 + a], mm[8 + a]), mm[12 + a])),
@@ -458,14 +452,9 @@ unsafe fn output_avx2(m: &[f32], b: &Band, tile_cols: usize, t0: usize, len: usi
                     let (ul, uh) = (_mm256_unpacklo_ps(y0, y1), _mm256_unpackhi_ps(y0, y1));
                     let at = b.dst.get().add(((m0 + o) * b.dst_rows + b.row_off + oy) * b.wout + 2 * (tx + k0));
                     let (lo, hi) = (_mm256_permute2f128_ps::<0x20>(ul, uh), _mm256_permute2f128_ps::<0x31>(ul, uh));
-                    if cols == 16 {
-                        _mm256_storeu_ps(at, lo);
-                        _mm256_storeu_ps(at.add(8), hi);
-                    } else {
-                        write_lanes8(at, &std::mem::transmute::<__m256, [f32; 8]>(lo), cols);
-                        if cols > 8 {
-                            write_lanes8(at.add(8), &std::mem::transmute::<__m256, [f32; 8]>(hi), cols - 8);
-                        }
+                    store_first8(at, cols, lo);
+                    if cols > 8 {
+                        store_first8(at.add(8), cols - 8, hi);
                     }
                 }
             }
