@@ -143,6 +143,8 @@ impl Check {
 #[derive(Debug, Clone)]
 pub struct SafetensorsHeader {
     pub tensors: BTreeMap<String, (String, Vec<usize>)>,
+    /// Each tensor's bytes in the file: [start, end) counted from the file's first byte.
+    pub byte_ranges: BTreeMap<String, (u64, u64)>,
     pub metadata: BTreeMap<String, String>,
     pub data_bytes: u64,
 }
@@ -178,6 +180,7 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
         .with_context(|| format!("{}: not a safetensors file (header is not JSON)", file))?;
     let obj = value.as_object().with_context(|| format!("{}: safetensors header is not an object", file))?;
     let mut tensors = BTreeMap::new();
+    let mut byte_ranges = BTreeMap::new();
     let mut metadata = BTreeMap::new();
     let mut end_max = 0u64;
     for (name, v) in obj {
@@ -214,6 +217,7 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
         }
         end_max = end_max.max(end);
         tensors.insert(name.clone(), (dtype, shape));
+        byte_ranges.insert(name.clone(), (8 + n + start, 8 + n + end));
     }
     if 8 + n + end_max > file_len {
         bail!(
@@ -222,7 +226,7 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
             8 + n + end_max
         );
     }
-    Ok(SafetensorsHeader { tensors, metadata, data_bytes: end_max })
+    Ok(SafetensorsHeader { tensors, byte_ranges, metadata, data_bytes: end_max })
 }
 
 /// Bytes per element of a safetensors dtype name.

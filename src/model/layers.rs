@@ -295,7 +295,9 @@ pub struct Linear {
 impl Linear {
     pub fn load(w: &Weights, prefix: &str) -> Result<Self> {
         Ok(Self {
-            weight_t: w.get(&format!("{prefix}.weight"))?.t()?.contiguous()?,
+            // Transposed once, in parallel (candle's copy runs on one thread: an eighth of
+            // stereoflow-s's load).
+            weight_t: super::movement::contiguous(&w.get(&format!("{prefix}.weight"))?.t()?)?,
             bias: optional(w, &format!("{prefix}.bias"))?,
             packed: Default::default(),
         })
