@@ -121,6 +121,39 @@ impl Isa {
     }
 }
 
+/// The size of one core's L2 cache in bytes, as Linux reports it (sysfs); 2 MB where it
+/// does not (the Xeon the kernels' blocks were first sized on). Zen 3 has 512 KB, and
+/// blocks sized for 2 MB spill to the shared L3 there.
+pub fn l2_cache_bytes() -> usize {
+    static BYTES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *BYTES.get_or_init(|| {
+        (0..8)
+            .find_map(|i| {
+                let dir = format!("/sys/devices/system/cpu/cpu0/cache/index{i}");
+                let read = |name: &str| std::fs::read_to_string(format!("{dir}/{name}")).ok();
+                let unified_l2 = read("level")?.trim() == "2" && read("type")?.trim() != "Instruction";
+                if unified_l2 { parse_cache_size(&read("size")?) } else { None }
+            })
+            .unwrap_or(2 << 20)
+    })
+}
+
+/// A sysfs cache size ("512K", "2048K", "1M", "32768"), in bytes.
+fn parse_cache_size(text: &str) -> Option<usize> {
+    let text = text.trim();
+    let (digits, unit) = match text.char_indices().find(|(_, c)| !c.is_ascii_digit()) {
+        Some((at, _)) => text.split_at(at),
+        None => (text, ""),
+    };
+    let unit = match unit {
+        "" => 1,
+        "K" => 1 << 10,
+        "M" => 1 << 20,
+        _ => return None,
+    };
+    digits.parse::<usize>().ok().filter(|&n| n > 0)?.checked_mul(unit)
+}
+
 /// The first n floats from p as one AVX vector (all 8 when n >= 8), zero past them; only
 /// those n addresses are read. AVX2's masked load (VMASKMOVPS) is not promised by AMD's
 /// manual to leave masked-off lanes unread (page faults are "implementation dependent"),
@@ -242,6 +275,19 @@ multiversioned_map!(map4, a, b, c, d);
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cache_sizes_parse_as_sysfs_writes_them() {
+        assert_eq!(parse_cache_size("512K\n"), Some(512 << 10));
+        assert_eq!(parse_cache_size("2048K"), Some(2 << 20));
+        assert_eq!(parse_cache_size("1M"), Some(1 << 20));
+        assert_eq!(parse_cache_size("32768"), Some(32768));
+        for bad in ["", "K", "0K", "12Q", "-1K", "1.5M"] {
+            assert_eq!(parse_cache_size(bad), None, "{bad:?}");
+        }
+        let l2 = l2_cache_bytes();
+        assert!((64 << 10..=64 << 20).contains(&l2), "L2 of {l2} bytes");
+    }
 
     fn sweep(lo: f32, hi: f32, n: usize) -> impl Iterator<Item = f32> {
         (0..=n).map(move |i| lo + (hi - lo) * i as f32 / n as f32)

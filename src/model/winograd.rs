@@ -23,9 +23,14 @@ use super::kernels::{output_channel_part, SendPtr, GEMM_TILE};
 const POINTS: usize = 16;
 /// Tiles the transforms handle at once (one AVX-512 register of lanes).
 const LANES: usize = 16;
-/// Floats of V and M a task aims at (about L2): many tiles make long GEMMs, whose packed
-/// weights are reused over more columns; too many spill the task's buffers out of cache.
-const TASK_FLOATS: usize = 512 * 1024;
+/// Floats of V and M a task aims at: one core's L2 (2 MB on the Xeon, 512 KB on Zen 3), at
+/// most 512K floats. Many tiles make long GEMMs, whose packed weights are reused over more
+/// columns; too many spill the task's buffers out of cache (on Zen 3, 2 MB tasks ran the
+/// 96 -> 64 3x3 convolution at 128x192 8-15 % slower than 512 KB ones; a quarter of L2 was
+/// slower again).
+fn task_floats() -> usize {
+    (super::fastmath::l2_cache_bytes() / std::mem::size_of::<f32>()).clamp(64 << 10, 512 << 10)
+}
 /// Fewest input and output channels worth the transforms (below, the per-tap GEMMs): on a
 /// 64x128 map, 2 threads, Winograd took 1.15x the per-tap time at 32 -> 32, 0.7-1.2x at
 /// 48 -> 48 (three runs), and was faster from 64 channels on.
@@ -102,9 +107,9 @@ pub(super) fn band(planes: &[f32], b: &Band, u: &[f32], bias: &[f32], relu: bool
         return;
     }
     let threads = rayon::current_num_threads();
-    // Tiles per task: V and M within TASK_FLOATS, a multiple of the GEMM's tile, but no more
+    // Tiles per task: V and M within task_floats(), a multiple of the GEMM's tile, but no more
     // than a thread's share of the band.
-    let fit = (TASK_FLOATS / (POINTS * (cin + cout))).max(LANES);
+    let fit = (task_floats() / (POINTS * (cin + cout))).max(LANES);
     let fit = if fit >= GEMM_TILE { fit / GEMM_TILE * GEMM_TILE } else { fit / LANES * LANES };
     let block = fit.min(tiles.div_ceil(threads).next_multiple_of(LANES)).max(LANES);
     let block = super::kernels::whole_rounds(tiles, block, LANES);
