@@ -60,6 +60,8 @@ fn per_tap_conv3d(x: &Tensor, w: &Tensor, s: usize, p: usize) -> Tensor {
 }
 
 fn main() {
+    // As the CLI runs them (candle's element-wise ops on the calling thread).
+    kernels::keep_candle_on_the_pool();
     let args: Vec<String> = std::env::args().collect();
     let threads = args.iter().position(|a| a == "--threads").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(2usize);
     let json = args.iter().any(|a| a == "--json");

@@ -636,12 +636,7 @@ fn run_convert(args: &ConvertArgs, quiet: bool) -> Result<()> {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
-    // candle's element-wise ops split large tensors over a pool of their own (candle-core
-    // 0.11's barrier pool: threads - 1 workers, each spinning 25k rounds after every op)
-    // beside this pool's workers: one thread more than --threads, 2 % of a 2-thread run's
-    // CPU time spent spinning (perf, stereoflow-s 512x256). Those ops are 0.4 % of the
-    // work; they run on the calling worker instead.
-    std::env::set_var("CANDLE_NUM_THREADS", "1");
+    crate::model::kernels::keep_candle_on_the_pool();
     let mut pool = rayon::ThreadPoolBuilder::new().stack_size(WORKER_STACK_BYTES);
     if let Some(n) = cli.threads {
         if n == 0 {

@@ -197,7 +197,7 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
             .and_then(|s| s.as_array())
             .with_context(bad)?
             .iter()
-            .map(|x| x.as_u64().map(|u| u as usize))
+            .map(|x| x.as_u64().and_then(|u| usize::try_from(u).ok()))
             .collect::<Option<_>>()
             .with_context(bad)?;
         let offsets = v.get("data_offsets").and_then(|o| o.as_array()).with_context(bad)?;
@@ -215,16 +215,25 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
             let needed = needed.map(|n| n.to_string()).unwrap_or_else(|| "more than 2^64".into());
             bail!("{}: tensor {name:?} is {dtype} of shape {shape:?} ({needed} bytes) but its data_offsets span {} bytes", file, end - start);
         }
+        // Offsets come from the file: any sum past the file's end is refused, not wrapped.
+        let Some(file_end) = end.checked_add(8 + n).filter(|&e| e <= file_len) else {
+            bail!("{}: truncated safetensors file (tensor {name:?} ends at byte {}, the file has {file_len})", file, end as u128 + 8 + n as u128);
+        };
         end_max = end_max.max(end);
         tensors.insert(name.clone(), (dtype, shape));
-        byte_ranges.insert(name.clone(), (8 + n + start, 8 + n + end));
+        byte_ranges.insert(name.clone(), (file_end - (end - start), file_end));
     }
-    if 8 + n + end_max > file_len {
-        bail!(
-            "{}: truncated safetensors file (tensor data ends at byte {}, the file has {file_len})",
-            file,
-            8 + n + end_max
-        );
+    // The tensors tile the data from its start, one after another (as the format requires
+    // and candle checks): overlapping entries would let a small file ask for any amount of
+    // memory, one buffer per entry, when its tensors are read.
+    let mut spans: Vec<(u64, u64, &String)> = byte_ranges.iter().map(|(name, &(s, e))| (s, e, name)).collect();
+    spans.sort_unstable();
+    let mut expected = 8 + n;
+    for (s, e, name) in spans {
+        if s != expected {
+            bail!("{}: tensor {name:?} starts at data byte {} where the previous one ends at {} (overlapping or gapped tensors)", file, s - 8 - n, expected - 8 - n);
+        }
+        expected = e;
     }
     Ok(SafetensorsHeader { tensors, byte_ranges, metadata, data_bytes: end_max })
 }
@@ -259,4 +268,44 @@ pub fn check_weights_header(header: SafetensorsHeader, name: &str) -> Result<(Sp
         bail!("{name}: weights do not match config {}: {}", spec.name, check.report(5).replace('\n', "; "));
     }
     Ok((spec, check))
+}
+
+#[cfg(test)]
+mod header_tests {
+    use super::*;
+
+    /// A safetensors file of the given header entries (JSON object body) and data bytes.
+    fn file(entries: &str, data: usize) -> Vec<u8> {
+        let header = format!("{{{entries}}}");
+        let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+        bytes.extend(header.as_bytes());
+        bytes.resize(bytes.len() + data, 0);
+        bytes
+    }
+
+    #[test]
+    fn tensors_must_tile_the_data_in_order() {
+        let ok = file(r#""b":{"dtype":"F32","shape":[2],"data_offsets":[8,16]},"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}"#, 16);
+        let h = safetensors_header_of_buffer(&ok, "w").unwrap();
+        let n = u64::from_le_bytes(ok[..8].try_into().unwrap());
+        assert_eq!(h.byte_ranges["a"], (8 + n, 16 + n));
+        assert_eq!(h.byte_ranges["b"], (16 + n, 24 + n));
+        // Two entries over the same bytes (a small file asking for one buffer per entry).
+        let shared = file(r#""a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"b":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}"#, 8);
+        let e = format!("{:#}", safetensors_header_of_buffer(&shared, "w.safetensors").unwrap_err());
+        assert!(e.contains("w.safetensors") && e.contains("overlapping"), "{e}");
+        let gap = file(r#""a":{"dtype":"F32","shape":[2],"data_offsets":[4,12]}"#, 12);
+        let e = format!("{:#}", safetensors_header_of_buffer(&gap, "w.safetensors").unwrap_err());
+        assert!(e.contains("gapped"), "{e}");
+    }
+
+    /// Offsets near 2^64 are refused as past the file's end, not wrapped (nor a panic in
+    /// debug builds).
+    #[test]
+    fn huge_offsets_do_not_wrap() {
+        let max = u64::MAX;
+        let huge = file(&format!(r#""a":{{"dtype":"U8","shape":[4],"data_offsets":[{},{max}]}}"#, max - 4), 8);
+        let e = format!("{:#}", safetensors_header_of_buffer(&huge, "w.safetensors").unwrap_err());
+        assert!(e.contains("w.safetensors") && e.contains("truncated"), "{e}");
+    }
 }

@@ -121,21 +121,36 @@ impl Isa {
     }
 }
 
-/// The size of one core's L2 cache in bytes, as Linux reports it (sysfs); 2 MB where it
-/// does not (the Xeon the kernels' blocks were first sized on). Zen 3 has 512 KB, and
-/// blocks sized for 2 MB spill to the shared L3 there.
+/// The L2 cache one core has, in bytes, as Linux reports it (sysfs: the cache's size over
+/// the CPUs that share it); 2 MB where it does not (the Xeon the kernels' blocks were first
+/// sized on). Zen 3 has 512 KB, where blocks sized for 2 MB spill to the shared L3.
 pub fn l2_cache_bytes() -> usize {
     static BYTES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    *BYTES.get_or_init(|| {
-        (0..8)
-            .find_map(|i| {
-                let dir = format!("/sys/devices/system/cpu/cpu0/cache/index{i}");
-                let read = |name: &str| std::fs::read_to_string(format!("{dir}/{name}")).ok();
-                let unified_l2 = read("level")?.trim() == "2" && read("type")?.trim() != "Instruction";
-                if unified_l2 { parse_cache_size(&read("size")?) } else { None }
-            })
-            .unwrap_or(2 << 20)
+    *BYTES.get_or_init(|| l2_per_core(std::path::Path::new("/sys/devices/system/cpu/cpu0/cache")).unwrap_or(2 << 20))
+}
+
+/// The data or unified level-2 cache among `cache`'s index* folders, over the CPUs sharing it.
+fn l2_per_core(cache: &std::path::Path) -> Option<usize> {
+    (0..16).find_map(|i| {
+        let dir = cache.join(format!("index{i}"));
+        let read = |name: &str| std::fs::read_to_string(dir.join(name)).ok();
+        if read("level")?.trim() != "2" || read("type")?.trim() == "Instruction" {
+            return None;
+        }
+        let sharing = read("shared_cpu_list").and_then(|l| count_cpus(&l)).unwrap_or(1);
+        Some(parse_cache_size(&read("size")?)? / sharing)
     })
+}
+
+/// CPUs in a sysfs CPU list ("0", "0-3,8,10-11"); None when malformed or empty.
+fn count_cpus(list: &str) -> Option<usize> {
+    let mut n = 0usize;
+    for part in list.trim().split(',') {
+        let (lo, hi) = part.split_once('-').unwrap_or((part, part));
+        let (lo, hi): (usize, usize) = (lo.parse().ok()?, hi.parse().ok()?);
+        n += hi.checked_sub(lo)? + 1;
+    }
+    (n > 0).then_some(n)
 }
 
 /// A sysfs cache size ("512K", "2048K", "1M", "32768"), in bytes.
@@ -285,8 +300,38 @@ mod tests {
         for bad in ["", "K", "0K", "12Q", "-1K", "1.5M"] {
             assert_eq!(parse_cache_size(bad), None, "{bad:?}");
         }
-        let l2 = l2_cache_bytes();
-        assert!((64 << 10..=64 << 20).contains(&l2), "L2 of {l2} bytes");
+        assert_eq!(parse_cache_size("99999999999999999999K"), None);
+        assert_eq!(count_cpus("0\n"), Some(1));
+        assert_eq!(count_cpus("0-3,8,10-11"), Some(7));
+        for bad in ["", "3-1", "a", "0,,1"] {
+            assert_eq!(count_cpus(bad), None, "{bad:?}");
+        }
+    }
+
+    /// The L2 entry is found among the cache folders and divided by the CPUs sharing it;
+    /// instruction caches, other levels and unreadable entries are passed over.
+    #[test]
+    fn l2_is_read_from_the_cache_folders() {
+        let root = tempfile::tempdir().unwrap();
+        let entry = |i: usize, level: &str, kind: &str, size: &str, shared: Option<&str>| {
+            let d = root.path().join(format!("index{i}"));
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("level"), level).unwrap();
+            std::fs::write(d.join("type"), kind).unwrap();
+            std::fs::write(d.join("size"), size).unwrap();
+            if let Some(s) = shared {
+                std::fs::write(d.join("shared_cpu_list"), s).unwrap();
+            }
+        };
+        assert_eq!(l2_per_core(root.path()), None);
+        entry(0, "1\n", "Data\n", "32K\n", Some("0\n"));
+        entry(1, "1\n", "Instruction\n", "32K\n", Some("0\n"));
+        assert_eq!(l2_per_core(root.path()), None);
+        entry(2, "2\n", "Unified\n", "2048K\n", Some("0-3\n"));
+        assert_eq!(l2_per_core(root.path()), Some(512 << 10));
+        entry(2, "2\n", "Unified\n", "512K\n", None);
+        std::fs::remove_file(root.path().join("index2/shared_cpu_list")).unwrap();
+        assert_eq!(l2_per_core(root.path()), Some(512 << 10));
     }
 
     fn sweep(lo: f32, hi: f32, n: usize) -> impl Iterator<Item = f32> {

@@ -202,6 +202,19 @@ fn f32_weights_cached(cache: Option<&ConvCache>, w: &Tensor, shape: (usize, usiz
     })
 }
 
+/// Makes candle's element-wise ops run on the thread that calls them. candle-core 0.11
+/// splits those over tensors of 64k values or more across a barrier pool of its own
+/// (threads - 1 workers, each spinning 25k rounds after every op), beside the rayon pool
+/// that --threads sizes: n - 1 threads more than asked for, and with 2 threads 2 % of the
+/// run's CPU time spent spinning (perf, stereoflow-s 512x256). Those ops are 0.4 % of the
+/// work. Call before any candle op (the pool starts on first use); a CANDLE_NUM_THREADS
+/// the user set is kept.
+pub fn keep_candle_on_the_pool() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 /// Whether a tensor takes the engine's own CPU f32 kernels (else candle's ops).
 pub(super) fn cpu_f32(x: &Tensor) -> bool {
     x.device().is_cpu() && x.dtype() == DType::F32

@@ -67,7 +67,8 @@ pub fn config_of_buffer(bytes: &[u8]) -> Result<Config> {
 /// the tensors in parallel, floats made f32 as they are read. (candle's `load` reads the whole
 /// file into one buffer on one thread and then copies each tensor out of it: 1.1 s of
 /// stereoflow-s's 290 MB, page faults and copies on one thread.) The header is checked
-/// against the file's length first, so no buffer is larger than the bytes the file holds.
+/// first: each tensor's bytes inside the file and the tensors one after another, so the
+/// buffers together are no larger than the file.
 fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
     use rayon::prelude::*;
     let header = crate::manifest::read_safetensors_header(path).map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
@@ -83,7 +84,7 @@ fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
                 f.seek(SeekFrom::Start(start)).map_err(fail)?;
                 f.read_exact(dst).map_err(fail)
             };
-            let len = (end - start) as usize;
+            let len = usize::try_from(end - start).map_err(|_| candle_core::Error::Msg(format!("{}: tensor `{name}` is larger than this machine's address space", path.display())))?;
             let tensor = if dtype == "F32" {
                 let mut values = vec![0f32; len / 4];
                 // SAFETY: the f32 buffer viewed as its bytes (any bytes are a valid f32;
@@ -91,31 +92,20 @@ fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
                 read_into(unsafe { std::slice::from_raw_parts_mut(values.as_mut_ptr() as *mut u8, len) })?;
                 Tensor::from_vec(values, shape.as_slice(), &Device::Cpu)?
             } else {
+                // Other dtypes (small tensors) convert as candle's own load does.
+                let st_dtype: safetensors::Dtype = serde_json::from_value(serde_json::Value::String(dtype.clone()))
+                    .map_err(|_| candle_core::Error::Msg(format!("{}: tensor `{name}` has dtype {dtype}, which is not supported", path.display())))?;
                 let mut bytes = vec![0u8; len];
                 read_into(&mut bytes)?;
-                let dtype = safetensors_dtype(dtype).ok_or_else(|| candle_core::Error::Msg(format!("{}: tensor `{name}` has dtype {dtype}, which is not supported", path.display())))?;
-                let t = Tensor::from_raw_buffer(&bytes, dtype, shape, &Device::Cpu)?;
-                if dtype.is_float() { t.to_dtype(DType::F32)? } else { t }
+                let view = safetensors::tensor::TensorView::new(st_dtype, shape.clone(), &bytes)
+                    .map_err(|e| candle_core::Error::Msg(format!("{}: tensor `{name}`: {e}", path.display())))?;
+                let t = candle_core::safetensors::Load::load(&view, &Device::Cpu)
+                    .map_err(|e| candle_core::Error::Msg(format!("{}: tensor `{name}`: {e}", path.display())))?;
+                if t.dtype().is_float() { t.to_dtype(DType::F32)? } else { t }
             };
             Ok((name.clone(), tensor))
         })
         .collect()
-}
-
-/// candle's dtype for a safetensors dtype name (those candle reads).
-fn safetensors_dtype(name: &str) -> Option<DType> {
-    Some(match name {
-        "U8" => DType::U8,
-        "U32" => DType::U32,
-        "I16" => DType::I16,
-        "I32" => DType::I32,
-        "I64" => DType::I64,
-        "F16" => DType::F16,
-        "BF16" => DType::BF16,
-        "F32" => DType::F32,
-        "F64" => DType::F64,
-        _ => return None,
-    })
 }
 
 fn config_from_metadata(meta: &HashMap<String, String>, file: &str) -> Result<Config> {

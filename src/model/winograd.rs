@@ -23,8 +23,8 @@ use super::kernels::{output_channel_part, SendPtr, GEMM_TILE};
 const POINTS: usize = 16;
 /// Tiles the transforms handle at once (one AVX-512 register of lanes).
 const LANES: usize = 16;
-/// Floats of V and M a task aims at: one core's L2 (2 MB on the Xeon, 512 KB on Zen 3), at
-/// most 512K floats. Many tiles make long GEMMs, whose packed weights are reused over more
+/// Floats of V and M a task aims at: one core's L2 (2 MB on the Xeon, 512 KB on Zen 3),
+/// within 64K-512K floats. Many tiles make long GEMMs, whose packed weights are reused over more
 /// columns; too many spill the task's buffers out of cache (on Zen 3, 2 MB tasks ran the
 /// 96 -> 64 3x3 convolution at 128x192 8-15 % slower than 512 KB ones; a quarter of L2 was
 /// slower again).
