@@ -182,7 +182,6 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
     let mut tensors = BTreeMap::new();
     let mut byte_ranges = BTreeMap::new();
     let mut metadata = BTreeMap::new();
-    let mut end_max = 0u64;
     for (name, v) in obj {
         if name == "__metadata__" {
             for (k, mv) in v.as_object().into_iter().flatten() {
@@ -219,9 +218,8 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
         let Some(file_end) = end.checked_add(8 + n).filter(|&e| e <= file_len) else {
             bail!("{}: truncated safetensors file (tensor {name:?} ends at byte {}, the file has {file_len})", file, end as u128 + 8 + n as u128);
         };
-        end_max = end_max.max(end);
         tensors.insert(name.clone(), (dtype, shape));
-        byte_ranges.insert(name.clone(), (file_end - (end - start), file_end));
+        byte_ranges.insert(name.clone(), (8 + n + start, file_end));
     }
     // The tensors tile the data from its start, one after another (as the format requires
     // and candle checks): overlapping entries would let a small file ask for any amount of
@@ -235,7 +233,7 @@ fn parse_safetensors_header(header: &[u8], file_len: u64, file: &str) -> Result<
         }
         expected = e;
     }
-    Ok(SafetensorsHeader { tensors, byte_ranges, metadata, data_bytes: end_max })
+    Ok(SafetensorsHeader { tensors, byte_ranges, metadata, data_bytes: expected - 8 - n })
 }
 
 /// Bytes per element of a safetensors dtype name.

@@ -45,10 +45,15 @@ impl Weights {
     }
 }
 
+/// A safetensors file's header, checked against the file ([`crate::manifest`]), as a candle error.
+fn read_header(path: &Path) -> Result<crate::manifest::SafetensorsHeader> {
+    crate::manifest::read_safetensors_header(path).map_err(|e| candle_core::Error::Msg(format!("{e:#}")))
+}
+
 /// The `__metadata__` map of a safetensors file (empty when absent); the header is checked
 /// against the file's length, so a truncated file is refused here.
 pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
-    let header = crate::manifest::read_safetensors_header(path).map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
+    let header = read_header(path)?;
     Ok(header.metadata.into_iter().collect())
 }
 
@@ -71,12 +76,12 @@ pub fn config_of_buffer(bytes: &[u8]) -> Result<Config> {
 /// buffers together are no larger than the file.
 fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
     use rayon::prelude::*;
-    let header = crate::manifest::read_safetensors_header(path).map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
-    let entries: Vec<(&String, &(String, Vec<usize>), (u64, u64))> =
-        header.tensors.iter().map(|(name, spec)| (name, spec, header.byte_ranges[name])).collect();
-    entries
-        .into_par_iter()
-        .map(|(name, (dtype, shape), (start, end))| {
+    let header = read_header(path)?;
+    header
+        .tensors
+        .par_iter()
+        .map(|(name, (dtype, shape))| {
+            let (start, end) = header.byte_ranges[name];
             let fail = |e: std::io::Error| candle_core::Error::Msg(format!("{}: cannot read tensor `{name}`: {e}", path.display()));
             let read_into = |dst: &mut [u8]| -> Result<()> {
                 use std::io::{Read, Seek, SeekFrom};
