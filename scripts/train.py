@@ -206,29 +206,41 @@ class DisparityInputBoost:
 
 class EMA:
     """Exponential moving average of the state dict (float tensors averaged, others copied).
-    decay_t = min(decay, (1 + n) / (10 + n)) for the n-th update."""
+    decay_t = min(decay, (1 + m) / (10 + m)) for a tensor's m-th update since the start or
+    since restart() named it."""
 
     def __init__(self, model, decay):
         self.decay = decay
         self.n = 0
+        self.since = {}  # tensor name -> n at its restart
         self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    def restart(self, prefixes):
+        """Average the tensors under these prefixes afresh from the next update on (modules
+        that start training late would otherwise carry their untrained values for ~1/(1-decay)
+        steps)."""
+        for k in self.state:
+            if k.startswith(prefixes):
+                self.since[k] = self.n
 
     @torch.no_grad()
     def update(self, model):
         self.n += 1
-        d = min(self.decay, (1 + self.n) / (10 + self.n))
         for k, v in model.state_dict().items():
             e = self.state[k]
             if v.dtype.is_floating_point:  # parameters and BN running statistics
+                m = self.n - self.since.get(k, 0)
+                d = min(self.decay, (1 + m) / (10 + m))
                 e.mul_(d).add_(v.detach(), alpha=1 - d)
             else:
                 e.copy_(v)
 
     def state_dict(self):
-        return {"decay": self.decay, "n": self.n, "state": self.state}
+        return {"decay": self.decay, "n": self.n, "since": self.since, "state": self.state}
 
     def load_state_dict(self, s):
         self.decay, self.n = s["decay"], s["n"]
+        self.since = dict(s.get("since", {}))
         self.state = {k: v.clone() for k, v in s["state"].items()}
 
 
@@ -559,6 +571,13 @@ def train(a):
             if st["phase"] == "done":
                 sched = None
                 break
+            if a.full_train == "dit":
+                # the StereoDiTs learn on the matcher that is exported (the EMA's, not the last
+                # live weights), and their own average starts from their first trained step
+                sd = model.state_dict()
+                sd.update({k: v for k, v in ema.state.items() if not k.startswith(DIT)})
+                model.load_state_dict(sd)
+                ema.restart(DIT)
             opt = make_optimizer(model, st["phase"], a)
             sched = None
             continue
