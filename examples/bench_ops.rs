@@ -10,6 +10,10 @@ use candle_core::{Device, Tensor};
 use std::time::Instant;
 use stereoflow::model::{kernels, ops};
 
+// The binary's allocator, so that each op is timed as `stereoflow infer` runs it.
+#[global_allocator]
+static ALLOC: stereoflow::alloc::HugePageAlloc = stereoflow::alloc::HugePageAlloc;
+
 fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
     let mut t: Vec<f64> = (0..reps)

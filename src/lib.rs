@@ -5,8 +5,10 @@
 //! `datasets` (benchmark layouts), `eval` (scoring stored predictions),
 //! `report` (table, JSON, CSV), `manifest` (the weights contract),
 //! `convert` (checkpoints to checked safetensors), `model` (the engine),
-//! `infer` (running it over pairs and datasets), `info` and `cli`.
+//! `infer` (running it over pairs and datasets), `info`, `cli`, and `alloc` (the
+//! binary's allocator).
 
+pub mod alloc;
 pub mod cli;
 pub mod convert;
 pub mod datasets;

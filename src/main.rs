@@ -1,3 +1,7 @@
+// Large blocks on huge pages: src/alloc.rs says why.
+#[global_allocator]
+static ALLOC: stereoflow::alloc::HugePageAlloc = stereoflow::alloc::HugePageAlloc;
+
 fn main() -> std::process::ExitCode {
     stereoflow::cli::main()
 }
