@@ -1,16 +1,19 @@
 //! The binary's allocator: the system's, except that large blocks are mappings of their own,
-//! backed by transparent huge pages and kept for reuse a while after they are freed.
+//! advised to transparent huge pages and kept for reuse a while after they are freed.
 //!
-//! Why: a pair's forward pass allocates and frees hundreds of tensors of megabytes each (a
-//! stage's feature maps, correlation volumes, the GRU's gates every iteration). glibc maps each
-//! block above its threshold afresh and the kernel faults it in 4 KB at a time, zeroing every
-//! page: 1.4 million page faults for stereoflow-s at 960x540, a tenth of the run's CPU time in
-//! the kernel. Here a large block is a mapping advised to huge pages (`MADV_HUGEPAGE`: faulted
-//! 2 MB at a time where THP is in "madvise" or "always" mode, small pages elsewhere), and a freed
-//! one is kept, resident, for the next request of a similar size. The kept bytes are bounded
-//! by a fraction of the live ones, so peak memory stays close to what the engine holds.
+//! Why: a pair's forward pass allocates and frees hundreds of tensors of a megabyte or more (a
+//! stage's feature maps, correlation volumes, the GRU's gates every iteration). Under glibc
+//! most of them were fresh mappings (its dynamic threshold stops at 32 MB and its heaps are
+//! trimmed), which the kernel faults in and zeroes 4 KB at a time: 1.44 million page faults
+//! for stereoflow-s at 960x540, a tenth of the run's CPU time in the kernel. Here a block of
+//! at least MIN_MAPPED bytes is a mapping advised with `MADV_HUGEPAGE` (where THP is in
+//! "madvise" or "always" mode, its 2 MB-aligned stretches fault in 2 MB at a time; small
+//! pages elsewhere), and a freed one is kept, resident, for the next request of a similar
+//! size. Kept bytes are capped at 1/8 of the live ones within 16-256 MB, checked as blocks
+//! are kept: what the cache holds adds at most that to the peak.
 //!
-//! Only the binary installs it (`main.rs`); the library leaves the choice to its user.
+//! Installed by the binary (`main.rs`) and by `examples/bench_ops.rs`, so that ops are timed
+//! as the binary runs them; the library leaves the choice to its user.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -25,11 +28,12 @@ const HEADER: usize = PAGE;
 /// A kept mapping serves a request of at least 2/3 of its length.
 const REUSE_SLACK: (usize, usize) = (3, 2);
 const KEPT_SLOTS: usize = 64;
-/// Kept bytes at most LIVE / KEPT_SHARE, within KEPT_FLOOR..KEPT_CEIL: enough for the
-/// built-in model's tensors at any size, and at most a few percent on the peak of a large
-/// pair (measured: the built-in model at 2964x1988 1.56 -> 1.61 GB).
+/// Kept bytes at most LIVE / KEPT_SHARE within KEPT_FLOOR..KEPT_CEIL: a few percent on the
+/// peak of a large pair (measured: the built-in model at 2964x1988 1.56 -> 1.61 GB), at most
+/// the floor on a small one (the memory guard counts it in its fixed cost; a 64 MB floor
+/// raised the built-in model's peak at 320x240 from about 39 to 51 MB in the test profile).
 const KEPT_SHARE: usize = 8;
-const KEPT_FLOOR: usize = 64 << 20;
+pub const KEPT_FLOOR: usize = 16 << 20;
 const KEPT_CEIL: usize = 256 << 20;
 
 pub struct HugePageAlloc;
@@ -66,24 +70,37 @@ fn take_kept(len: usize) -> Option<(usize, usize)> {
 /// fit is returned to the system.
 fn keep(p: usize, len: usize) {
     let cap = (LIVE.load(Ordering::Relaxed) / KEPT_SHARE).clamp(KEPT_FLOOR, KEPT_CEIL);
-    let mut k = kept();
-    if len <= cap {
-        while k.bytes + len > cap || k.blocks.iter().all(|b| b.1 != 0) {
-            let Some((_, i)) = k.blocks.iter().enumerate().filter(|(_, b)| b.1 != 0).map(|(i, b)| (b.2, i)).min() else { break };
-            let (q, l, _) = std::mem::replace(&mut k.blocks[i], (0, 0, 0));
-            k.bytes -= l;
-            unsafe { unmap(q, l) };
+    // Evicted mappings are unmapped after the lock is released (munmap of a large mapping is
+    // slow, and every large allocation waits on the lock).
+    let mut evicted = [(0usize, 0usize); KEPT_SLOTS + 1];
+    let mut n = 0;
+    {
+        let mut k = kept();
+        let mut kept_it = false;
+        if len <= cap {
+            while k.bytes + len > cap || k.blocks.iter().all(|b| b.1 != 0) {
+                let Some((_, i)) = k.blocks.iter().enumerate().filter(|(_, b)| b.1 != 0).map(|(i, b)| (b.2, i)).min() else { break };
+                let (q, l, _) = std::mem::replace(&mut k.blocks[i], (0, 0, 0));
+                k.bytes -= l;
+                evicted[n] = (q, l);
+                n += 1;
+            }
+            if let Some(slot) = k.blocks.iter().position(|b| b.1 == 0) {
+                k.clock += 1;
+                let age = k.clock;
+                k.blocks[slot] = (p, len, age);
+                k.bytes += len;
+                kept_it = true;
+            }
         }
-        if let Some(slot) = k.blocks.iter().position(|b| b.1 == 0) {
-            k.clock += 1;
-            let age = k.clock;
-            k.blocks[slot] = (p, len, age);
-            k.bytes += len;
-            return;
+        if !kept_it {
+            evicted[n] = (p, len);
+            n += 1;
         }
     }
-    drop(k);
-    unsafe { unmap(p, len) };
+    for &(q, l) in &evicted[..n] {
+        unsafe { unmap(q, l) };
+    }
 }
 
 #[cfg(target_os = "linux")]
@@ -189,6 +206,16 @@ unsafe impl GlobalAlloc for HugePageAlloc {
                 let (base, len) = unsafe { mapping_of(ptr) };
                 let Some(want) = needed(new_size) else { return std::ptr::null_mut() };
                 if want <= len {
+                    if len * REUSE_SLACK.1 > want * REUSE_SLACK.0 {
+                        // Much smaller now: give the tail back (a shrink never moves).
+                        // SAFETY: base..base+len is this block's mapping; want > HEADER.
+                        let p = unsafe { libc::mremap(base as *mut libc::c_void, len, want, 0) };
+                        if p != libc::MAP_FAILED {
+                            LIVE.fetch_sub(len - want, Ordering::Relaxed);
+                            // SAFETY: the header page is the mapping's first, still mapped.
+                            unsafe { (base as *mut usize).write(want) };
+                        }
+                    }
                     return ptr; // the mapping already holds it
                 }
                 // The kernel moves the pages (no copy); the advice goes with the mapping.
@@ -228,26 +255,29 @@ mod tests {
     #[test]
     fn blocks_keep_their_bytes_on_every_route() {
         let a = HugePageAlloc;
-        let sizes = [64usize, 100_000, MIN_MAPPED - 8, MIN_MAPPED, MIN_MAPPED + 12_345, 3 * MIN_MAPPED];
+        // Up, then down: realloc within the mapped range both grows and shrinks its mapping.
+        let sizes = [64usize, 100_000, MIN_MAPPED - 8, MIN_MAPPED, MIN_MAPPED + 12_345, 3 * MIN_MAPPED, 20 * MIN_MAPPED, MIN_MAPPED + 1, 3 * MIN_MAPPED, 64];
+        // Every 509th byte and the last (whole-block loops are slow in the test profile).
+        let probes = |n: usize| (0..n).step_by(509).chain([n - 1]);
         for &align in &[8usize, 64, PAGE, 2 * PAGE] {
             for &size in &sizes {
                 let layout = Layout::from_size_align(size, align).unwrap();
                 unsafe {
                     let z = a.alloc_zeroed(layout);
                     assert!(!z.is_null() && z as usize % align == 0);
-                    assert!(std::slice::from_raw_parts(z, size).iter().all(|&b| b == 0), "zeroed {size} / {align}");
+                    assert!(probes(size).all(|i| *z.add(i) == 0), "zeroed {size} / {align}");
+                    std::ptr::write_bytes(z, 0xa5, size); // dirty, for the next one to reuse
                     a.dealloc(z, layout);
                     let mut p = a.alloc(layout);
                     assert!(!p.is_null() && p as usize % align == 0);
-                    let fill = |p: *mut u8, n: usize| (0..n).for_each(|i| *p.add(i) = (i % 251) as u8);
+                    let fill = |p: *mut u8, n: usize| probes(n).for_each(|i| *p.add(i) = (i % 251) as u8);
                     fill(p, size);
                     let mut cur = layout;
                     for &new_size in &sizes {
                         p = a.realloc(p, cur, new_size);
                         assert!(!p.is_null() && p as usize % align == 0);
                         let kept = cur.size().min(new_size);
-                        let bytes = std::slice::from_raw_parts(p, kept);
-                        assert!(bytes.iter().enumerate().all(|(i, &b)| b == (i % 251) as u8), "realloc {} -> {new_size} / {align}", cur.size());
+                        assert!(probes(cur.size()).filter(|&i| i < kept).all(|i| *p.add(i) == (i % 251) as u8), "realloc {} -> {new_size} / {align}", cur.size());
                         fill(p, new_size);
                         cur = Layout::from_size_align(new_size, align).unwrap();
                     }

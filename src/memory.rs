@@ -96,7 +96,10 @@ pub fn terms(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> Terms {
     // off the CPU; the CPU kernels hold less, a few MB per thread).
     let block = crate::model::ops::ATTENTION_BLOCK_BYTES as f64;
     let attention = ATTENTION_COPIES * dit_attention.max(vit_attention).min(block);
-    Terms { fixed: BASE_BYTES + weight_bytes as f64 + attention, scaled: [linear, corr2, corr1] }
+    // The binary's allocator may hold up to KEPT_FLOOR of freed blocks at any size (more on
+    // large pairs, within the fitted coefficients' share).
+    let fixed = BASE_BYTES + crate::alloc::KEPT_FLOOR as f64 + weight_bytes as f64 + attention;
+    Terms { fixed, scaled: [linear, corr2, corr1] }
 }
 
 /// Coefficients minimising the squared relative error of [`Terms::total`] against the
