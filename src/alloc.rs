@@ -30,8 +30,9 @@ const REUSE_SLACK: (usize, usize) = (3, 2);
 const KEPT_SLOTS: usize = 64;
 /// Kept bytes at most LIVE / KEPT_SHARE within KEPT_FLOOR..KEPT_CEIL: a few percent on the
 /// peak of a large pair (measured: the built-in model at 2964x1988 1.56 -> 1.61 GB), at most
-/// the floor on a small one (the memory guard counts it in its fixed cost; a 64 MB floor
-/// raised the built-in model's peak at 320x240 from about 39 to 51 MB in the test profile).
+/// the floor on a small one. The memory guard counts the floor in its fixed cost: with this
+/// allocator the built-in model's peak at 320x240 is about 51 MB in the test profile (about
+/// 39 MB with glibc's), with a 64 MB floor and with this one alike.
 const KEPT_SHARE: usize = 8;
 pub const KEPT_FLOOR: usize = 16 << 20;
 const KEPT_CEIL: usize = 256 << 20;
