@@ -32,7 +32,7 @@ from scripts.reference.losses import (_dit_loss, _padded_targets, _stage1_matchi
                                       _stage2_matching)
 from scripts.synth.dataset import SynthStream  # noqa: E402
 from scripts.train import (EMA, DisparityInputBoost, _to_t, folder_samples,  # noqa: E402
-                           load_for_eval, synth_samples)
+                           load_for_eval, make_scheduler, synth_samples, tfm_t_grid)
 
 
 @torch.no_grad()
@@ -110,6 +110,8 @@ def main():
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--lr", type=float, default=3e-4, help="one-cycle peak learning rate")
     ap.add_argument("--pct-start", type=float, default=0.05)
+    ap.add_argument("--div-factor", type=float, default=25.0)
+    ap.add_argument("--final-div-factor", type=float, default=1e3)
     ap.add_argument("--wdecay", type=float, default=1e-5)
     ap.add_argument("--clip", type=float, default=1.0)
     ap.add_argument("--ema", type=float, default=0.99)
@@ -147,19 +149,16 @@ def main():
         model.cfg["s_d"] = dit.s_d = a.s_d
     model.eval()
     dit.train()
-    params = [p for p in dit.parameters()]
-    opt = torch.optim.AdamW(params, lr=a.lr / 25, weight_decay=a.wdecay, eps=1e-8)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=a.lr, total_steps=a.steps,
-                                                pct_start=a.pct_start, anneal_strategy="linear",
-                                                cycle_momentum=False, div_factor=25.0,
-                                                final_div_factor=1e3)
+    params = list(dit.parameters())
+    # train.py's optimizer and one-cycle schedule, over StereoDiT_1/4's parameters only
+    opt = torch.optim.AdamW(params, lr=a.lr / a.div_factor, weight_decay=a.wdecay, eps=1e-8)
+    sched = make_scheduler(opt, a, a.steps)
     ema = EMA(dit, a.ema)
     ema_dit = copy.deepcopy(dit).eval()
     boost = DisparityInputBoost(model, a.input_gain)
     gen = torch.Generator().manual_seed(a.seed)
     train = cache["train"]
-    grid = [k / model.cfg["sampler"]["steps"] for k in range(model.cfg["sampler"]["steps"])]
-    rows = []
+    grid = tfm_t_grid(a, model.cfg)
     writer = None
     if a.out:
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
@@ -184,7 +183,6 @@ def main():
             dit.train()
             losses = []
             print(" ".join("%s=%s" % kv for kv in row.items()), flush=True)
-            rows.append(row)
             if a.out:
                 if writer is None:
                     writer = csv.DictWriter(fh, fieldnames=list(row))
