@@ -25,8 +25,12 @@ const PAGE: usize = 4096;
 /// A mapping starts with one page holding its length (`dealloc` knows only the layout's size,
 /// and a kept mapping may be larger than the block it serves); the block starts after it.
 const HEADER: usize = PAGE;
-/// A kept mapping serves a request of at least 2/3 of its length.
-const REUSE_SLACK: (usize, usize) = (3, 2);
+/// A mapping holds a block snugly when the block needs at least 2/3 of it: a kept mapping
+/// serves only such requests, and a block shrunk below that gives its tail back.
+fn snug(mapping_len: usize, needed_len: usize) -> bool {
+    mapping_len * 2 <= needed_len * 3
+}
+
 const KEPT_SLOTS: usize = 64;
 /// Kept bytes at most LIVE / KEPT_SHARE within KEPT_FLOOR..KEPT_CEIL: a few percent on the
 /// peak of a large pair (measured: the built-in model at 2964x1988 1.56 -> 1.61 GB), at most
@@ -61,45 +65,45 @@ fn kept() -> std::sync::MutexGuard<'static, Kept> {
 /// The smallest kept mapping of `len` bytes or more that is not too large for it.
 fn take_kept(len: usize) -> Option<(usize, usize)> {
     let mut k = kept();
-    let (_, i) = k.blocks.iter().enumerate().filter(|(_, b)| b.1 >= len && b.1 * REUSE_SLACK.1 <= len * REUSE_SLACK.0).map(|(i, b)| (b.1, i)).min()?;
+    let (_, i) = k.blocks.iter().enumerate().filter(|(_, b)| b.1 >= len && snug(b.1, len)).map(|(i, b)| (b.1, i)).min()?;
     let (p, l, _) = std::mem::replace(&mut k.blocks[i], (0, 0, 0));
     k.bytes -= l;
     Some((p, l))
 }
 
-/// Keeps a freed mapping, evicting the oldest kept ones to stay under the cap; what does not
-/// fit is returned to the system.
+/// Keeps a freed mapping, evicting the oldest kept ones to stay under the cap; one larger
+/// than the cap is returned to the system.
 fn keep(p: usize, len: usize) {
     let cap = (LIVE.load(Ordering::Relaxed) / KEPT_SHARE).clamp(KEPT_FLOOR, KEPT_CEIL);
+    if len > cap {
+        unsafe { unmap(p, len) };
+        return;
+    }
     // Evicted mappings are unmapped after the lock is released (munmap of a large mapping is
     // slow, and every large allocation waits on the lock).
-    let mut evicted = [(0usize, 0usize); KEPT_SLOTS + 1];
+    let mut evicted = [(0usize, 0usize); KEPT_SLOTS];
     let mut n = 0;
+    let mut unkept = None;
     {
         let mut k = kept();
-        let mut kept_it = false;
-        if len <= cap {
-            while k.bytes + len > cap || k.blocks.iter().all(|b| b.1 != 0) {
-                let Some((_, i)) = k.blocks.iter().enumerate().filter(|(_, b)| b.1 != 0).map(|(i, b)| (b.2, i)).min() else { break };
-                let (q, l, _) = std::mem::replace(&mut k.blocks[i], (0, 0, 0));
-                k.bytes -= l;
-                evicted[n] = (q, l);
-                n += 1;
-            }
-            if let Some(slot) = k.blocks.iter().position(|b| b.1 == 0) {
-                k.clock += 1;
-                let age = k.clock;
-                k.blocks[slot] = (p, len, age);
-                k.bytes += len;
-                kept_it = true;
-            }
-        }
-        if !kept_it {
-            evicted[n] = (p, len);
+        // Ends with room for len and a free slot (once every slot is empty, bytes is 0).
+        while k.bytes + len > cap || k.blocks.iter().all(|b| b.1 != 0) {
+            let Some((_, i)) = k.blocks.iter().enumerate().filter(|(_, b)| b.1 != 0).map(|(i, b)| (b.2, i)).min() else { break };
+            let (q, l, _) = std::mem::replace(&mut k.blocks[i], (0, 0, 0));
+            k.bytes -= l;
+            evicted[n] = (q, l);
             n += 1;
         }
+        if let Some(slot) = k.blocks.iter().position(|b| b.1 == 0) {
+            k.clock += 1;
+            let age = k.clock;
+            k.blocks[slot] = (p, len, age);
+            k.bytes += len;
+        } else {
+            unkept = Some((p, len)); // not reached (see the loop), but never leak a mapping
+        }
     }
-    for &(q, l) in &evicted[..n] {
+    for &(q, l) in evicted[..n].iter().chain(unkept.iter()) {
         unsafe { unmap(q, l) };
     }
 }
@@ -207,7 +211,7 @@ unsafe impl GlobalAlloc for HugePageAlloc {
                 let (base, len) = unsafe { mapping_of(ptr) };
                 let Some(want) = needed(new_size) else { return std::ptr::null_mut() };
                 if want <= len {
-                    if len * REUSE_SLACK.1 > want * REUSE_SLACK.0 {
+                    if !snug(len, want) {
                         // Much smaller now: give the tail back (a shrink never moves).
                         // SAFETY: base..base+len is this block's mapping; want > HEADER.
                         let p = unsafe { libc::mremap(base as *mut libc::c_void, len, want, 0) };
