@@ -37,6 +37,8 @@ MOTO_NOISE_SEED = 2024
 CASES = {
     "stereoflow-tiny": (0, 100, (59, 91)),
     "stereoflow-tiny-vit": (1, 101, (61, 77)),
+    # tiny with dit.photometric = "lk" (the StereoDiT's LK photometric input and skip path)
+    "stereoflow-tiny-lk": (2, 102, (57, 83)),
 }
 ITERS = [2, 2]
 CASE_EXCLUDE = ("stage1.mask", "stage2.mask")
@@ -148,6 +150,7 @@ def main():
     os.makedirs(OUT, exist_ok=True)
     cfg_t, tiny = write_case("stereoflow-tiny")
     write_case("stereoflow-tiny-vit")
+    write_case("stereoflow-tiny-lk")
     write_convert(tiny)
     if not a.no_moto:
         write_moto(tiny, cfg_t)

@@ -8,12 +8,13 @@ use std::io::Read;
 use std::path::Path;
 
 /// (name, config JSON, manifest JSON) of every shipped config.
-const SHIPPED: [(&str, &str, &str); 6] = [
+const SHIPPED: [(&str, &str, &str); 7] = [
     ("stereoflow-l", include_str!("../weights-spec/configs/stereoflow-l.json"), include_str!("../weights-spec/manifests/stereoflow-l.json")),
     ("stereoflow-b", include_str!("../weights-spec/configs/stereoflow-b.json"), include_str!("../weights-spec/manifests/stereoflow-b.json")),
     ("stereoflow-s", include_str!("../weights-spec/configs/stereoflow-s.json"), include_str!("../weights-spec/manifests/stereoflow-s.json")),
     ("stereoflow-tiny", include_str!("../weights-spec/configs/stereoflow-tiny.json"), include_str!("../weights-spec/manifests/stereoflow-tiny.json")),
     ("stereoflow-tiny-vit", include_str!("../weights-spec/configs/stereoflow-tiny-vit.json"), include_str!("../weights-spec/manifests/stereoflow-tiny-vit.json")),
+    ("stereoflow-tiny-lk", include_str!("../weights-spec/configs/stereoflow-tiny-lk.json"), include_str!("../weights-spec/manifests/stereoflow-tiny-lk.json")),
     ("stereoflow-cpu", include_str!("../weights-spec/configs/stereoflow-cpu.json"), include_str!("../weights-spec/manifests/stereoflow-cpu.json")),
 ];
 

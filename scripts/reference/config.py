@@ -8,7 +8,7 @@ CONFIG_DIR = os.path.join(REPO_ROOT, "weights-spec", "configs")
 
 # Configs published as model configs (fixture-only configs are listed separately).
 MODEL_CONFIGS = ["stereoflow-l", "stereoflow-b", "stereoflow-s", "stereoflow-tiny"]
-FIXTURE_CONFIGS = ["stereoflow-tiny", "stereoflow-tiny-vit"]
+FIXTURE_CONFIGS = ["stereoflow-tiny", "stereoflow-tiny-vit", "stereoflow-tiny-lk"]
 
 
 def list_configs():

@@ -6,6 +6,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .ops import photometric_channels
+
 
 def timestep_features(t, dim, scale):
     """[cos(t*scale*f_k), sin(t*scale*f_k)], f_k = exp(-ln(10000) k / (dim/2)), k < dim/2."""
@@ -151,11 +153,19 @@ class StereoDiT(nn.Module):
                                      for _ in range(d["enc_depth"][stage])])
         self.final_norm = nn.LayerNorm(self.h, elementwise_affine=False, eps=d["ln_eps"])
         self.final_adaLN = nn.Sequential(nn.SiLU(), nn.Linear(self.h, 2 * self.h))
-        self.dec_embed = nn.Linear(1 + cost_channels + 1 + self.K * self.K, hx)
+        self.dec_embed = nn.Linear(1 + cost_channels + photometric_channels(cfg) + self.K * self.K,
+                                   hx)
         self.dec_blocks = nn.ModuleList([NerfBlock(self.h, hx, d["dec_ratio"], d["rms_eps"])
                                          for _ in range(d["dec_depth"][stage])])
         self.dec_norm = RMSNorm(hx, d["rms_eps"])
         self.dec_head = nn.Linear(hx, 1)
+        # With the "lk" photometric input, a linear path from U straight to the velocity: the
+        # LK step is a velocity already, which the normalised pixel decoder learns slowly.
+        self.Cu = photometric_channels(cfg)
+        self.dec_skip = None
+        if self.Cu > 1:
+            self.dec_skip = nn.Linear(self.Cu, 1, bias=False)
+            nn.init.zeros_(self.dec_skip.weight)
         rp = cfg.get("repa")
         self.repa_block = None
         if rp and rp.get("enabled") and cfg["depth_model"] is not None:
@@ -167,7 +177,7 @@ class StereoDiT(nn.Module):
 
     def forward(self, x, t, cost, unc, tap=None, prefix="", want_repa=False):
         """x (B,1,H,W) disparity at full (padded) resolution, t float or (B,), cost (B,Cc,H,W),
-        unc (B,1,H,W). Returns the velocity (B,1,H,W) (and the REPA projection if asked)."""
+        unc (B,Cu,H,W) (ops.photometric_features). Returns the velocity (B,1,H,W) (and the REPA projection if asked)."""
         B, _, H, W = x.shape
         P = self.P
         gh, gw = H // P, W // P
@@ -197,7 +207,11 @@ class StereoDiT(nn.Module):
         zf = z.reshape(B * L, self.h)
         for blk in self.dec_blocks:
             y = blk(y, zf)
-        v = self.dec_head(self.dec_norm(y)) * self.s_d  # (B*L, P*P, 1)
+        v = self.dec_head(self.dec_norm(y))  # (B*L, P*P, 1)
+        if self.dec_skip is not None:
+            c0 = F0 - self.Cu
+            v = v + self.dec_skip(feats[..., c0:c0 + self.Cu])
+        v = v * self.s_d
         v = v.view(B, gh, gw, P, P).permute(0, 1, 3, 2, 4).reshape(B, 1, H, W)
         if want_repa:
             return v, repa

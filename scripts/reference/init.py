@@ -41,7 +41,7 @@ def fixture_init_(model, seed=0):
                 std = 1.0 / math.sqrt(fan_in)
                 if name == "stage1.classifier.weight":
                     std *= 30.0  # make the soft-argmin distribution peaked
-                elif "dec_head" in name:
+                elif "dec_head" in name or "dec_skip" in name:
                     std *= 0.05  # keep DiT velocities at a few pixels
                 elif "adaLN" in name:
                     std *= 0.5

@@ -73,12 +73,12 @@ class StereoFlow(nn.Module):
         return {"stage1": torch.randn(shape, generator=generator),
                 "stage2": torch.randn(shape, generator=generator)}
 
-    @staticmethod
-    def dit_inputs(lookup, scale, img_l, img_r, x):
+    def dit_inputs(self, lookup, scale, img_l, img_r, x):
         """StereoDiT conditioning at the disparity x: C = lookup(avgpool_s(x)/s) at the stage
-        resolution (not yet upsampled) and U = |I_l - warp(I_r, x)|."""
+        resolution (not yet upsampled) and U = |I_l - warp(I_r, x)| (with dit.photometric
+        "lk", followed by ops.lk_features' step and confidence)."""
         cost = lookup(F.avg_pool2d(x, scale, scale) / scale)
-        return cost, ops.warp_uncertainty(img_l, img_r, x)
+        return cost, ops.photometric_features(self.cfg, img_l, img_r, x)
 
     def run_sampler(self, dit, prior, lookup, scale, img_l, img_r, eps, steps, tap, prefix):
         """Transition Flow Matching Euler sampler.

@@ -79,6 +79,63 @@ def warp_uncertainty(img_l, img_r, disp):
     return (il - warp_right_to_left(ir, disp)).abs().mean(dim=1, keepdim=True)
 
 
+def box_mean(x, k):
+    """Mean over the k x k window centred on each pixel (k odd), over the pixels inside the
+    image only (zero padding, divided by the in-bounds count)."""
+    return F.avg_pool2d(x, k, 1, k // 2, count_include_pad=False)
+
+
+def local_normalize(img, k, floor):
+    """(I - mean_k) / sqrt(var_k + floor^2) per channel, k x k windows (box_mean): what is
+    left does not change with a gain or bias between the two views. The floor inside the
+    root keeps flat regions (var ~ 0, where E[I^2] - mean^2 is all rounding) well
+    conditioned."""
+    m = box_mean(img, k)
+    var = (box_mean(img * img, k) - m * m).clamp_min(0.0)
+    return (img - m) / (var + floor * floor).sqrt()
+
+
+# The "lk" photometric features (dit.photometric = "lk"): window, std floor, regulariser,
+# step clamp in pixels.
+LK_WINDOW = 7
+LK_FLOOR = 0.02
+LK_EPS = 1e-2
+LK_CLAMP = 2.0
+
+
+def lk_features(img_l, img_r, disp):
+    """(B, 3, H, W): U (warp_uncertainty), then one Lucas-Kanade step along x on locally
+    normalised images and its confidence. With n = local_normalize(I / 255, 7, 0.02),
+    r = n_l - warp(n_r, d) and g = warp(n_r, d - 1/2) - warp(n_r, d + 1/2) (the right image's
+    x-derivative where d reads it): a = box_mean_7(sum_c r g), b = box_mean_7(sum_c g g),
+    step = clamp(-a / (b + 0.01), -2, 2) (the least-squares disparity change that makes the
+    warped right image match the left one), conf = b / (b + 1). Step and confidence are
+    computed in float64 and rounded once: in float32, E[I^2] - mean^2 in flat regions made
+    the step uncertain by ~1e-4 px."""
+    il, ir, d = img_l.double() / 255.0, img_r.double() / 255.0, disp.double()
+    nl = local_normalize(il, LK_WINDOW, LK_FLOOR)
+    nr = local_normalize(ir, LK_WINDOW, LK_FLOOR)
+    r = nl - warp_right_to_left(nr, d)
+    g = warp_right_to_left(nr, d - 0.5) - warp_right_to_left(nr, d + 0.5)
+    a = box_mean((r * g).sum(dim=1, keepdim=True), LK_WINDOW)
+    b = box_mean((g * g).sum(dim=1, keepdim=True), LK_WINDOW)
+    step = (-a / (b + LK_EPS)).clamp(-LK_CLAMP, LK_CLAMP)
+    lk = torch.cat([step, b / (b + 1.0)], dim=1).to(disp.dtype)
+    return torch.cat([warp_uncertainty(img_l, img_r, disp), lk], dim=1)
+
+
+def photometric_channels(cfg):
+    """Channels of the StereoDiT's photometric input U for a config."""
+    return {"abs": 1, "lk": 3}[cfg["dit"].get("photometric", "abs")]
+
+
+def photometric_features(cfg, img_l, img_r, disp):
+    """The StereoDiT's photometric input: U alone ("abs", the paper's) or lk_features."""
+    if cfg["dit"].get("photometric", "abs") == "lk":
+        return lk_features(img_l, img_r, disp)
+    return warp_uncertainty(img_l, img_r, disp)
+
+
 # ---------------------------------------------------------------------------
 # Cost volumes
 # ---------------------------------------------------------------------------

@@ -108,6 +108,29 @@ pub struct DitConfig {
     pub rope_theta: f64,
     pub ln_eps: f64,
     pub rms_eps: f64,
+    /// What the decoder reads as U (reference ops.photometric_features).
+    #[serde(default)]
+    pub photometric: Photometric,
+}
+
+/// The StereoDiT's photometric input.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Photometric {
+    /// U = mean over RGB of |I_l - warp(I_r, d)| (the paper's; one channel).
+    #[default]
+    Abs,
+    /// U, then a Lucas-Kanade step along x on locally normalised images and its confidence.
+    Lk,
+}
+
+impl Photometric {
+    pub fn channels(self) -> usize {
+        match self {
+            Photometric::Abs => 1,
+            Photometric::Lk => 3,
+        }
+    }
 }
 
 fn default_offset() -> f64 {

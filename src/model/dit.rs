@@ -157,29 +157,31 @@ fn patch_pos_features(p: usize, k: usize, dev: &Device) -> Result<Tensor> {
 /// only the embedding is nearest-upsampled (a per-pixel linear map commutes with nearest
 /// upsampling), and the position features, the same in every patch, are embedded once.
 struct PixelEmbed {
-    /// (2 + P*P, hx): the disparity and uncertainty columns, then the position features
-    /// embedded plus the bias (fused::pixel_embed's table).
+    /// (1 + Cu + P*P, hx): the disparity column and the Cu photometric ones, then the position
+    /// features embedded plus the bias (fused::pixel_embed's table).
     table: Tensor,
     /// (hx, Cc, 1, 1) 1x1 kernel of the cost features.
     w_cost: Tensor,
 }
 
 impl PixelEmbed {
-    fn load(w: &Weights, prefix: &str, patch: usize, pos_freqs: usize, dev: &Device) -> Result<Self> {
-        let weight = w.get(&format!("{prefix}.weight"))?; // (hx, 1 + Cc + 1 + K*K)
+    /// `photometric`: the Cu channels of U (config dit.photometric).
+    fn load(w: &Weights, prefix: &str, patch: usize, pos_freqs: usize, photometric: usize, dev: &Device) -> Result<Self> {
+        let weight = w.get(&format!("{prefix}.weight"))?; // (hx, 1 + Cc + Cu + K*K)
         let bias = w.get(&format!("{prefix}.bias"))?;
         let (hx, f) = weight.dims2()?;
         let k2 = pos_freqs * pos_freqs;
-        if f < 2 + k2 {
-            candle_core::bail!("{prefix}: {f} input features, fewer than the {} fixed ones", 2 + k2);
+        let fixed = 1 + photometric + k2;
+        if f < fixed {
+            candle_core::bail!("{prefix}: {f} input features, fewer than the {fixed} fixed ones (is dit.photometric right?)");
         }
-        let cc = f - 2 - k2;
-        let column = |i: usize| weight.narrow(1, i, 1)?.reshape((1, hx));
-        let w_pos = weight.narrow(1, 2 + cc, k2)?;
+        let cc = f - fixed;
+        let w_pos = weight.narrow(1, 1 + cc + photometric, k2)?;
         let pos = patch_pos_features(patch, pos_freqs, dev)?;
         let pos_bias = pos.matmul(&w_pos.t()?)?.broadcast_add(&bias)?;
         Ok(Self {
-            table: Tensor::cat(&[column(0)?, column(1 + cc)?, pos_bias], 0)?,
+            table: Tensor::cat(&[weight.narrow(1, 0, 1)?.t()?, weight.narrow(1, 1 + cc, photometric)?.t()?, pos_bias], 0)?
+                .contiguous()?,
             w_cost: weight.narrow(1, 1, cc)?.contiguous()?.reshape((hx, cc, 1, 1))?,
         })
     }
@@ -189,8 +191,8 @@ impl PixelEmbed {
         self.table.dim(1)
     }
 
-    /// xs, unc (B, 1, H, W); cost (B, Cc, H/s, W/s). Returns (B*L, P*P, hx), pixels grouped per
-    /// patch (row-major patches, row-major pixels inside).
+    /// xs (B, 1, H, W), unc (B, Cu, H, W), cost (B, Cc, H/s, W/s). Returns (B*L, P*P, hx),
+    /// pixels grouped per patch (row-major patches, row-major pixels inside).
     fn forward(&self, xs: &Tensor, cost: &Tensor, unc: &Tensor, patch: usize) -> Result<Tensor> {
         let cost = super::kernels::conv2d(cost, &self.w_cost, None, 0, 1)?;
         super::fused::pixel_embed(&Tensor::cat(&[xs, unc], 1)?, &cost, &self.table, patch)
@@ -209,6 +211,9 @@ pub struct StereoDit {
     dec_blocks: Vec<NerfBlock>,
     dec_norm: RmsNorm,
     dec_head: Linear,
+    /// (1, Cu, 1, 1): the "lk" configs' linear path from U straight to the velocity
+    /// (reference `dec_skip`); None for the paper's one-channel U.
+    dec_skip: Option<Tensor>,
     patch: usize,
     hidden: usize,
     heads: usize,
@@ -258,10 +263,14 @@ impl StereoDit {
             blocks,
             final_ada: lin("final_adaLN.1")?,
             ln: LayerNorm::plain(d.ln_eps),
-            dec_embed: PixelEmbed::load(w, &format!("{prefix}.dec_embed"), d.patch_size, d.dec_pos_freqs, dev)?,
+            dec_embed: PixelEmbed::load(w, &format!("{prefix}.dec_embed"), d.patch_size, d.dec_pos_freqs, d.photometric.channels(), dev)?,
             dec_blocks,
             dec_norm: RmsNorm::load(w, &format!("{prefix}.dec_norm"), d.rms_eps)?,
             dec_head: lin("dec_head")?,
+            dec_skip: match d.photometric.channels() {
+                1 => None,
+                cu => Some(w.get(&format!("{prefix}.dec_skip.weight"))?.reshape((1, cu, 1, 1))?),
+            },
             patch: d.patch_size,
             hidden: d.hidden,
             heads: d.num_heads,
@@ -274,7 +283,7 @@ impl StereoDit {
 
     /// Velocity (B, 1, H, W) at disparity x (B, 1, H, W) (full padded resolution), time t, cost
     /// features at the stage resolution (B, Cc, H/s, W/s; each feeds its s x s pixels) and
-    /// uncertainty (B, 1, H, W). Taps `<prefix>z`.
+    /// photometric features (B, Cu, H, W; ops::photometric_features). Taps `<prefix>z`.
     pub fn forward(
         &self,
         x: &Tensor,
@@ -335,8 +344,12 @@ impl StereoDit {
                 }
             }
         }
-        let v = (Tensor::cat(&parts, 0)? * self.s_d)?; // (B*L, P*P, 1)
-        super::movement::contiguous(&v.reshape((b, gh, gw, p, p))?.permute((0, 1, 3, 2, 4))?)?.reshape((b, 1, h, w))
+        let head = Tensor::cat(&parts, 0)?; // (B*L, P*P, 1)
+        let mut v = super::movement::contiguous(&head.reshape((b, gh, gw, p, p))?.permute((0, 1, 3, 2, 4))?)?.reshape((b, 1, h, w))?;
+        if let Some(skip) = &self.dec_skip {
+            v = (v + super::kernels::conv2d(unc, skip, None, 0, 1)?)?;
+        }
+        v * self.s_d
     }
 }
 

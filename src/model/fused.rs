@@ -695,38 +695,45 @@ impl candle_core::CustomOp3 for NerfBlock {
 
 /// The StereoDiT pixel decoder's input embedding, grouped per patch: for pixel (y, x) of
 /// patch q at position k inside it, channel c is
-/// `disp[y, x] wd[c] + unc[y, x] wu[c] + cost[c, y/f, x/f] + pos[k, c]`, where `xu` is
-/// (B, 2, H, W) (disparity, uncertainty), `cost` (B, hx, H/f, W/f) the embedded cost
-/// features, and `table` (2 + P*P, hx) holds wd, wu and the position rows. Returns
-/// (B * H/P * W/P, P*P, hx), patches and their pixels row-major. One pass instead of the
-/// composition's nearest upsampling, three broadcasts, a permuted copy and a broadcast add.
+/// `sum_i xu[i, y, x] w_i[c] + cost[c, y/f, x/f] + pos[k, c]` (the sum in channel order),
+/// where `xu` is (B, n, H, W) (the disparity, then the photometric channels), `cost`
+/// (B, hx, H/f, W/f) the embedded cost features, and `table` (n + P*P, hx) holds w_0..w_{n-1}
+/// and the position rows. Returns (B * H/P * W/P, P*P, hx), patches and their pixels
+/// row-major. One pass instead of the composition's nearest upsampling, n broadcasts, a
+/// permuted copy and a broadcast add.
 pub fn pixel_embed(xu: &Tensor, cost: &Tensor, table: &Tensor, patch: usize) -> Result<Tensor> {
-    let (b, two, h, w) = xu.dims4()?;
+    let (b, n, h, w) = xu.dims4()?;
     let (bc, hx, hs, ws) = cost.dims4()?;
     let f = if hs == 0 { 0 } else { h / hs };
-    if two != 2 || bc != b || hx == 0 || patch == 0 || h % patch != 0 || w % patch != 0 || f == 0 || hs * f != h || ws * f != w || table.dims2()? != (2 + patch * patch, hx) {
+    if n == 0 || bc != b || hx == 0 || patch == 0 || h % patch != 0 || w % patch != 0 || f == 0 || hs * f != h || ws * f != w || table.dims2()? != (n + patch * patch, hx) {
         candle_core::bail!("pixel_embed: inputs {:?} {:?} {:?} do not fit patch {patch}", xu.dims(), cost.dims(), table.dims());
     }
     if !cpu_f32(xu) || !cpu_f32(cost) || !cpu_f32(table) {
         return pixel_embed_composed(xu, cost, table, patch);
     }
-    xu.contiguous()?.apply_op3_no_bwd(&cost.permute((0, 2, 3, 1))?.contiguous()?, &table.contiguous()?, &PixelEmbed { patch, b, h, w, f })
+    xu.contiguous()?.apply_op3_no_bwd(&cost.permute((0, 2, 3, 1))?.contiguous()?, &table.contiguous()?, &PixelEmbed { patch, b, n, h, w, f })
 }
 
 fn pixel_embed_composed(xu: &Tensor, cost: &Tensor, table: &Tensor, patch: usize) -> Result<Tensor> {
-    let (b, _, h, w) = xu.dims4()?;
+    let (b, n, h, w) = xu.dims4()?;
     let hx = cost.dim(1)?;
     let column = |i: usize| table.narrow(0, i, 1)?.reshape((1, hx, 1, 1));
     let cost = super::ops::nearest_up(cost, h / cost.dim(2)?)?;
-    let full = (xu.narrow(1, 0, 1)?.broadcast_mul(&column(0)?)? + xu.narrow(1, 1, 1)?.broadcast_mul(&column(1)?)?)?.add(&cost)?;
+    let mut full = xu.narrow(1, 0, 1)?.broadcast_mul(&column(0)?)?;
+    for i in 1..n {
+        full = (full + xu.narrow(1, i, 1)?.broadcast_mul(&column(i)?)?)?;
+    }
+    let full = full.add(&cost)?;
     let (gh, gw) = (h / patch, w / patch);
     let grouped = full.reshape((b, hx, gh, patch, gw, patch))?.permute((0, 2, 4, 3, 5, 1))?.contiguous()?.reshape((b * gh * gw, patch * patch, hx))?;
-    grouped.broadcast_add(&table.narrow(0, 2, patch * patch)?)
+    grouped.broadcast_add(&table.narrow(0, n, patch * patch)?)
 }
 
 struct PixelEmbed {
     patch: usize,
     b: usize,
+    /// Per-pixel input channels (the disparity and the photometric ones).
+    n: usize,
     h: usize,
     w: usize,
     /// The cost features' downscale factor.
@@ -741,20 +748,24 @@ impl candle_core::CustomOp3 for PixelEmbed {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         // cost arrives channels-last: (B, H/f, W/f, hx).
         let [xu, cost, table] = f32_inputs("stereoflow-pixel-embed", [(s1, l1), (s2, l2), (s3, l3)])?;
-        let (p, h, w, f) = (self.patch, self.h, self.w, self.f);
-        let hx = table.len() / (2 + p * p);
+        let (p, n, h, w, f) = (self.patch, self.n, self.h, self.w, self.f);
+        let hx = table.len() / (n + p * p);
         let (gh, gw) = (h / p, w / p);
-        let (wd, rest) = table.split_at(hx);
-        let (wu, pos) = rest.split_at(hx);
+        let (weights, pos) = table.split_at(n * hx);
         let out = fastmath::par_filled(self.b * h * w * hx, p * p * hx, |q, dst| fastmath::vectorized(#[inline(always)] || {
             let (b, gy, gx) = (q / (gh * gw), q / gw % gh, q % gw);
             for (k, (d, pk)) in dst.chunks_exact_mut(hx).zip(pos.chunks_exact(hx)).enumerate() {
                 let (y, x) = (gy * p + k / p, gx * p + k % p);
-                let disp = xu[(b * 2 * h + y) * w + x];
-                let unc = xu[((b * 2 + 1) * h + y) * w + x];
+                let at = |i: usize| xu[((b * n + i) * h + y) * w + x];
+                let first = at(0);
+                d.iter_mut().zip(&weights[..hx]).for_each(|(d, &wt)| *d = first * wt);
+                for i in 1..n {
+                    let v = at(i);
+                    d.iter_mut().zip(&weights[i * hx..(i + 1) * hx]).for_each(|(d, &wt)| *d += v * wt);
+                }
                 let c0 = ((b * (h / f) + y / f) * (w / f) + x / f) * hx;
-                for ((((d, &a), &u), &c), &pb) in d.iter_mut().zip(wd).zip(wu).zip(&cost[c0..c0 + hx]).zip(pk) {
-                    *d = ((disp * a + unc * u) + c) + pb;
+                for ((d, &c), &pb) in d.iter_mut().zip(&cost[c0..c0 + hx]).zip(pk) {
+                    *d = (*d + c) + pb;
                 }
             }
         }));
@@ -994,16 +1005,17 @@ mod tests {
     }
 
     /// The fused pixel embedding against its composition: bit-identical (same operation
-    /// order), over two images, factors 1 and 4 and a non-contiguous cost input.
+    /// order), over two images, factors 1 and 4, 1 to 4 per-pixel channels and a
+    /// non-contiguous cost input.
     #[test]
     fn pixel_embed_matches_the_composition_exactly() {
         let dev = Device::Cpu;
-        for (i, &(b, hx, p, f, gh, gw)) in [(2, 8, 4, 4, 3, 5), (1, 5, 2, 1, 4, 3), (1, 32, 16, 4, 2, 2)].iter().enumerate() {
+        for (i, &(b, n, hx, p, f, gh, gw)) in [(2, 2, 8, 4, 4, 3, 5), (1, 2, 5, 2, 1, 4, 3), (1, 2, 32, 16, 4, 2, 2), (2, 4, 8, 4, 2, 2, 3), (1, 1, 3, 2, 2, 3, 2)].iter().enumerate() {
             let (h, w) = (gh * p, gw * p);
             let seed = 900 + 11 * i as u64;
-            let xu = Tensor::from_vec(values(b * 2 * h * w, seed), (b, 2, h, w), &dev).unwrap();
+            let xu = Tensor::from_vec(values(b * n * h * w, seed), (b, n, h, w), &dev).unwrap();
             let cost = Tensor::from_vec(values(b * hx * (h / f) * (w / f), seed + 1), (b, h / f, w / f, hx), &dev).unwrap().permute((0, 3, 1, 2)).unwrap();
-            let table = Tensor::from_vec(values((2 + p * p) * hx, seed + 2), (2 + p * p, hx), &dev).unwrap();
+            let table = Tensor::from_vec(values((n + p * p) * hx, seed + 2), (n + p * p, hx), &dev).unwrap();
             let want = pixel_embed_composed(&xu, &cost, &table, p).unwrap();
             let got = pixel_embed(&xu, &cost, &table, p).unwrap();
             assert_eq!(got.dims(), want.dims());

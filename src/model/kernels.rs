@@ -39,7 +39,7 @@
 //! (the composition wrote and reread an L x L matrix per head: 35 GFLOP/s on
 //! the StereoDiTs' 32-wide heads at 960x540).
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use super::fastmath;
 use super::winograd::WinogradWeights;
@@ -1385,6 +1385,58 @@ impl CustomOp3 for WarpUncertainty {
     }
 }
 
+/// Mean over the k x k window centred on each pixel (k odd), over the in-bounds pixels only
+/// (reference ops.box_mean: avg_pool2d, stride 1, padding k/2, count_include_pad=False).
+/// x (B, C, H, W) f32 or f64, any device (computed on the host: a few image-sized planes per
+/// sampler step). Separable running sums in f64, so O(1) per pixel at any k.
+pub fn box_mean(x: &Tensor, k: usize) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    if k % 2 == 0 || !matches!(x.dtype(), DType::F32 | DType::F64) {
+        candle_core::bail!("box_mean: window {k} on {:?} (odd windows of f32 or f64 only)", x.dtype());
+    }
+    let r = k / 2;
+    let plane = h * w;
+    let src = x.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+    // The in-bounds length of the window centred on i along an axis of n.
+    let count = |i: usize, n: usize| (i + r).min(n - 1) + 1 - i.saturating_sub(r);
+    let mut out = vec![0.0f64; b * c * plane];
+    out.par_chunks_mut(plane.max(1)).enumerate().for_each(|(q, dst)| {
+        let img = &src[q * plane..(q + 1) * plane];
+        // Window sums along x, then a running column sum along y.
+        let mut rows = vec![0.0f64; plane];
+        for y in 0..h {
+            let (line, sums) = (&img[y * w..(y + 1) * w], &mut rows[y * w..(y + 1) * w]);
+            let mut acc: f64 = line[..r.min(w)].iter().sum();
+            for x in 0..w {
+                if x + r < w {
+                    acc += line[x + r];
+                }
+                if x > r {
+                    acc -= line[x - r - 1];
+                }
+                sums[x] = acc;
+            }
+        }
+        let mut col = vec![0.0f64; w];
+        for y in 0..r.min(h) {
+            col.iter_mut().zip(&rows[y * w..(y + 1) * w]).for_each(|(c, &v)| *c += v);
+        }
+        for y in 0..h {
+            if y + r < h {
+                col.iter_mut().zip(&rows[(y + r) * w..(y + r + 1) * w]).for_each(|(c, &v)| *c += v);
+            }
+            if y > r {
+                col.iter_mut().zip(&rows[(y - r - 1) * w..(y - r) * w]).for_each(|(c, &v)| *c -= v);
+            }
+            let cy = count(y, h);
+            for (x, (d, &s)) in dst[y * w..(y + 1) * w].iter_mut().zip(&col).enumerate() {
+                *d = s / (cy * count(x, w)) as f64;
+            }
+        }
+    });
+    Tensor::from_vec(out, (b, c, h, w), &Device::Cpu)?.to_dtype(x.dtype())?.to_device(x.device())
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -1405,6 +1457,36 @@ pub(crate) mod tests {
     pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         assert_eq!(a.dims(), b.dims());
         (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// box_mean against a direct loop over each window's in-bounds pixels: windows larger
+    /// than the image, one-pixel images, several planes.
+    #[test]
+    fn box_mean_matches_a_direct_window_mean() {
+        let dev = Device::Cpu;
+        for (seed, &(b, c, h, w, k)) in [(2, 3, 9, 13, 7), (1, 1, 1, 1, 3), (1, 2, 4, 3, 7), (1, 1, 20, 6, 1), (3, 1, 5, 31, 5), (1, 1, 2, 40, 9)].iter().enumerate() {
+            let v = values(b * c * h * w, seed as u64 + 300);
+            let x = Tensor::from_vec(v.clone(), (b, c, h, w), &dev).unwrap();
+            let got = box_mean(&x, k).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let r = (k / 2) as isize;
+            for q in 0..b * c {
+                for y in 0..h as isize {
+                    for xx in 0..w as isize {
+                        let (mut sum, mut n) = (0.0f64, 0);
+                        for yy in (y - r).max(0)..(y + r + 1).min(h as isize) {
+                            for xs in (xx - r).max(0)..(xx + r + 1).min(w as isize) {
+                                sum += v[q * h * w + yy as usize * w + xs as usize] as f64;
+                                n += 1;
+                            }
+                        }
+                        let want = (sum / n as f64) as f32;
+                        let g = got[q * h * w + y as usize * w + xx as usize];
+                        assert!((g - want).abs() <= 1e-6, "{g} vs {want} at {q} {y} {xx} (case {:?})", (b, c, h, w, k));
+                    }
+                }
+            }
+        }
+        assert!(box_mean(&Tensor::zeros((1, 1, 4, 4), DType::F32, &dev).unwrap(), 4).is_err());
     }
 
     #[test]

@@ -293,7 +293,7 @@ impl StereoFlow {
     }
 
     fn sampler_inputs<'a>(&self, lookup: &'a Lookup, scale: usize, f: &'a Features) -> SamplerInputs<'a> {
-        SamplerInputs { lookup, scale, left: &f.left, right: &f.right, sigma_max: self.cfg.sampler.sigma_max }
+        SamplerInputs { lookup, scale, left: &f.left, right: &f.right, sigma_max: self.cfg.sampler.sigma_max, photometric: self.cfg.dit.photometric }
     }
 
     /// The whole graph: cropped disparity (B, 1, H, W) in pixels of the input.

@@ -3,6 +3,8 @@
 
 use candle_core::{DType, Result, Tensor, D};
 
+use super::config::Photometric;
+
 /// Replicate-padding amounts (top, bottom, left, right) to a multiple; odd pixel bottom/right.
 pub fn pad_amounts(h: usize, w: usize, multiple: usize) -> [usize; 4] {
     let ph = (multiple - h % multiple) % multiple;
@@ -99,7 +101,7 @@ pub fn sample1d(v: &Tensor, x: &Tensor) -> Result<Tensor> {
 /// warped(b, c, y, x) = img_r(b, c, y, x - disp(b, 0, y, x)) with 1D linear sampling.
 pub fn warp_right_to_left(img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = img_r.dims4()?;
-    let xs = Tensor::arange(0f32, w as f32, img_r.device())?.reshape((1, 1, w))?;
+    let xs = Tensor::arange(0f32, w as f32, img_r.device())?.to_dtype(disp.dtype())?.reshape((1, 1, w))?;
     let pos = xs.broadcast_sub(&disp.squeeze(1)?)?.reshape((b * h, w))?;
     let rows = super::movement::contiguous(&img_r.permute((0, 2, 1, 3))?)?.reshape((b * h, c, w))?;
     let out = super::kernels::sample1d(&rows, &pos)?;
@@ -119,6 +121,51 @@ pub(super) fn warp_uncertainty_composed(img_l: &Tensor, img_r: &Tensor, disp: &T
     let il = (img_l / 255.0)?;
     let ir = (img_r / 255.0)?;
     (il - warp_right_to_left(&ir, disp)?)?.abs()?.mean_keepdim(1)
+}
+
+/// The "lk" photometric features' constants (reference ops.LK_*): window, std floor,
+/// regulariser, step clamp in pixels.
+const LK_WINDOW: usize = 7;
+const LK_FLOOR: f64 = 0.02;
+const LK_EPS: f64 = 1e-2;
+const LK_CLAMP: f64 = 2.0;
+
+/// (I - mean_k) / sqrt(var_k + floor^2) per channel over k x k windows (kernels::box_mean):
+/// what is left does not change with a gain or bias between the two views; the floor inside
+/// the root keeps flat regions (var ~ 0, all rounding) well conditioned.
+pub fn local_normalize(img: &Tensor, k: usize, floor: f64) -> Result<Tensor> {
+    let m = super::kernels::box_mean(img, k)?;
+    let var = (super::kernels::box_mean(&img.sqr()?, k)? - m.sqr()?)?.maximum(0.0)?;
+    (img - m)? / (var + floor * floor)?.sqrt()?
+}
+
+/// (B, 3, H, W): U, then one Lucas-Kanade step along x on locally normalised images and its
+/// confidence (reference ops.lk_features): with n = local_normalize(I / 255),
+/// r = n_l - warp(n_r, d), g = warp(n_r, d - 1/2) - warp(n_r, d + 1/2),
+/// a = box_mean(sum_c r g), b = box_mean(sum_c g g): step = clamp(-a / (b + eps)), conf =
+/// b / (b + 1). Step and confidence in f64, rounded once, as the reference computes them (in
+/// f32 flat regions leave the step uncertain by ~1e-4 px).
+pub fn lk_features(img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
+    let f64 = |t: &Tensor| t.to_dtype(DType::F64);
+    let nl = local_normalize(&(f64(img_l)? / 255.0)?, LK_WINDOW, LK_FLOOR)?;
+    let nr = local_normalize(&(f64(img_r)? / 255.0)?, LK_WINDOW, LK_FLOOR)?;
+    let d = f64(disp)?;
+    let r = (nl - warp_right_to_left(&nr, &d)?)?;
+    let g = (warp_right_to_left(&nr, &(&d - 0.5)?)? - warp_right_to_left(&nr, &(&d + 0.5)?)?)?;
+    let a = super::kernels::box_mean(&(&r * &g)?.sum_keepdim(1)?, LK_WINDOW)?;
+    let b = super::kernels::box_mean(&g.sqr()?.sum_keepdim(1)?, LK_WINDOW)?;
+    let step = (a.neg()? / (&b + LK_EPS)?)?.clamp(-LK_CLAMP, LK_CLAMP)?;
+    let conf = (&b / (&b + 1.0)?)?;
+    let lk = Tensor::cat(&[step, conf], 1)?.to_dtype(disp.dtype())?;
+    Tensor::cat(&[warp_uncertainty(img_l, img_r, disp)?, lk], 1)
+}
+
+/// The StereoDiT's photometric input U for its config (reference ops.photometric_features).
+pub fn photometric_features(kind: Photometric, img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
+    match kind {
+        Photometric::Abs => warp_uncertainty(img_l, img_r, disp),
+        Photometric::Lk => lk_features(img_l, img_r, disp),
+    }
 }
 
 /// (B, G, D, H, W): mean over each group's channels of fl(x) * fr(x - d), zero where x < d.

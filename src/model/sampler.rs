@@ -8,7 +8,8 @@ use crate::numpy_rng::Mt19937;
 
 use super::dit::StereoDit;
 use super::lookup::Lookup;
-use super::ops::{avg_pool, warp_uncertainty};
+use super::config::Photometric;
+use super::ops::{avg_pool, photometric_features};
 use super::taps::Taps;
 
 /// Standard-normal noise of the two samplers, each (B, 1, Hp, Wp) at padded full resolution.
@@ -48,11 +49,13 @@ pub struct SamplerInputs<'a> {
     pub left: &'a Tensor,
     pub right: &'a Tensor,
     pub sigma_max: f64,
+    /// What the StereoDiT reads as U (config dit.photometric).
+    pub photometric: Photometric,
 }
 
 /// x = prior + sigma_max * eps; for k < N, t = k/N: C = lookup(avgpool_s(x)/s) nearest-up,
-/// U = warp uncertainty at x, x += v(x, t, C, U) / N. Taps `<prefix>x0`, `<prefix>step<k>.*`,
-/// `<prefix>out`.
+/// U = photometric features at x (ops::photometric_features), x += v(x, t, C, U) / N. Taps
+/// `<prefix>x0`, `<prefix>step<k>.*`, `<prefix>out`.
 pub fn sample(
     dit: &StereoDit,
     prior: &Tensor,
@@ -72,7 +75,7 @@ pub fn sample(
         let t = k as f64 / steps as f64;
         let pooled = (avg_pool(&x, s)? / s as f64)?;
         let cost = inp.lookup.sample(&pooled)?;
-        let unc = warp_uncertainty(inp.left, inp.right, &x)?;
+        let unc = photometric_features(inp.photometric, inp.left, inp.right, &x)?;
         let step = format!("{prefix}step{k}.");
         let v = dit.forward(&x, t, &cost, &unc, taps, &step)?;
         x = (x + (&v / steps as f64)?)?;

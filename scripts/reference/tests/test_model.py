@@ -64,7 +64,8 @@ def expected_shapes(cfg, H, W, iters, steps):
         for k in range(steps):
             e[p + "step%d.z" % k] = (1, L, d["hidden"])
             e[p + "step%d.cost" % k] = (1, cp) + hw
-            for n in ("unc", "v", "x"):
+            e[p + "step%d.unc" % k] = (1, ops.photometric_channels(cfg), Hp, Wp)
+            for n in ("v", "x"):
                 e[p + "step%d.%s" % (k, n)] = (1, 1, Hp, Wp)
     return e
 

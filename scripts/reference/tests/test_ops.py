@@ -75,3 +75,42 @@ def test_warp():
     w = ops.warp_right_to_left(img, d)
     assert torch.allclose(w[0, 0, 0, 3], torch.tensor(1.5))
     assert w[0, 0, 0, 0] == 0  # x - d = -1.5: both taps outside
+
+
+def _smooth_pair(shift, gain=1.0, bias=0.0):
+    """A smooth random texture (1, 3, 40, 64) in 0..255 and the right view right(x) =
+    left(x + shift) (true disparity `shift`), with a gain and bias on the right view."""
+    g = torch.Generator().manual_seed(3)
+    base = F.avg_pool2d(torch.rand(1, 3, 40, 80, generator=g), 5, 1, 2)
+    base = (base - base.min()) / (base.max() - base.min()) * 200 + 20
+    xs = torch.arange(64, dtype=torch.float32)
+    left = base[..., 8:72]
+    right = ops.sample1d(base.permute(0, 2, 1, 3).reshape(40, 3, 80),
+                         (xs + 8 + shift).expand(40, 64)).view(1, 40, 3, 64).permute(0, 2, 1, 3)
+    return left, right * gain + bias
+
+
+def test_lk_step_points_at_the_true_disparity():
+    """Starting 0.3 px off either way, the LK step moves the disparity back towards the truth
+    (to within 0.15 px of it) in the interior, with or without a gain and bias between the views (what the local
+    normalisation is for); the confidence is in (0, 1)."""
+    for gain, bias in ((1.0, 0.0), (0.7, 25.0)):
+        left, right = _smooth_pair(3.0, gain, bias)
+        for off in (0.3, -0.3):
+            d = torch.full((1, 1, 40, 64), 3.0 + off)
+            f = ops.lk_features(left, right, d)
+            assert f.shape == (1, 3, 40, 64)
+            step = float(f[0, 1, 8:-8, 12:-12].median())
+            # a first-order step: towards the truth, within half of the offset of it
+            assert abs(off + step) < 0.5 * abs(off), (gain, off, step)
+            conf = f[0, 2]
+            assert float(conf.min()) >= 0.0 and float(conf.max()) < 1.0
+    # U, its first channel, is warp_uncertainty itself
+    assert torch.equal(f[:, :1], ops.warp_uncertainty(left, right, d))
+
+
+def test_box_mean_counts_only_pixels_inside():
+    x = torch.arange(12, dtype=torch.float32).view(1, 1, 3, 4)
+    m = ops.box_mean(x, 3)
+    assert m[0, 0, 0, 0] == (0 + 1 + 4 + 5) / 4
+    assert m[0, 0, 1, 1] == sum(range(0, 3)) / 9 + sum(range(4, 7)) / 9 + sum(range(8, 11)) / 9
