@@ -1394,47 +1394,153 @@ pub fn box_mean(x: &Tensor, k: usize) -> Result<Tensor> {
     if k % 2 == 0 || !matches!(x.dtype(), DType::F32 | DType::F64) {
         candle_core::bail!("box_mean: window {k} on {:?} (odd windows of f32 or f64 only)", x.dtype());
     }
-    let r = k / 2;
     let plane = h * w;
     let src = x.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+    let mut out = vec![0.0f64; b * c * plane];
+    out.par_chunks_mut(plane.max(1)).zip(src.par_chunks(plane.max(1))).for_each(|(dst, img)| box_mean_plane(img, h, w, k / 2, dst));
+    Tensor::from_vec(out, (b, c, h, w), &Device::Cpu)?.to_dtype(x.dtype())?.to_device(x.device())
+}
+
+/// One (h, w) plane of box_mean with window radius r: window sums along x, then a running
+/// column sum along y, divided by the in-bounds count.
+fn box_mean_plane(img: &[f64], h: usize, w: usize, r: usize, dst: &mut [f64]) {
+    if h == 0 || w == 0 {
+        return;
+    }
     // The in-bounds length of the window centred on i along an axis of n.
     let count = |i: usize, n: usize| (i + r).min(n - 1) + 1 - i.saturating_sub(r);
-    let mut out = vec![0.0f64; b * c * plane];
-    out.par_chunks_mut(plane.max(1)).enumerate().for_each(|(q, dst)| {
-        let img = &src[q * plane..(q + 1) * plane];
-        // Window sums along x, then a running column sum along y.
-        let mut rows = vec![0.0f64; plane];
-        for y in 0..h {
-            let (line, sums) = (&img[y * w..(y + 1) * w], &mut rows[y * w..(y + 1) * w]);
-            let mut acc: f64 = line[..r.min(w)].iter().sum();
-            for x in 0..w {
-                if x + r < w {
-                    acc += line[x + r];
-                }
-                if x > r {
-                    acc -= line[x - r - 1];
-                }
-                sums[x] = acc;
+    let mut rows = vec![0.0f64; h * w];
+    for y in 0..h {
+        let (line, sums) = (&img[y * w..(y + 1) * w], &mut rows[y * w..(y + 1) * w]);
+        let mut acc: f64 = line[..r.min(w)].iter().sum();
+        for x in 0..w {
+            if x + r < w {
+                acc += line[x + r];
             }
+            if x > r {
+                acc -= line[x - r - 1];
+            }
+            sums[x] = acc;
         }
-        let mut col = vec![0.0f64; w];
-        for y in 0..r.min(h) {
-            col.iter_mut().zip(&rows[y * w..(y + 1) * w]).for_each(|(c, &v)| *c += v);
+    }
+    let mut col = vec![0.0f64; w];
+    for y in 0..r.min(h) {
+        col.iter_mut().zip(&rows[y * w..(y + 1) * w]).for_each(|(c, &v)| *c += v);
+    }
+    for y in 0..h {
+        if y + r < h {
+            col.iter_mut().zip(&rows[(y + r) * w..(y + r + 1) * w]).for_each(|(c, &v)| *c += v);
         }
-        for y in 0..h {
-            if y + r < h {
-                col.iter_mut().zip(&rows[(y + r) * w..(y + r + 1) * w]).for_each(|(c, &v)| *c += v);
-            }
-            if y > r {
-                col.iter_mut().zip(&rows[(y - r - 1) * w..(y - r) * w]).for_each(|(c, &v)| *c -= v);
-            }
-            let cy = count(y, h);
-            for (x, (d, &s)) in dst[y * w..(y + 1) * w].iter_mut().zip(&col).enumerate() {
-                *d = s / (cy * count(x, w)) as f64;
-            }
+        if y > r {
+            col.iter_mut().zip(&rows[(y - r - 1) * w..(y - r) * w]).for_each(|(c, &v)| *c -= v);
+        }
+        let cy = count(y, h);
+        for (x, (d, &s)) in dst[y * w..(y + 1) * w].iter_mut().zip(&col).enumerate() {
+            *d = s / (cy * count(x, w)) as f64;
+        }
+    }
+}
+
+/// ops::local_normalize(I / 255) in f64 on the host, (B, C, H, W) f64: the images ops::lk_step
+/// reads, made once per sampler run. None off the CPU or in another dtype.
+pub fn lk_normalize(img: &Tensor, window: usize, floor: f64) -> Result<Option<Tensor>> {
+    let (b, c, h, w) = img.dims4()?;
+    if !cpu_f32(img) || b * c * h * w == 0 || window % 2 == 0 {
+        return Ok(None);
+    }
+    let plane = h * w;
+    let src: Vec<f64> = img.flatten_all()?.to_vec1::<f32>()?.iter().map(|&v| v as f64 / 255.0).collect();
+    let mut out = vec![0.0f64; src.len()];
+    out.par_chunks_mut(plane).zip(src.par_chunks(plane)).for_each(|(dst, src)| {
+        let mut mean = vec![0.0f64; plane];
+        let mut sq = vec![0.0f64; plane];
+        box_mean_plane(src, h, w, window / 2, &mut mean);
+        box_mean_plane(&src.iter().map(|v| v * v).collect::<Vec<_>>(), h, w, window / 2, &mut sq);
+        for (((d, &v), &m), &q) in dst.iter_mut().zip(src).zip(&mean).zip(&sq) {
+            *d = (v - m) / ((q - m * m).max(0.0) + floor * floor).sqrt();
         }
     });
-    Tensor::from_vec(out, (b, c, h, w), &Device::Cpu)?.to_dtype(x.dtype())?.to_device(x.device())
+    Ok(Some(Tensor::from_vec(out, (b, c, h, w), &Device::Cpu)?))
+}
+
+/// The LK step and confidence of ops::lk_features, (B, 2, H, W) f32, in one host pass in f64
+/// from the normalised images `nl`, `nr` (B, C, H, W) f64 (lk_normalize): the composition
+/// made some forty image-sized f64 tensors per call (0.26 s of a 1 s Motorcycle run on one
+/// thread). disp (B, 1, H, W) f32. None off the CPU or in other dtypes.
+pub fn lk_step(nl: &Tensor, nr: &Tensor, disp: &Tensor, window: usize, eps: f64, clamp: f64) -> Result<Option<Tensor>> {
+    let (b, c, h, w) = nl.dims4()?;
+    let f64_cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F64;
+    if !(f64_cpu(nl) && f64_cpu(nr) && cpu_f32(disp)) || nr.dims() != nl.dims() || disp.dims() != [b, 1, h, w] || b * c * h * w == 0 || window % 2 == 0 {
+        return Ok(None);
+    }
+    Ok(Some(nl.contiguous()?.apply_op3_no_bwd(&nr.contiguous()?, &disp.contiguous()?, &LkStep { window, eps, clamp })?))
+}
+
+struct LkStep {
+    window: usize,
+    eps: f64,
+    clamp: f64,
+}
+
+impl CustomOp3 for LkStep {
+    fn name(&self) -> &'static str {
+        "stereoflow-lk-step"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn f64_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f64]> {
+            match (s, l.contiguous_offsets()) {
+                (CpuStorage::F64(v), Some((a, b))) => Ok(&v[a..b]),
+                _ => candle_core::bail!("stereoflow-lk-step: contiguous f64 images only"),
+            }
+        }
+        let (nl, nr) = (f64_slice(s1, l1)?, f64_slice(s2, l2)?);
+        let [d] = f32_inputs("stereoflow-lk-step", [(s3, l3)])?;
+        let (b, c, h, w) = l1.shape().dims4()?;
+        let plane = h * w;
+        let (r, eps, clamp) = (self.window / 2, self.eps, self.clamp);
+        // Per pixel: sum_c r g and sum_c g^2 (planes 0 and 1 of each image).
+        let mut terms = vec![0.0f64; b * 2 * plane];
+        terms.par_chunks_mut(2 * plane).enumerate().for_each(|(bi, t)| {
+            let (rg, gg) = t.split_at_mut(plane);
+            rg.par_chunks_mut(w).zip(gg.par_chunks_mut(w)).enumerate().for_each(|(y, (rg, gg))| {
+                let last = (w - 1) as f64;
+                // sample1d along the row at pos: taps floor(pos), floor(pos) + 1, zero outside.
+                let sample = |row: &[f64], pos: f64| {
+                    let f = pos.floor();
+                    let a = pos - f;
+                    let tap = |i: f64| if i >= 0.0 && i <= last { row[i as usize] } else { 0.0 };
+                    (1.0 - a) * tap(f) + a * tap(f + 1.0)
+                };
+                for x in 0..w {
+                    let dx = d[bi * plane + y * w + x] as f64;
+                    let (mut srg, mut sgg) = (0.0f64, 0.0f64);
+                    for ch in 0..c {
+                        let at = ((bi * c + ch) * h + y) * w;
+                        let row = &nr[at..at + w];
+                        let res = nl[at + x] - sample(row, x as f64 - dx);
+                        let g = sample(row, x as f64 - (dx - 0.5)) - sample(row, x as f64 - (dx + 0.5));
+                        srg += res * g;
+                        sgg += g * g;
+                    }
+                    rg[x] = srg;
+                    gg[x] = sgg;
+                }
+            });
+        });
+        let mut sums = vec![0.0f64; b * 2 * plane];
+        sums.par_chunks_mut(plane).zip(terms.par_chunks(plane)).for_each(|(dst, src)| box_mean_plane(src, h, w, r, dst));
+        let mut out = vec![0.0f32; b * 2 * plane];
+        out.par_chunks_mut(2 * plane).zip(sums.par_chunks(2 * plane)).for_each(|(o, s)| {
+            let (a, bb) = s.split_at(plane);
+            let (step, conf) = o.split_at_mut(plane);
+            for i in 0..plane {
+                step[i] = (-a[i] / (bb[i] + eps)).clamp(-clamp, clamp) as f32;
+                conf[i] = (bb[i] / (bb[i] + 1.0)) as f32;
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, 2, h, w))))
+    }
 }
 
 #[cfg(test)]
@@ -1487,6 +1593,30 @@ pub(crate) mod tests {
             }
         }
         assert!(box_mean(&Tensor::zeros((1, 1, 4, 4), DType::F32, &dev).unwrap(), 4).is_err());
+    }
+
+    /// The host LK normalisation and step against their candle composition (both f64): odd
+    /// sizes, one-pixel images, disparities past both ends, flat (replicate-padded) regions.
+    #[test]
+    fn lk_step_matches_the_composition() {
+        let dev = Device::Cpu;
+        for (seed, &(b, c, h, w)) in [(1, 3, 12, 17), (2, 3, 9, 8), (1, 1, 1, 1), (1, 3, 3, 40), (1, 2, 20, 5)].iter().enumerate() {
+            let img = |s: u64| {
+                let v: Vec<f32> = values(b * c * h * w, s).iter().map(|v| ((v + 1.0) * 127.5).round()).collect();
+                // a flat band (what replicate padding makes) in the top rows
+                let v: Vec<f32> = v.iter().enumerate().map(|(i, &x)| if (i / w) % h < h / 4 { 100.0 } else { x }).collect();
+                Tensor::from_vec(v, (b, c, h, w), &dev).unwrap()
+            };
+            let (l, r) = (img(seed as u64 + 11), img(seed as u64 + 21));
+            let d: Vec<f32> = values(b * h * w, seed as u64 + 31).iter().map(|v| v * (w as f32 + 2.0)).collect();
+            let disp = Tensor::from_vec(d, (b, 1, h, w), &dev).unwrap();
+            let (nl, nr) = (lk_normalize(&l, 7, 0.02).unwrap().unwrap(), lk_normalize(&r, 7, 0.02).unwrap().unwrap());
+            let got = lk_step(&nl, &nr, &disp, 7, 0.01, 2.0).unwrap().unwrap();
+            let images = crate::model::ops::LkImages::composed(&l, &r).unwrap();
+            assert!(max_diff(&nl.to_dtype(DType::F32).unwrap(), &images.left.to_dtype(DType::F32).unwrap()) <= 1e-6);
+            let want = crate::model::ops::lk_step_composed(&images, &disp).unwrap();
+            assert!(max_diff(&got, &want) <= 1e-6, "{} (case {:?})", max_diff(&got, &want), (b, c, h, w));
+        }
     }
 
     #[test]

@@ -139,32 +139,64 @@ pub fn local_normalize(img: &Tensor, k: usize, floor: f64) -> Result<Tensor> {
     (img - m)? / (var + floor * floor)?.sqrt()?
 }
 
+/// The locally normalised views lk_features reads (f64, (B, C, H, W)): n = local_normalize(I /
+/// 255). They do not depend on the disparity, so a sampler run makes them once.
+pub struct LkImages {
+    pub left: Tensor,
+    pub right: Tensor,
+}
+
+impl LkImages {
+    pub fn new(img_l: &Tensor, img_r: &Tensor) -> Result<Self> {
+        let host = |t: &Tensor| super::kernels::lk_normalize(t, LK_WINDOW, LK_FLOOR);
+        match (host(img_l)?, host(img_r)?) {
+            (Some(left), Some(right)) => Ok(Self { left, right }),
+            _ => Self::composed(img_l, img_r),
+        }
+    }
+
+    /// From candle's ops (other devices and dtypes; the host kernel's reference).
+    pub fn composed(img_l: &Tensor, img_r: &Tensor) -> Result<Self> {
+        let n = |t: &Tensor| local_normalize(&(t.to_dtype(DType::F64)? / 255.0)?, LK_WINDOW, LK_FLOOR);
+        Ok(Self { left: n(img_l)?, right: n(img_r)? })
+    }
+}
+
 /// (B, 3, H, W): U, then one Lucas-Kanade step along x on locally normalised images and its
-/// confidence (reference ops.lk_features): with n = local_normalize(I / 255),
+/// confidence (reference ops.lk_features): with n = local_normalize(I / 255) (`images`),
 /// r = n_l - warp(n_r, d), g = warp(n_r, d - 1/2) - warp(n_r, d + 1/2),
 /// a = box_mean(sum_c r g), b = box_mean(sum_c g g): step = clamp(-a / (b + eps)), conf =
 /// b / (b + 1). Step and confidence in f64, rounded once, as the reference computes them (in
 /// f32 flat regions leave the step uncertain by ~1e-4 px).
-pub fn lk_features(img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
-    let f64 = |t: &Tensor| t.to_dtype(DType::F64);
-    let nl = local_normalize(&(f64(img_l)? / 255.0)?, LK_WINDOW, LK_FLOOR)?;
-    let nr = local_normalize(&(f64(img_r)? / 255.0)?, LK_WINDOW, LK_FLOOR)?;
-    let d = f64(disp)?;
-    let r = (nl - warp_right_to_left(&nr, &d)?)?;
-    let g = (warp_right_to_left(&nr, &(&d - 0.5)?)? - warp_right_to_left(&nr, &(&d + 0.5)?)?)?;
+pub fn lk_features(img_l: &Tensor, img_r: &Tensor, images: &LkImages, disp: &Tensor) -> Result<Tensor> {
+    let lk = match super::kernels::lk_step(&images.left, &images.right, disp, LK_WINDOW, LK_EPS, LK_CLAMP)? {
+        Some(lk) => lk,
+        None => lk_step_composed(images, disp)?,
+    };
+    Tensor::cat(&[warp_uncertainty(img_l, img_r, disp)?, lk], 1)
+}
+
+/// lk_features' step and confidence from candle's ops (other devices and dtypes; the host
+/// kernel's reference).
+pub(super) fn lk_step_composed(images: &LkImages, disp: &Tensor) -> Result<Tensor> {
+    let (nl, nr) = (&images.left, &images.right);
+    let d = disp.to_dtype(DType::F64)?;
+    let r = (nl - warp_right_to_left(nr, &d)?)?;
+    let g = (warp_right_to_left(nr, &(&d - 0.5)?)? - warp_right_to_left(nr, &(&d + 0.5)?)?)?;
     let a = super::kernels::box_mean(&(&r * &g)?.sum_keepdim(1)?, LK_WINDOW)?;
     let b = super::kernels::box_mean(&g.sqr()?.sum_keepdim(1)?, LK_WINDOW)?;
     let step = (a.neg()? / (&b + LK_EPS)?)?.clamp(-LK_CLAMP, LK_CLAMP)?;
     let conf = (&b / (&b + 1.0)?)?;
-    let lk = Tensor::cat(&[step, conf], 1)?.to_dtype(disp.dtype())?;
-    Tensor::cat(&[warp_uncertainty(img_l, img_r, disp)?, lk], 1)
+    Tensor::cat(&[step, conf], 1)?.to_dtype(disp.dtype())
 }
 
-/// The StereoDiT's photometric input U for its config (reference ops.photometric_features).
-pub fn photometric_features(kind: Photometric, img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
-    match kind {
-        Photometric::Abs => warp_uncertainty(img_l, img_r, disp),
-        Photometric::Lk => lk_features(img_l, img_r, disp),
+/// The StereoDiT's photometric input U for its config (reference ops.photometric_features);
+/// `lk` holds the normalised views for Photometric::Lk.
+pub fn photometric_features(kind: Photometric, img_l: &Tensor, img_r: &Tensor, lk: Option<&LkImages>, disp: &Tensor) -> Result<Tensor> {
+    match (kind, lk) {
+        (Photometric::Abs, _) => warp_uncertainty(img_l, img_r, disp),
+        (Photometric::Lk, Some(images)) => lk_features(img_l, img_r, images, disp),
+        (Photometric::Lk, None) => lk_features(img_l, img_r, &LkImages::new(img_l, img_r)?, disp),
     }
 }
 
