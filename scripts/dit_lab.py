@@ -1,20 +1,26 @@
 #!/usr/bin/env python3
-"""A quick bench for StereoDiT_1/4 training recipes on a frozen matcher.
+"""Trains one StereoDiT (--stage 1: StereoDiT_1/8, 2: StereoDiT_1/4) on a frozen matcher.
 
 Phase 2 of a run (`train.py --full-train dit`) spends most of each step in the frozen
-matcher's forward pass. This script runs that pass once per batch, keeps what StereoDiT_1/4
-reads (images, stage-2 prior, correlation pyramid, targets), and then trains only
-StereoDiT_1/4 on the cached batches with a given recipe, so that recipes can be compared in
-minutes instead of hours. Every --eval-every steps it prints and appends to --out the EPE and
-bad-2 of the prior, of x0 = prior + sigma_max * eps (what v = 0 returns) and of the sampler's
-output, for the live weights and their EMA, on held-out synthetic pairs and on Motorcycle
-(validation only: never trained on). Noise is fixed per evaluation pair.
+matcher's forward pass. This script runs that pass once per batch, keeps what the stage's
+StereoDiT reads (images, the stage's prior, its lookup, targets), and then trains only that
+StereoDiT on the cached batches, ten times faster per step: a bench for recipes, and the
+way the shipped StereoDiTs are trained (README, "Training stereoflow-cpu"). Every
+--eval-every steps it prints and appends to --out the EPE and bad-2 of the prior, of
+x0 = prior + sigma_max * eps (what v = 0 returns) and of the sampler's output, for the live
+weights and their EMA, on held-out synthetic pairs and on Motorcycle (validation only: never
+trained on). Noise is fixed per evaluation pair. --save writes the input checkpoint with this
+StereoDiT's EMA weights (and the config's photometric input) in place: the next stage's
+input, and what scripts/export_weights.py exports.
 
-  .venv-ref/bin/python scripts/dit_lab.py training/stereoflow-cpu/ckpt.pt --cache runs/lab/cache.pt \
-      --steps 400 --lr 3e-4 --out runs/lab/base.csv
+  .venv-ref/bin/python scripts/dit_lab.py training/stereoflow-cpu/ckpt.pt --stage 1 \
+      --cache runs/lab/cache1.pt --photometric lk --steps 600 --save runs/lab/dit1.pt
+  .venv-ref/bin/python scripts/dit_lab.py runs/lab/dit1.pt --stage 2 \
+      --cache runs/lab/cache2-dit1.pt --steps 600 --save runs/lab/dits.pt
 
 The cache (--cache) is built on first use with the run's data settings (320x256, batch 4,
-max disparity 96, profile v2, seed --train-seed, which is not a training seed of the run).
+max disparity 96, profile v2, seed --train-seed, which is not a training seed of the run);
+a stage-2 cache holds stage 1's sampler output, so it belongs to one StereoDiT_1/8.
 """
 import argparse
 import copy
@@ -36,19 +42,20 @@ from scripts.train import (EMA, DisparityInputBoost, _to_t, folder_samples,  # n
 
 
 @torch.no_grad()
-def stage2_inputs(model, left, right, gt, valid, noise_seed):
-    """What StereoDiT_1/4 reads for one batch, from the frozen matcher (stage 1's sampler
-    included, with noise from noise_seed)."""
+def stage_inputs(model, stage, left, right, gt, valid, noise_seed):
+    """What the StereoDiT of `stage` reads for one batch, from the frozen matcher (for stage 2,
+    stage 1's sampler included, with noise from noise_seed)."""
     cfg = model.cfg
     iters = cfg["iters"]
     f = model.features(left, right)
     gt_p, valid_p = _padded_targets(model, f, gt, valid)
-    prior1, look1, _ = _stage1_matching(model, f, gt_p, valid_p, iters[0])
-    eps = torch.randn(prior1.shape, generator=torch.Generator().manual_seed(noise_seed))
-    x1 = model.run_sampler(model.dit1, prior1, look1, cfg["stage1"]["scale"], f["lp"], f["rp"],
-                           eps, cfg["sampler"]["steps"], None, "")
-    prior2, look2, _ = _stage2_matching(model, f, x1, gt_p, valid_p, iters[1])
-    return dict(lp=f["lp"], rp=f["rp"], gt=gt_p, valid=valid_p, prior=prior2, look=look2,
+    prior, look, _ = _stage1_matching(model, f, gt_p, valid_p, iters[0])
+    if stage == 2:
+        eps = torch.randn(prior.shape, generator=torch.Generator().manual_seed(noise_seed))
+        x1 = model.run_sampler(model.dit1, prior, look, cfg["stage1"]["scale"], f["lp"],
+                               f["rp"], eps, cfg["sampler"]["steps"], None, "")
+        prior, look, _ = _stage2_matching(model, f, x1, gt_p, valid_p, iters[1])
+    return dict(lp=f["lp"], rp=f["rp"], gt=gt_p, valid=valid_p, prior=prior, look=look,
                 pads=f["pads"])
 
 
@@ -60,36 +67,36 @@ def build_cache(model, a):
     t0 = time.time()
     for i in range(a.train_batches):
         left, right, gt, valid, _ = data.batch_at(i)
-        train.append(stage2_inputs(model, left, right, gt, valid, 10_000 + i))
+        train.append(stage_inputs(model, a.stage, left, right, gt, valid, 10_000 + i))
         if (i + 1) % 10 == 0:
             print("cached %d/%d training batches (%.0f s)" % (i + 1, a.train_batches,
                                                              time.time() - t0), flush=True)
     evals = {}
     seed, count = (int(v) for v in a.heldout.split(":"))
-    evals["heldout"] = [_eval_item(model, l, r, gt, i)
+    evals["heldout"] = [_eval_item(model, a.stage, l, r, gt, i)
                         for i, (_, l, r, gt, _) in enumerate(synth_samples(count, seed, W, H, 96.0,
                                                                            "v2"))]
     if a.motorcycle:
-        evals["motorcycle"] = [_eval_item(model, l, r, gt, 0)
+        evals["motorcycle"] = [_eval_item(model, a.stage, l, r, gt, 0)
                                for _, l, r, gt, _ in folder_samples(a.motorcycle)]
-    return dict(train=train, evals=evals)
+    return dict(stage=a.stage, train=train, evals=evals)
 
 
-def _eval_item(model, l, r, gt, i):
+def _eval_item(model, stage, l, r, gt, i):
     valid = np.isfinite(gt)
     g = torch.from_numpy(np.where(valid, gt, 0).astype(np.float32))[None, None]
     v = torch.from_numpy(valid.astype(np.float32))[None, None]
-    return stage2_inputs(model, _to_t(l), _to_t(r), g, v, 20_000 + i)
+    return stage_inputs(model, stage, _to_t(l), _to_t(r), g, v, 20_000 + i)
 
 
 @torch.no_grad()
-def evaluate(model, items, dit):
+def evaluate(model, scale, items, dit):
     """Pixel-pooled EPE and bad-2 over valid pixels of prior, x0 and the sampler's output."""
     sm = model.cfg["sampler"]
     sums = {k: np.zeros(3) for k in ("prior", "x0", "out")}
     for j, it in enumerate(items):
         eps = torch.randn(it["prior"].shape, generator=torch.Generator().manual_seed(30_000 + j))
-        out = model.run_sampler(dit, it["prior"], it["look"], model.cfg["stage2"]["scale"],
+        out = model.run_sampler(dit, it["prior"], it["look"], scale,
                                 it["lp"], it["rp"], eps, sm["steps"], None, "")
         m = it["valid"] > 0.5
         for k, d in (("prior", it["prior"]), ("x0", it["prior"] + sm["sigma_max"] * eps),
@@ -99,15 +106,48 @@ def evaluate(model, items, dit):
     return {k: (s[0] / s[2], 100 * s[1] / s[2]) for k, s in sums.items()}
 
 
+def widen_photometric(model, photometric):
+    """Switch the config to `photometric` and give both StereoDiTs the matching U columns in
+    dec_embed (shared ones keep their weights, added ones start at zero) and dec_skip (zero):
+    outputs are unchanged until training moves them."""
+    cfg = model.cfg
+    old = ops.photometric_channels(cfg)
+    cfg["dit"]["photometric"] = photometric
+    new = ops.photometric_channels(cfg)
+    if new == old:
+        return
+    for dit in (model.dit1, model.dit2):
+        lin = dit.dec_embed
+        k2 = dit.K * dit.K
+        u0 = lin.in_features - k2 - old  # first U column
+        w = torch.zeros(lin.out_features, u0 + new + k2)
+        keep = min(old, new)
+        w[:, :u0 + keep] = lin.weight.data[:, :u0 + keep]
+        w[:, u0 + new:] = lin.weight.data[:, u0 + old:]
+        dit.dec_embed = torch.nn.Linear(w.shape[1], lin.out_features)
+        dit.dec_embed.weight.data.copy_(w)
+        dit.dec_embed.bias.data.copy_(lin.bias.data)
+        dit.Cu = new
+        dit.dec_skip = None
+        if new > 1:
+            dit.dec_skip = torch.nn.Linear(new, 1, bias=False)
+            torch.nn.init.zeros_(dit.dec_skip.weight)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("ckpt", help="a run checkpoint (its EMA weights): the frozen matcher")
+    ap.add_argument("ckpt", help="a run checkpoint (its EMA weights: the frozen matcher and the "
+                                 "other StereoDiT), or an earlier --save")
+    ap.add_argument("--stage", type=int, choices=[1, 2], default=2,
+                    help="train StereoDiT_1/8 (1) or StereoDiT_1/4 (2)")
     ap.add_argument("--cache", required=True, help="cached inputs (built if missing)")
     ap.add_argument("--train-batches", type=int, default=120)
     ap.add_argument("--train-seed", type=int, default=7)
     ap.add_argument("--heldout", default="2000001:12", help="SEED:COUNT, 320x256, profile v2")
     ap.add_argument("--motorcycle", default="tests/data/motorcycle")
     ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--use-batches", type=int, default=None,
+                    help="train on the first N cached batches only (N = 1: can it fit one batch?)")
     ap.add_argument("--lr", type=float, default=3e-4, help="one-cycle peak learning rate")
     ap.add_argument("--pct-start", type=float, default=0.05)
     ap.add_argument("--div-factor", type=float, default=25.0)
@@ -119,45 +159,57 @@ def main():
     ap.add_argument("--sigma-max", type=float, default=None, help="override the sampler's")
     ap.add_argument("--s-d", type=float, default=None,
                     help="override the StereoDiT's disparity scale s_d (input / s_d, output * s_d)")
+    ap.add_argument("--photometric", choices=["abs", "lk"], default=None,
+                    help="override dit.photometric (the StereoDiT's U input; the new columns of "
+                         "dec_embed start at zero)")
     ap.add_argument("--tfm-t", choices=["grid", "rollout"], default="rollout")
     ap.add_argument("--tfm-norm", choices=["l1", "l2"], default="l1")
-    ap.add_argument("--init-dit", help="a checkpoint whose StereoDiT_1/4 (EMA) to start from")
+    ap.add_argument("--init-dit", help="a checkpoint whose StereoDiT of --stage (EMA) to start from")
     ap.add_argument("--eval-every", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", help="CSV of the evaluations")
+    ap.add_argument("--save", help="write the checkpoint with this StereoDiT's EMA weights here")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     model = load_for_eval(a.ckpt)
+    name = "dit%d" % a.stage
+    if a.init_dit:
+        ck = torch.load(a.init_dit, map_location="cpu", weights_only=False)
+        sd = {k[len(name) + 1:]: v.float() for k, v in ck["ema"]["state"].items()
+              if k.startswith(name + ".")}
+        getattr(model, name).load_state_dict(sd)
+    # config overrides first: the cache (stage 2: stage 1's sampler) is built with them
+    if a.sigma_max is not None:
+        model.cfg["sampler"]["sigma_max"] = a.sigma_max
+    if a.photometric is not None:
+        widen_photometric(model, a.photometric)
+    dit = getattr(model, name)
+    if a.s_d is not None:
+        model.cfg["s_d"] = model.dit1.s_d = model.dit2.s_d = a.s_d
+    scale = model.cfg["stage%d" % a.stage]["scale"]
     if os.path.exists(a.cache):
         cache = torch.load(a.cache, weights_only=False)
+        if cache.get("stage", 2) != a.stage:
+            raise SystemExit("%s: a stage-%d cache, not stage %d" % (a.cache, cache.get("stage", 2),
+                                                                       a.stage))
     else:
         cache = build_cache(model, a)
         os.makedirs(os.path.dirname(os.path.abspath(a.cache)), exist_ok=True)
         torch.save(cache, a.cache + ".tmp")
         os.replace(a.cache + ".tmp", a.cache)
-    if a.sigma_max is not None:
-        model.cfg["sampler"]["sigma_max"] = a.sigma_max
-    if a.init_dit:
-        ck = torch.load(a.init_dit, map_location="cpu", weights_only=False)
-        sd = {k[len("dit2."):]: v.float() for k, v in ck["ema"]["state"].items()
-              if k.startswith("dit2.")}
-        model.dit2.load_state_dict(sd)
-    dit = model.dit2
-    if a.s_d is not None:
-        model.cfg["s_d"] = dit.s_d = a.s_d
     model.eval()
     dit.train()
     params = list(dit.parameters())
-    # train.py's optimizer and one-cycle schedule, over StereoDiT_1/4's parameters only
+    # train.py's optimizer and one-cycle schedule, over this StereoDiT's parameters only
     opt = torch.optim.AdamW(params, lr=a.lr / a.div_factor, weight_decay=a.wdecay, eps=1e-8)
     sched = make_scheduler(opt, a, a.steps)
     ema = EMA(dit, a.ema)
     ema_dit = copy.deepcopy(dit).eval()
     boost = DisparityInputBoost(model, a.input_gain)
     gen = torch.Generator().manual_seed(a.seed)
-    train = cache["train"]
+    train = cache["train"][:a.use_batches]
     grid = tfm_t_grid(a, model.cfg)
     writer = None
     if a.out:
@@ -173,7 +225,7 @@ def main():
             dit.eval()
             for name, items in cache["evals"].items():
                 for tag, net in (("live", dit), ("ema", ema_dit)):
-                    r = evaluate(model, items, net)
+                    r = evaluate(model, scale, items, net)
                     for k, (epe, b2) in r.items():
                         if tag == "ema" and k != "out":
                             continue
@@ -193,7 +245,7 @@ def main():
             break
         it = train[step % len(train)]
         loss, _ = _dit_loss(model, dit, it["prior"], it["gt"], it["valid"], it["look"],
-                            model.cfg["stage2"]["scale"], it["lp"], it["rp"], gen, None,
+                            scale, it["lp"], it["rp"], gen, None,
                             a.tfm_norm, grid, a.tfm_t == "rollout")
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -204,6 +256,26 @@ def main():
         sched.step()
         ema.update(dit)
         losses.append(float(loss.detach()))
+        if (step + 1) % 25 == 0:
+            print("step %d loss(last 25) %.4f" % (step + 1, np.mean(losses[-25:])), flush=True)
+    if a.save:
+        save_checkpoint(a, model, dit, ema)
+
+
+def save_checkpoint(a, model, dit, ema):
+    """The input checkpoint's config and EMA weights with this StereoDiT's EMA in place, in the
+    layout load_for_eval and export_weights.py read."""
+    src = torch.load(a.ckpt, map_location="cpu", weights_only=False)
+    dit.load_state_dict(ema.state)
+    st = dict(src.get("state", {}))
+    st["phase"] = "%s + dit-lab stage %d (%d steps)" % (st.get("phase", ""), a.stage, a.steps)
+    labs = list(src.get("lab", [])) + [{k: v for k, v in vars(a).items()}]
+    out = {"format": "dit-lab", "config": model.cfg, "ema": {"state": model.state_dict()},
+           "state": st, "lab": labs}
+    os.makedirs(os.path.dirname(os.path.abspath(a.save)), exist_ok=True)
+    torch.save(out, a.save + ".tmp")
+    os.replace(a.save + ".tmp", a.save)
+    print("wrote %s" % a.save, flush=True)
 
 
 if __name__ == "__main__":

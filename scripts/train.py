@@ -448,6 +448,17 @@ def train(a):
     budget = a.budget_minutes * 60.0
     phase_budget = {"matching": budget * a.stage1_fraction}  # "full": whatever is left
 
+    resume_path = a.resume_from or (ckpt_path if a.resume else None)
+    loaded = None
+    if resume_path and os.path.exists(resume_path):
+        loaded = torch.load(resume_path, map_location="cpu", weights_only=False)
+        if loaded.get("config", cfg) != cfg:
+            # A run keeps the config it started with: weights-spec's copy may have moved on
+            # (stereoflow-cpu's StereoDiTs now read dit.photometric "lk"; they are trained by
+            # scripts/dit_lab.py on the run's matcher).
+            print("resuming with %s's own config (weights-spec/configs/%s.json differs)"
+                  % (resume_path, a.config), flush=True)
+            cfg = loaded["config"]
     torch.manual_seed(a.seed)
     model = training_init_(StereoFlow(cfg))
     ema = EMA(model, a.ema)
@@ -456,10 +467,8 @@ def train(a):
               total_steps=None, warm_times=[], wall=0.0)
     opt = make_optimizer(model, st["phase"], a)
     sched = None
-    resume_path = a.resume_from or (ckpt_path if a.resume else None)
-    if resume_path and os.path.exists(resume_path):
-        ck = expand_small_ckpt(torch.load(resume_path, map_location="cpu", weights_only=False),
-                               model)
+    if loaded is not None:
+        ck = expand_small_ckpt(loaded, model)
         model.load_state_dict(ck["model"])
         ema.load_state_dict(ck["ema"])
         st = ck["state"]
