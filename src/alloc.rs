@@ -32,12 +32,13 @@ fn snug(mapping_len: usize, needed_len: usize) -> bool {
 }
 
 const KEPT_SLOTS: usize = 64;
-/// Kept bytes at most LIVE / KEPT_SHARE within KEPT_FLOOR..KEPT_CEIL: a few percent on the
-/// peak of a large pair (measured: the built-in model at 2964x1988 1.56 -> 1.61 GB), at most
-/// the floor on a small one. The memory guard counts the floor in its fixed cost: with this
-/// allocator the built-in model's peak at 320x240 is about 51 MB in the test profile (about
-/// 39 MB with glibc's), with a 64 MB floor and with this one alike.
-const KEPT_SHARE: usize = 8;
+/// Kept bytes at most LIVE / KEPT_SHARE within KEPT_FLOOR..KEPT_CEIL. Half of the live bytes
+/// (it was an eighth): stereoflow-cpu on Motorcycle, 2 threads, alternating, sys time
+/// 0.63-0.82 -> 0.42-0.58 s and wall 2.19-2.48 -> 2.09-2.35 s for a peak of 174 -> 207 MB;
+/// at 2964x1988 2.32 -> 2.40 GB (session 15). The memory guard counts the floor in its fixed
+/// cost: with this allocator tiny's peak at 320x240 was about 51 MB in the test profile
+/// (about 39 MB with glibc's), with a 64 MB floor and a 16 MB one alike.
+const KEPT_SHARE: usize = 2;
 pub const KEPT_FLOOR: usize = 16 << 20;
 const KEPT_CEIL: usize = 256 << 20;
 
