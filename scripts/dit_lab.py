@@ -170,6 +170,9 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", help="CSV of the evaluations")
     ap.add_argument("--save", help="write the checkpoint with this StereoDiT's EMA weights here")
+    ap.add_argument("--lk-oracle", action="store_true",
+                    help="print the EPE / bad-2 of prior + ops.lk_features' step on the "
+                         "evaluation pairs (no StereoDiT, no training) and stop")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -202,6 +205,18 @@ def main():
     model.eval()
     dit.train()
     params = list(dit.parameters())
+    if a.lk_oracle:
+        for name, items in cache["evals"].items():
+            sums = {k: np.zeros(3) for k in ("prior", "prior+lk_step")}
+            for it in items:
+                m = it["valid"] > 0.5
+                step = ops.lk_features(it["lp"], it["rp"], it["prior"])[:, 1:2]
+                for k, d in (("prior", it["prior"]), ("prior+lk_step", it["prior"] + step)):
+                    e = (d - it["gt"]).abs()[m]
+                    sums[k] += np.array([float(e.sum()), float((e > 2).sum()), e.numel()])
+            print(name, " ".join("%s %.4f px / %.2f %%" % (k, v[0] / v[2], 100 * v[1] / v[2])
+                                 for k, v in sums.items()))
+        return
     # train.py's optimizer and one-cycle schedule, over this StereoDiT's parameters only
     opt = torch.optim.AdamW(params, lr=a.lr / a.div_factor, weight_decay=a.wdecay, eps=1e-8)
     sched = make_scheduler(opt, a, a.steps)

@@ -97,7 +97,7 @@ the sampler noise exactly as the PyTorch reference does for the same seed.";
 #[derive(Args, Debug, Clone)]
 pub struct EngineArgs {
     /// Converted StereoFlow weights (.safetensors from `stereoflow convert`); default: the
-    /// built-in stereoflow-tiny model trained on synthetic scenes.
+    /// built-in stereoflow-cpu model trained on synthetic scenes.
     #[arg(long, value_name = "FILE")]
     pub weights: Option<PathBuf>,
     /// GRU iterations of stage 1 and stage 2, e.g. 8,8 (default: the config's).
@@ -338,7 +338,7 @@ fn run_infer(args: &InferArgs, quiet: bool) -> Result<()> {
 }
 
 const INFO_EXAMPLES: &str = "Examples:
-  stereoflow info weights/stereoflow-tiny.safetensors
+  stereoflow info weights/stereoflow-cpu.safetensors
   stereoflow info out/kitti/training/image_2/000000_10.pfm
   stereoflow info data/kitti2015              # detects the dataset layout
   stereoflow info data/MiddEval3 --dataset middlebury --split Q";
@@ -364,7 +364,8 @@ pub struct ConvertArgs {
     /// file (written atomically). A later checkpoint fills only what earlier ones lack.
     #[arg(value_name = "CHECKPOINT... OUT", num_args = 2.., required = true)]
     pub files: Vec<PathBuf>,
-    /// Config name: stereoflow-l, stereoflow-b, stereoflow-s, stereoflow-tiny, stereoflow-tiny-vit.
+    /// Config name: stereoflow-l, stereoflow-b, stereoflow-s, stereoflow-cpu, stereoflow-tiny,
+    /// stereoflow-tiny-vit, stereoflow-tiny-lk.
     #[arg(long, value_name = "NAME")]
     pub config: String,
     /// Rename table (TOML with `drop`, `[exact]`, `[prefix]`), applied after stripping

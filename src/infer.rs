@@ -117,11 +117,11 @@ pub enum NoiseSource {
     File(PathBuf),
 }
 
-/// The shipped default model: `stereoflow-tiny` trained on synthetic scenes by
-/// scripts/train.py (f16), embedded so `stereoflow infer left.png right.png` works from
-/// any folder without a weights file.
-pub const BUILT_IN_WEIGHTS: &[u8] = include_bytes!("../weights/stereoflow-tiny.safetensors");
-const BUILT_IN_NAME: &str = "built-in model (weights/stereoflow-tiny.safetensors)";
+/// The shipped default model: `stereoflow-cpu` trained on synthetic scenes by
+/// scripts/train_cpu.sh and scripts/train_dits.sh (f16), embedded so `stereoflow infer
+/// left.png right.png` works from any folder without a weights file.
+pub const BUILT_IN_WEIGHTS: &[u8] = include_bytes!("../weights/stereoflow-cpu.safetensors");
+const BUILT_IN_NAME: &str = "built-in model (weights/stereoflow-cpu.safetensors)";
 
 /// Which weights a run uses.
 #[derive(Clone, Debug, PartialEq)]

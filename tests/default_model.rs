@@ -1,6 +1,7 @@
-//! The built-in default model (weights/stereoflow-tiny.safetensors, trained on synthetic
-//! scenes by scripts/train.py) on the real Middlebury Motorcycle pair, all pixels with
-//! ground truth: fails if bad-2.0 rises above the figure shipped in README.md plus 1 point.
+//! The built-in default model (weights/stereoflow-cpu.safetensors, trained on synthetic
+//! scenes by scripts/train_cpu.sh and scripts/train_dits.sh) on the real Middlebury
+//! Motorcycle pair, all pixels with ground truth: fails if bad-2.0 rises above the figure
+//! shipped in README.md plus 1 point.
 
 mod common;
 use common::*;
@@ -9,8 +10,8 @@ use std::process::Command;
 
 /// bad-2.0 (%) and EPE (px) of the shipped model on Motorcycle (README, "Default model"),
 /// measured with `scripts/eval_model.sh` (seed 0, the config's 8,8 iterations and 2 steps).
-const SHIPPED_BAD2: f64 = 28.98;
-const SHIPPED_EPE: f64 = 2.936;
+const SHIPPED_BAD2: f64 = 15.77;
+const SHIPPED_EPE: f64 = 1.819;
 
 #[test]
 fn default_model_on_motorcycle() {
