@@ -20,11 +20,15 @@ input, and what scripts/export_weights.py exports.
 
 The cache (--cache) is built on first use with the run's data settings (320x256, batch 4,
 max disparity 96, profile v2, seed --train-seed, which is not a training seed of the run);
-a stage-2 cache holds stage 1's sampler output, so it belongs to one StereoDiT_1/8.
+a stage-2 cache holds stage 1's sampler output, so it belongs to one StereoDiT_1/8. A cache
+keeps a fingerprint of what it was built from and is refused for other weights, config or
+data arguments.
 """
 import argparse
 import copy
 import csv
+import hashlib
+import json
 import os
 import sys
 import time
@@ -57,6 +61,19 @@ def stage_inputs(model, stage, left, right, gt, valid, noise_seed):
         prior, look, _ = _stage2_matching(model, f, x1, gt_p, valid_p, iters[1])
     return dict(lp=f["lp"], rp=f["rp"], gt=gt_p, valid=valid_p, prior=prior, look=look,
                 pads=f["pads"])
+
+
+def cache_key(model, a):
+    """What a cache holds depends on: the stage, the data arguments, the config and the
+    weights of the pass it caches (the matcher; for stage 2 StereoDiT_1/8 as well)."""
+    h = hashlib.sha1(json.dumps([a.stage, a.train_batches, a.train_seed, a.heldout, a.motorcycle,
+                                 model.cfg], sort_keys=True).encode())
+    for k, v in sorted(model.state_dict().items()):
+        if k.startswith("dit2.") or (a.stage == 1 and k.startswith("dit1.")):
+            continue
+        h.update(k.encode())
+        h.update(v.detach().float().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def build_cache(model, a):
@@ -109,7 +126,8 @@ def evaluate(model, scale, items, dit):
 def widen_photometric(model, photometric):
     """Switch the config to `photometric` and give both StereoDiTs the matching U columns in
     dec_embed (shared ones keep their weights, added ones start at zero) and dec_skip (zero):
-    outputs are unchanged until training moves them."""
+    widening abs -> lk leaves the outputs unchanged until training moves them (narrowing
+    drops the step and confidence columns and the skip)."""
     cfg = model.cfg
     old = ops.photometric_channels(cfg)
     cfg["dit"]["photometric"] = photometric
@@ -174,6 +192,10 @@ def main():
                     help="print the EPE / bad-2 of prior + ops.lk_features' step on the "
                          "evaluation pairs (no StereoDiT, no training) and stop")
     a = ap.parse_args()
+    if a.use_batches is not None and a.use_batches < 1:
+        raise SystemExit("--use-batches: at least 1")
+    if a.save and a.ckpt.endswith(".safetensors"):
+        raise SystemExit("--save needs a training checkpoint (.pt) as input, not %s" % a.ckpt)
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     model = load_for_eval(a.ckpt)
@@ -192,13 +214,15 @@ def main():
     if a.s_d is not None:
         model.cfg["s_d"] = model.dit1.s_d = model.dit2.s_d = a.s_d
     scale = model.cfg["stage%d" % a.stage]["scale"]
+    key = cache_key(model, a)
     if os.path.exists(a.cache):
         cache = torch.load(a.cache, weights_only=False)
-        if cache.get("stage", 2) != a.stage:
-            raise SystemExit("%s: a stage-%d cache, not stage %d" % (a.cache, cache.get("stage", 2),
-                                                                       a.stage))
+        if cache.get("key") != key:
+            raise SystemExit("%s was built from other weights, config or data arguments than "
+                             "these (stage %d); delete it to rebuild" % (a.cache, a.stage))
     else:
         cache = build_cache(model, a)
+        cache["key"] = key
         os.makedirs(os.path.dirname(os.path.abspath(a.cache)), exist_ok=True)
         torch.save(cache, a.cache + ".tmp")
         os.replace(a.cache + ".tmp", a.cache)

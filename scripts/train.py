@@ -438,16 +438,7 @@ def train(a):
     log = Logger(os.path.join(a.out, "log.jsonl"))
     W, H = parse_size(a.crop)
     cfg = load_config(a.config)
-    if a.sigma_max is not None:  # an experiment: the exported metadata carries the change
-        cfg["sampler"]["sigma_max"] = a.sigma_max
-    iters = parse_iters(a.train_iters) or cfg["iters"]
-    max_disp = a.max_disp if a.max_disp is not None else 64.0 * W / 256.0
-    data = SynthStream(seed=a.seed, width=W, height=H, batch=a.batch, max_disp=max_disp,
-                       profile=a.data_profile)
     ckpt_path = os.path.join(a.out, "ckpt.pt")
-    budget = a.budget_minutes * 60.0
-    phase_budget = {"matching": budget * a.stage1_fraction}  # "full": whatever is left
-
     resume_path = a.resume_from or (ckpt_path if a.resume else None)
     loaded = None
     if resume_path and os.path.exists(resume_path):
@@ -459,6 +450,15 @@ def train(a):
             print("resuming with %s's own config (weights-spec/configs/%s.json differs)"
                   % (resume_path, a.config), flush=True)
             cfg = loaded["config"]
+    if a.sigma_max is not None:  # an experiment: the exported metadata carries the change
+        cfg["sampler"]["sigma_max"] = a.sigma_max
+    iters = parse_iters(a.train_iters) or cfg["iters"]
+    max_disp = a.max_disp if a.max_disp is not None else 64.0 * W / 256.0
+    data = SynthStream(seed=a.seed, width=W, height=H, batch=a.batch, max_disp=max_disp,
+                       profile=a.data_profile)
+    budget = a.budget_minutes * 60.0
+    phase_budget = {"matching": budget * a.stage1_fraction}  # "full": whatever is left
+
     torch.manual_seed(a.seed)
     model = training_init_(StereoFlow(cfg))
     ema = EMA(model, a.ema)

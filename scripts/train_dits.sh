@@ -4,7 +4,8 @@
 # StereoDiT_1/4 on stage-2 inputs made with it, then the f16 export.
 #   scripts/train_dits.sh [CKPT] [OUT]   defaults: training/stereoflow-cpu/ckpt.pt runs/dits
 # Environment: CORE (the one core it may use, default 0). About 25 + 40 minutes of one core;
-# the caches (OUT/cache1.pt, OUT/cache2.pt, 1-3 GB) are built on first use and reused.
+# the caches (OUT/cache1.pt, OUT/cache2.pt, 1-3 GB) are built on first use and reused for
+# the same checkpoint (dit_lab.py refuses a cache built from other weights: delete it).
 set -e
 cd "$(dirname "$0")/.."
 CK=${1:-training/stereoflow-cpu/ckpt.pt}

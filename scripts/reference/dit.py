@@ -159,8 +159,9 @@ class StereoDiT(nn.Module):
                                          for _ in range(d["dec_depth"][stage])])
         self.dec_norm = RMSNorm(hx, d["rms_eps"])
         self.dec_head = nn.Linear(hx, 1)
-        # With the "lk" photometric input, a linear path from U straight to the velocity: the
-        # LK step is a velocity already, which the normalised pixel decoder learns slowly.
+        # With the "lk" photometric input, a linear path from all of U (warp error, LK step,
+        # confidence) straight to the velocity: the LK step is a velocity already, which the
+        # normalised pixel decoder learns slowly.
         self.Cu = photometric_channels(cfg)
         self.dec_skip = None
         if self.Cu > 1:

@@ -83,7 +83,9 @@ class StereoFlow(nn.Module):
     def run_sampler(self, dit, prior, lookup, scale, img_l, img_r, eps, steps, tap, prefix):
         """Transition Flow Matching Euler sampler.
         x = prior + sigma_max * eps; for k in 0..N-1: t = k/N,
-        C = nearest_up(lookup(avgpool_s(x)/s), s), U = |I_l - warp(I_r, x)|, x += v(x,t,C,U)/N."""
+        C = nearest_up(lookup(avgpool_s(x)/s), s), U = ops.photometric_features at x (the
+        paper's |I_l - warp(I_r, x)|, or with "lk" also the LK step and confidence),
+        x += v(x,t,C,U)/N."""
         sm = self.cfg["sampler"]
         x = prior + sm["sigma_max"] * eps
         if tap:

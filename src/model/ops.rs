@@ -165,9 +165,9 @@ impl LkImages {
 /// (B, 3, H, W): U, then one Lucas-Kanade step along x on locally normalised images and its
 /// confidence (reference ops.lk_features): with n = local_normalize(I / 255) (`images`),
 /// r = n_l - warp(n_r, d), g = warp(n_r, d - 1/2) - warp(n_r, d + 1/2),
-/// a = box_mean(sum_c r g), b = box_mean(sum_c g g): step = clamp(-a / (b + eps)), conf =
-/// b / (b + 1). Step and confidence in f64, rounded once, as the reference computes them (in
-/// f32 flat regions leave the step uncertain by ~1e-4 px).
+/// a = box_mean(sum_c r g), b = box_mean(sum_c g g): step = clamp(-a / (b + 0.01), -2, 2),
+/// conf = b / (b + 1). Step and confidence in f64, rounded once, as the reference computes
+/// them (in f32 flat regions leave the step uncertain by ~1e-4 px).
 pub fn lk_features(img_l: &Tensor, img_r: &Tensor, images: &LkImages, disp: &Tensor) -> Result<Tensor> {
     let lk = match super::kernels::lk_step(&images.left, &images.right, disp, LK_WINDOW, LK_EPS, LK_CLAMP)? {
         Some(lk) => lk,
