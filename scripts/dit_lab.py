@@ -115,12 +115,16 @@ def evaluate(model, scale, items, dit):
         eps = torch.randn(it["prior"].shape, generator=torch.Generator().manual_seed(30_000 + j))
         out = model.run_sampler(dit, it["prior"], it["look"], scale,
                                 it["lp"], it["rp"], eps, sm["steps"], None, "")
-        m = it["valid"] > 0.5
         for k, d in (("prior", it["prior"]), ("x0", it["prior"] + sm["sigma_max"] * eps),
                      ("out", out)):
-            e = (d - it["gt"]).abs()[m]
-            sums[k] += np.array([float(e.sum()), float((e > 2).sum()), e.numel()])
+            sums[k] += error_sums(d, it)
     return {k: (s[0] / s[2], 100 * s[1] / s[2]) for k, s in sums.items()}
+
+
+def error_sums(disp, item):
+    """(sum of |error|, count of errors > 2 px, count) over the item's valid pixels."""
+    e = (disp - item["gt"]).abs()[item["valid"] > 0.5]
+    return np.array([float(e.sum()), float((e > 2).sum()), e.numel()])
 
 
 def widen_photometric(model, photometric):
@@ -233,11 +237,9 @@ def main():
         for name, items in cache["evals"].items():
             sums = {k: np.zeros(3) for k in ("prior", "prior+lk_step")}
             for it in items:
-                m = it["valid"] > 0.5
                 step = ops.lk_features(it["lp"], it["rp"], it["prior"])[:, 1:2]
                 for k, d in (("prior", it["prior"]), ("prior+lk_step", it["prior"] + step)):
-                    e = (d - it["gt"]).abs()[m]
-                    sums[k] += np.array([float(e.sum()), float((e > 2).sum()), e.numel()])
+                    sums[k] += error_sums(d, it)
             print(name, " ".join("%s %.4f px / %.2f %%" % (k, v[0] / v[2], 100 * v[1] / v[2])
                                  for k, v in sums.items()))
         return

@@ -283,7 +283,7 @@ impl StereoDit {
 
     /// Velocity (B, 1, H, W) at disparity x (B, 1, H, W) (full padded resolution), time t, cost
     /// features at the stage resolution (B, Cc, H/s, W/s; each feeds its s x s pixels) and
-    /// photometric features (B, Cu, H, W; ops::photometric_features). Taps `<prefix>z`.
+    /// photometric features (B, Cu, H, W; ops::PhotometricInput). Taps `<prefix>z`.
     pub fn forward(
         &self,
         x: &Tensor,

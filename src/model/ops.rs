@@ -190,13 +190,28 @@ pub(super) fn lk_step_composed(images: &LkImages, disp: &Tensor) -> Result<Tenso
     Tensor::cat(&[step, conf], 1)?.to_dtype(disp.dtype())
 }
 
-/// The StereoDiT's photometric input U for its config (reference ops.photometric_features);
-/// `lk` holds the normalised views for Photometric::Lk.
-pub fn photometric_features(kind: Photometric, img_l: &Tensor, img_r: &Tensor, lk: Option<&LkImages>, disp: &Tensor) -> Result<Tensor> {
-    match (kind, lk) {
-        (Photometric::Abs, _) => warp_uncertainty(img_l, img_r, disp),
-        (Photometric::Lk, Some(images)) => lk_features(img_l, img_r, images, disp),
-        (Photometric::Lk, None) => lk_features(img_l, img_r, &LkImages::new(img_l, img_r)?, disp),
+/// What a sampler run needs to make the StereoDiT's photometric input U at any disparity
+/// (reference ops.photometric_features): nothing for the paper's U, the normalised views for
+/// "lk" (they do not depend on the disparity, so they are made once per run).
+pub enum PhotometricInput {
+    Abs,
+    Lk(LkImages),
+}
+
+impl PhotometricInput {
+    pub fn new(kind: Photometric, img_l: &Tensor, img_r: &Tensor) -> Result<Self> {
+        Ok(match kind {
+            Photometric::Abs => Self::Abs,
+            Photometric::Lk => Self::Lk(LkImages::new(img_l, img_r)?),
+        })
+    }
+
+    /// U (B, Cu, H, W) at the disparity `disp`.
+    pub fn at(&self, img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Abs => warp_uncertainty(img_l, img_r, disp),
+            Self::Lk(images) => lk_features(img_l, img_r, images, disp),
+        }
     }
 }
 

@@ -9,7 +9,7 @@ use crate::numpy_rng::Mt19937;
 use super::dit::StereoDit;
 use super::lookup::Lookup;
 use super::config::Photometric;
-use super::ops::{avg_pool, photometric_features, LkImages};
+use super::ops::{avg_pool, PhotometricInput};
 use super::taps::Taps;
 
 /// Standard-normal noise of the two samplers, each (B, 1, Hp, Wp) at padded full resolution.
@@ -54,7 +54,7 @@ pub struct SamplerInputs<'a> {
 }
 
 /// x = prior + sigma_max * eps; for k < N, t = k/N: C = lookup(avgpool_s(x)/s) nearest-up,
-/// U = photometric features at x (ops::photometric_features), x += v(x, t, C, U) / N. Taps
+/// U = photometric features at x (ops::PhotometricInput), x += v(x, t, C, U) / N. Taps
 /// `<prefix>x0`, `<prefix>step<k>.*`, `<prefix>out`.
 pub fn sample(
     dit: &StereoDit,
@@ -70,16 +70,13 @@ pub fn sample(
         candle_core::bail!("{prefix}: noise {:?} does not match the padded disparity {:?}", eps.dims(), prior.dims());
     }
     let mut x = (prior + (eps * inp.sigma_max)?)?;
-    let lk = match inp.photometric {
-        Photometric::Lk => Some(LkImages::new(inp.left, inp.right)?),
-        Photometric::Abs => None,
-    };
+    let photometric = PhotometricInput::new(inp.photometric, inp.left, inp.right)?;
     taps.put(&format!("{prefix}x0"), &x);
     for k in 0..steps {
         let t = k as f64 / steps as f64;
         let pooled = (avg_pool(&x, s)? / s as f64)?;
         let cost = inp.lookup.sample(&pooled)?;
-        let unc = photometric_features(inp.photometric, inp.left, inp.right, lk.as_ref(), &x)?;
+        let unc = photometric.at(inp.left, inp.right, &x)?;
         let step = format!("{prefix}step{k}.");
         let v = dit.forward(&x, t, &cost, &unc, taps, &step)?;
         x = (x + (&v / steps as f64)?)?;
