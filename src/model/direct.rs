@@ -512,6 +512,8 @@ mod tests {
             (1, 3, 2, 3, 2, 3, 3, 1),
             (1, 2, 3, 4, 20, 1, 16, 0),
             (1, 2, 9, 3, 5, 3, 16, 8),
+            // The most inputs the engine sends here (72 channels x 9 taps).
+            (1, 72, 8, 5, 11, 3, 3, 1),
         ];
         let mut seed = 3000;
         for &(n, cin, cout, h, w, kh, kw, pad) in &cases {

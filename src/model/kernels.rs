@@ -145,7 +145,7 @@ fn conv_path(cout: usize, cin: usize, (kh, kw): (usize, usize), stride: usize) -
         ConvPath::Direct
     } else if cin < GATHER_BELOW_CIN {
         ConvPath::Gathered
-    } else if (kh, kw, stride) == (3, 3, 1) && cin.min(cout) >= super::winograd::MIN_CHANNELS && WINOGRAD.load(Ordering::Relaxed) {
+    } else if (kh, kw, stride) == (3, 3, 1) && super::winograd::worth_it(cin, cout) && WINOGRAD.load(Ordering::Relaxed) {
         ConvPath::Winograd
     } else {
         ConvPath::TapGemm
@@ -633,8 +633,9 @@ const GATHER_BELOW_CIN: usize = 16;
 const DIRECT_BELOW_COUT: usize = 32;
 /// Largest input channels x taps the direct path takes: past it the GEMMs' reuse wins
 /// (stereoflow-s's heads, 256 channels into 1-2, ran 1.5x slower direct), and its
-/// cache-sized bands would be a row or two, their planes refilled for each.
-const DIRECT_MAX_INPUTS: usize = 512;
+/// cache-sized bands would be a row or two, their planes refilled for each. At 72 x 9 (the
+/// stereoflow-cpu cost volume's 72 -> 8 over 24 slices) direct was 1.1-1.2x faster.
+const DIRECT_MAX_INPUTS: usize = 648;
 /// Columns the direct path's strips cover (column blocks come in multiples of it).
 const DIRECT_COLUMNS: usize = 16;
 /// Phase-plane floats a band of the direct path aims at (about L2's size).
@@ -1937,13 +1938,13 @@ pub(crate) mod tests {
     /// per-tap GEMMs it replaces: odd and even sizes (half tiles at the right and bottom),
     /// paddings 0-2, one pixel, batches, up to the GRUs' 384 inputs, several blocks of tiles
     /// (256 channels on 40x50: 8 blocks whatever the thread count) and output-channel splits
-    /// (cout 65, 70, 130), fresh and in place (bands of 2 rows, and 3 asked for: rounded to
+    /// (cout 65, 70, 130), fewer outputs than a GEMM tile (24, 31), fresh and in place (bands of 2 rows, and 3 asked for: rounded to
     /// whole tiles; batch of two), with and without ReLU; within 1e-5 of the output's scale.
     #[test]
     fn winograd_matches_the_tap_gemms_over_random_shapes() {
         let mut seed = 2500;
         // (n, cin, cout, h, w, padding)
-        let cases = [(1, 32, 32, 7, 9, 1), (2, 40, 70, 11, 6, 1), (1, 33, 65, 5, 5, 0), (1, 64, 32, 13, 17, 2), (1, 32, 40, 1, 1, 1), (1, 48, 130, 2, 3, 1), (1, 32, 32, 40, 50, 1), (1, 384, 64, 6, 10, 1), (3, 32, 256, 3, 4, 1), (1, 256, 256, 40, 50, 1), (2, 64, 64, 15, 21, 1)];
+        let cases = [(1, 32, 32, 7, 9, 1), (2, 40, 70, 11, 6, 1), (1, 33, 65, 5, 5, 0), (1, 64, 32, 13, 17, 2), (1, 32, 40, 1, 1, 1), (1, 48, 130, 2, 3, 1), (1, 32, 32, 40, 50, 1), (1, 384, 64, 6, 10, 1), (3, 32, 256, 3, 4, 1), (1, 256, 256, 40, 50, 1), (2, 64, 64, 15, 21, 1), (1, 48, 31, 9, 13, 1), (1, 96, 24, 6, 7, 1)];
         for &(n, cin, cout, h, w, p) in &cases {
             seed += 1;
             let x = values(n * cin * h * w, seed);

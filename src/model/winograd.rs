@@ -31,10 +31,16 @@ const LANES: usize = 16;
 fn task_floats() -> usize {
     (super::fastmath::l2_cache_bytes() / std::mem::size_of::<f32>()).clamp(64 << 10, 512 << 10)
 }
-/// Fewest input and output channels worth the transforms (below, the per-tap GEMMs): on a
-/// 64x128 map, 2 threads, Winograd took 1.15x the per-tap time at 32 -> 32, 0.7-1.2x at
-/// 48 -> 48 (three runs), and was faster from 64 channels on.
-pub(super) const MIN_CHANNELS: usize = 48;
+/// Whether a 3x3 stride-1 convolution of `cin` -> `cout` channels is worth the transforms
+/// (else the per-tap GEMMs or the direct loops): the GEMMs' work grows with cin x cout, the
+/// transforms' with cin + cout, so the test is on their ratio, the channels' harmonic mean
+/// 2 cin cout / (cin + cout), at least 36. Measured (scratch timings, one Zen 3 core, 1 and
+/// 2 threads, medians of 11): faster at 48 -> 31 (128x192: 12.7 vs 19.2 ms), 32 -> 48,
+/// 96 -> 32 (15.2 vs 22.0 ms), 112 -> 32 (3.6 vs 6.5 ms); a tie at 24 -> 24 and 32 -> 32
+/// (left to the GEMMs), slower at 16 -> 16. The earlier rule (both at least 48) left the GRUs' 96/112 -> 32 out.
+pub(super) fn worth_it(cin: usize, cout: usize) -> bool {
+    2 * cin * cout >= 36 * (cin + cout)
+}
 
 /// A layer's 3x3 weights transformed, U = G g G^T per (output, input) channel pair, point
 /// major: point p's Cout x Cin matrix, row-major, at p * Cout * Cin.
