@@ -2,10 +2,10 @@
 //! accumulated in registers instead of GEMMs whose 64-row tiles would be mostly padding.
 //!
 //! Stride 1 ([`conv`]): each output row is computed straight from the unpadded input,
-//! 8 output channels x one vector of columns in registers, every tap a load of the input
-//! row at the tap's shift (at the image's edges and the row's end masked in AVX-512, read
-//! through a zero-padded segment in AVX2, so the padding is never materialised) and one
-//! FMA per output channel; the accumulators start at the
+//! 8 output channels x one vector of columns in registers (AVX2: up to 6 channels x two
+//! vectors), every tap a load of the input row at the tap's shift (at the image's edges
+//! and the row's end masked in AVX-512, read through a zero-padded copy in AVX2, so the
+//! padding is never materialised) and one FMA per output channel; the accumulators start at the
 //! bias and are written once, ReLU applied, to the output row. Through padded planes the
 //! full-resolution 8-24-channel convolutions spent about three quarters of their time
 //! copying (the padded input, the crop of the wide rows, the in-place bands).
@@ -244,52 +244,112 @@ unsafe fn rows_avx512(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f
     }
 }
 
-/// [`output_row`] with 8 columns per strip in AVX2 registers (8 accumulators: two FMA
-/// pipes of 4-cycle latency); edge strips read their rows through a zero-padded segment on
-/// the stack (AVX2's masked loads may fault on masked-off lanes: fastmath::load_first8).
+/// Output channels [`rows_avx2`] keeps in registers at once, over two vectors of columns:
+/// 12 accumulators hide the FMAs' 4-cycle latency on two pipes with room to spare, and each
+/// tap's 2 loads and 6 broadcasts feed 12 FMAs (8 channels x one vector: 9 loads for 8
+/// FMAs, every pipe waiting on its accumulator).
+const AVX2_GROUP: usize = 6;
+
+/// [`output_row`] with 16 columns per strip (two AVX2 vectors) and groups of up to
+/// AVX2_GROUP output channels; edge strips read their rows from a zero-padded copy (AVX2's
+/// masked loads may fault on masked-off lanes: fastmath::load_first8). One Zen 3 core
+/// against 8 channels x one vector (scratch timings, medians of 11): 8 -> 16 at 512x768
+/// 19.5 -> 16.8 ms, 3 -> 8 7x7 13.1 -> 10.9, 24 -> 24 at 256x384 15.9 -> 13.1, 72 -> 8 over
+/// 24 slices 30.8 -> 25.6, 32 -> 1 1.9 -> 0.8; 16 -> 16 at 512x768 30-34 against 33-35 ms,
+/// but 54 in a third of the processes (likely cache sets: its 16 planes lie 1.5 MB apart).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rows_avx2(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32], relu: bool, y: usize, dst: Rows) {
-    use std::arch::x86_64::*;
-    const L: usize = 8;
-    let (taps, k) = (g.kh * g.kw, g.cin * g.kh * g.kw);
+    const W: usize = 16;
     let tap_rows = g.tap_rows(y);
-    for x0 in (0..g.wout).step_by(L) {
-        let width = L.min(g.wout - x0);
-        let interior = g.interior(x0, L);
-        // Edge strips: each input row's columns x0 - pad .. under the strip's taps copied
-        // into a zeroed segment (zero where they fall outside the image), read from there.
-        let mut segment = [0f32; L + MAX_KERNEL_WIDTH - 1];
-        let (seg_lo, seg_hi) = g.valid_lanes(x0, 0, L + g.kw - 1);
-        for blk in 0..g.cout.div_ceil(CHANNELS) {
-            let b = block_bias(bias, blk);
-            let mut acc: [__m256; CHANNELS] = std::array::from_fn(|c| _mm256_set1_ps(b[c]));
-            for c in 0..g.cin {
-                for ky in tap_rows.clone() {
-                    let row = x.wrapping_add((c * g.h + y + ky - g.pad) * g.w + x0).wrapping_sub(g.pad);
-                    let src = if interior {
-                        row
-                    } else {
-                        for (i, s) in (seg_lo..).zip(&mut segment[seg_lo..seg_hi]) {
-                            // Column x0 + i - pad of the row, inside the image (valid_lanes).
-                            *s = *row.wrapping_add(i);
-                        }
-                        segment.as_ptr()
-                    };
-                    let wrow = packed.add((blk * k + c * taps + ky * g.kw) * CHANNELS);
-                    for kx in 0..g.kw {
-                        let v = _mm256_loadu_ps(src.add(kx));
-                        let wv = wrow.add(kx * CHANNELS);
-                        for (cc, a) in acc.iter_mut().enumerate() {
-                            *a = _mm256_fmadd_ps(_mm256_broadcast_ss(&*wv.add(cc)), v, *a);
-                        }
-                    }
+    // Edge strips: the cin x kh input rows under them copied, zero outside the image, into
+    // one padded block before any group reads it (written just before each read, a copy
+    // stalled every load on store forwarding).
+    let seg = W + g.kw - 1;
+    let mut padded = vec![0f32; g.cin * tap_rows.len() * seg];
+    // Groups as equal as AVX2_GROUP allows (8 channels: 4 + 4, not 6 + 2 with 4 accumulators).
+    let groups = g.cout.div_ceil(AVX2_GROUP);
+    for x0 in (0..g.wout).step_by(W) {
+        let interior = g.interior(x0, W);
+        if !interior {
+            let (lo, hi) = g.valid_lanes(x0, 0, seg);
+            for (r, dst_row) in padded.chunks_exact_mut(seg).enumerate() {
+                let (c, ky) = (r / tap_rows.len(), tap_rows.start + r % tap_rows.len());
+                dst_row.fill(0.0);
+                if lo < hi {
+                    // SAFETY: columns x0 + lo - pad .. x0 + hi - pad of an image row (valid_lanes).
+                    let src = unsafe { std::slice::from_raw_parts(x.add((c * g.h + y + ky - g.pad) * g.w + x0 + lo - g.pad), hi - lo) };
+                    dst_row[lo..hi].copy_from_slice(src);
                 }
             }
-            for (cc, a) in acc.iter().enumerate().take(g.cout.saturating_sub(blk * CHANNELS)) {
-                let v = if relu { _mm256_max_ps(*a, _mm256_setzero_ps()) } else { *a };
-                let d = dst.row(blk * CHANNELS + cc, y, g.wout).add(x0);
-                store_first8(d, width, v);
+        }
+        let strip = Strip { x0, width: W.min(g.wout - x0), from: if interior { None } else { Some(&padded) } };
+        for i in 0..groups {
+            let (o0, o1) = (i * g.cout / groups, (i + 1) * g.cout / groups);
+            // SAFETY: the caller's contract; channels o0..o1 exist.
+            unsafe {
+                match o1 - o0 {
+                    6 => group_avx2::<6>(g, x, packed, bias, relu, y, dst, strip, o0),
+                    5 => group_avx2::<5>(g, x, packed, bias, relu, y, dst, strip, o0),
+                    4 => group_avx2::<4>(g, x, packed, bias, relu, y, dst, strip, o0),
+                    3 => group_avx2::<3>(g, x, packed, bias, relu, y, dst, strip, o0),
+                    2 => group_avx2::<2>(g, x, packed, bias, relu, y, dst, strip, o0),
+                    _ => group_avx2::<1>(g, x, packed, bias, relu, y, dst, strip, o0),
+                }
+            }
+        }
+    }
+}
+
+/// Columns x0 .. x0 + width of an output row (width up to 16), and where their input rows
+/// are read: the image (every tap inside it), or an edge strip's padded copy, one row of
+/// 16 + kw - 1 per input channel and kernel row in reach.
+#[derive(Clone, Copy)]
+struct Strip<'a> {
+    x0: usize,
+    width: usize,
+    from: Option<&'a [f32]>,
+}
+
+/// Output channels o0 .. o0 + G of one strip of row y ([`rows_avx2`]), each summed in
+/// the order of the other loops (bias, then channels, kernel rows, kernel columns), so
+/// every ISA's output is the same to the bit. Safety: as [`output_row`], o0 + G <= cout.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn group_avx2<const G: usize>(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32], relu: bool, y: usize, dst: Rows, strip: Strip, o0: usize) {
+    use std::arch::x86_64::*;
+    const W: usize = 16;
+    let (taps, k) = (g.kh * g.kw, g.cin * g.kh * g.kw);
+    let Strip { x0, width, from } = strip;
+    // Channel o's weight for input i sits at packed[((o / 8) * k + i) * 8 + o % 8] (pack).
+    let weights: [*const f32; G] = std::array::from_fn(|j| packed.add((o0 + j) / CHANNELS * k * CHANNELS + (o0 + j) % CHANNELS));
+    let mut acc: [[__m256; 2]; G] = std::array::from_fn(|j| [_mm256_set1_ps(bias[o0 + j]); 2]);
+    let tap_rows = g.tap_rows(y);
+    for c in 0..g.cin {
+        for (r, ky) in tap_rows.clone().enumerate() {
+            let src = match from {
+                None => x.add((c * g.h + y + ky - g.pad) * g.w + x0 - g.pad),
+                Some(padded) => padded.as_ptr().add((c * tap_rows.len() + r) * (W + g.kw - 1)),
+            };
+            let i0 = c * taps + ky * g.kw;
+            for kx in 0..g.kw {
+                let (v0, v1) = (_mm256_loadu_ps(src.add(kx)), _mm256_loadu_ps(src.add(kx + 8)));
+                for (a, w) in acc.iter_mut().zip(&weights) {
+                    let wv = _mm256_broadcast_ss(&*w.add((i0 + kx) * CHANNELS));
+                    a[0] = _mm256_fmadd_ps(wv, v0, a[0]);
+                    a[1] = _mm256_fmadd_ps(wv, v1, a[1]);
+                }
+            }
+        }
+    }
+    for (j, a) in acc.iter().enumerate() {
+        let d = dst.row(o0 + j, y, g.wout).add(x0);
+        for (half, &v) in a.iter().enumerate() {
+            let cols = width.saturating_sub(half * 8).min(8);
+            if cols > 0 {
+                let v = if relu { _mm256_max_ps(v, _mm256_setzero_ps()) } else { v };
+                store_first8(d.add(half * 8), cols, v);
             }
         }
     }
@@ -512,6 +572,8 @@ mod tests {
             (1, 3, 2, 3, 2, 3, 3, 1),
             (1, 2, 3, 4, 20, 1, 16, 0),
             (1, 2, 9, 3, 5, 3, 16, 8),
+            // AVX2's full groups of 6 channels (18 = 6 + 6 + 6), strips inside the image.
+            (1, 4, 18, 3, 70, 3, 3, 1),
             // The most inputs the engine sends here (72 channels x 9 taps).
             (1, 72, 8, 5, 11, 3, 3, 1),
         ];
