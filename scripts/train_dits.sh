@@ -3,7 +3,8 @@
 # scripts/dit_lab.py (README, "Training stereoflow-cpu"): StereoDiT_1/8 first, then
 # StereoDiT_1/4 on stage-2 inputs made with it, then the f16 export.
 #   scripts/train_dits.sh [CKPT] [OUT]   defaults: training/stereoflow-cpu/ckpt.pt runs/dits
-# Environment: CORE (the one core it may use, default 0). About 25 + 40 minutes of one core;
+# Environment: CORE (the cores it may use, a taskset list, default 0) and THREADS (PyTorch's
+# threads, default 1; e.g. CORE=0,1 THREADS=2 when nothing else runs). About 25 + 40 minutes of one core;
 # the caches (OUT/cache1.pt, OUT/cache2.pt, 1-3 GB) are built on first use and reused for
 # the same checkpoint (dit_lab.py refuses a cache built from other weights: delete it).
 set -e
@@ -12,8 +13,8 @@ CK=${1:-training/stereoflow-cpu/ckpt.pt}
 OUT=${2:-runs/dits}
 mkdir -p "$OUT"
 lab() {
-    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 nice -n 5 taskset -c "${CORE:-0}" \
-        .venv-ref/bin/python scripts/dit_lab.py "$@" --lr 1e-3 --steps 600 --eval-every 100
+    OMP_NUM_THREADS=${THREADS:-1} MKL_NUM_THREADS=${THREADS:-1} nice -n 5 taskset -c "${CORE:-0}" \
+        .venv-ref/bin/python scripts/dit_lab.py "$@" --threads "${THREADS:-1}" --lr 1e-3 --steps 600 --eval-every 100
 }
 lab "$CK" --stage 1 --photometric lk --sigma-max 0.05 --cache "$OUT/cache1.pt" \
     --out "$OUT/dit1.csv" --save "$OUT/dit1.pt"

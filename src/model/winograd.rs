@@ -37,7 +37,10 @@ fn task_floats() -> usize {
 /// 2 cin cout / (cin + cout), at least 36. Measured (scratch timings, one Zen 3 core, 1 and
 /// 2 threads, medians of 11): faster at 48 -> 31 (128x192: 12.7 vs 19.2 ms), 32 -> 48,
 /// 96 -> 32 (15.2 vs 22.0 ms), 112 -> 32 (3.6 vs 6.5 ms); a tie at 24 -> 24 and 32 -> 32
-/// (left to the GEMMs), slower at 16 -> 16. The earlier rule (both at least 48) left the GRUs' 96/112 -> 32 out.
+/// (left to the GEMMs), slower at 16 -> 16. The earlier rule (both at least 48) left the GRUs'
+/// 96/112 -> 32 out. kernels::conv_path tries the direct loops first (48 -> 31 stays there:
+/// after their 12-accumulator rewrite, 14.0 ms against Winograd's 12.5, and no change over a
+/// whole Motorcycle run when it moved).
 pub(super) fn worth_it(cin: usize, cout: usize) -> bool {
     2 * cin * cout >= 36 * (cin + cout)
 }
