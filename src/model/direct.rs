@@ -4,8 +4,8 @@
 //! Stride 1 ([`conv`]): each output row is computed straight from the unpadded input,
 //! 8 output channels x one vector of columns in registers (AVX2: up to 6 channels x two
 //! vectors), every tap a load of the input row at the tap's shift (at the image's edges
-//! and the row's end masked in AVX-512, read through a zero-padded copy in AVX2, so the
-//! padding is never materialised) and one FMA per output channel; the accumulators start at the
+//! and the row's end masked in AVX-512, read through a zero-padded copy of the edge strip's
+//! rows in AVX2, so the padding is never materialised as whole planes) and one FMA per output channel; the accumulators start at the
 //! bias and are written once, ReLU applied, to the output row. Through padded planes the
 //! full-resolution 8-24-channel convolutions spent about three quarters of their time
 //! copying (the padded input, the crop of the wide rows, the in-place bands).
@@ -266,12 +266,13 @@ unsafe fn rows_avx2(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32
     // one padded block before any group reads it (written just before each read, a copy
     // stalled every load on store forwarding).
     let seg = W + g.kw - 1;
-    let mut padded = vec![0f32; g.cin * tap_rows.len() * seg];
+    let mut padded = Vec::new();
     // Groups as equal as AVX2_GROUP allows (8 channels: 4 + 4, not 6 + 2 with 4 accumulators).
     let groups = g.cout.div_ceil(AVX2_GROUP);
     for x0 in (0..g.wout).step_by(W) {
         let interior = g.interior(x0, W);
         if !interior {
+            padded.resize(g.cin * tap_rows.len() * seg, 0.0);
             let (lo, hi) = g.valid_lanes(x0, 0, seg);
             for (r, dst_row) in padded.chunks_exact_mut(seg).enumerate() {
                 let (c, ky) = (r / tap_rows.len(), tap_rows.start + r % tap_rows.len());
@@ -312,8 +313,9 @@ struct Strip<'a> {
 }
 
 /// Output channels o0 .. o0 + G of one strip of row y ([`rows_avx2`]), each summed in
-/// the order of the other loops (bias, then channels, kernel rows, kernel columns), so
-/// every ISA's output is the same to the bit. Safety: as [`output_row`], o0 + G <= cout.
+/// the AVX-512 loop's order (bias, then channels, kernel rows, kernel columns, fused
+/// multiply-adds, zeros in the padding), so the two agree to the bit (the portable loop
+/// rounds each product and skips the padding). Safety: as [`output_row`], o0 + G <= cout.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -572,8 +574,11 @@ mod tests {
             (1, 3, 2, 3, 2, 3, 3, 1),
             (1, 2, 3, 4, 20, 1, 16, 0),
             (1, 2, 9, 3, 5, 3, 16, 8),
-            // AVX2's full groups of 6 channels (18 = 6 + 6 + 6), strips inside the image.
+            // AVX2's full groups of 6 channels (18 = 6 + 6 + 6), strips inside the image, also
+            // under wide kernels (interior strips at x0 = 0 and 16, then a 1-column one).
             (1, 4, 18, 3, 70, 3, 3, 1),
+            (1, 3, 7, 4, 48, 1, 16, 0),
+            (1, 3, 9, 9, 40, 7, 7, 3),
             // The most inputs the engine sends here (72 channels x 9 taps).
             (1, 72, 8, 5, 11, 3, 3, 1),
         ];

@@ -1699,8 +1699,8 @@ pub(crate) mod tests {
         // Several column blocks, on the gathered (few channels) and the per-tap path; small
         // maps with many output channels (split into 64-row parts and a remainder).
         // Below 32 output channels the direct path (odd channel counts leave a partial block
-        // of 8, odd widths a partial strip of 16); 32 and more keep the gathered GEMM (few
-        // input channels) and the per-tap GEMMs.
+        // of 8, odd widths a partial strip of 16); 32 and more the gathered GEMM (few input
+        // channels), the per-tap GEMMs, or Winograd (3x3 stride 1, harmonic mean >= 36).
         let blocks = [
             (1, 4, 8, 70, 90, 3, 3, 1, 1),
             (2, 32, 16, 60, 80, 3, 3, 1, 2),
@@ -1710,14 +1710,16 @@ pub(crate) mod tests {
             (1, 3, 40, 17, 23, 7, 7, 3, 2),
             (1, 8, 33, 13, 6, 3, 3, 1, 2),
             (1, 20, 32, 19, 21, 3, 3, 1, 2),
-            // Few outputs from many inputs x taps: past DIRECT_MAX_INPUTS, the GEMMs again.
-            (1, 64, 2, 9, 11, 3, 3, 1, 1),
+            // Few outputs from many inputs x taps: exactly DIRECT_MAX_INPUTS (direct), past it
+            // the GEMMs again.
+            (1, 72, 2, 9, 11, 3, 3, 1, 1),
+            (1, 80, 2, 9, 11, 3, 3, 1, 1),
             // Strided 1x1 (gathered, then one GEMM): even and odd sizes, strides 2 and 3.
             (2, 16, 40, 30, 13, 1, 1, 0, 2),
             (1, 64, 96, 17, 23, 1, 1, 0, 2),
             (1, 5, 7, 9, 8, 1, 1, 0, 3),
             (1, 3, 4, 1, 1, 1, 1, 0, 2),
-            // Winograd: 48+ channels, odd sizes.
+            // Winograd (harmonic mean of the channels >= 36), odd sizes.
             (1, 48, 64, 13, 17, 3, 3, 1, 1),
         ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&blocks) {
@@ -1805,7 +1807,7 @@ pub(crate) mod tests {
             (2, 16, 8, 30, 13, 1, 1, 0, 2),
             (1, 20, 40, 31, 13, 3, 3, 1, 2),
             (1, 5, 36, 29, 11, 3, 3, 1, 1),
-            // Winograd (3x3 stride 1, 48+ channels): bands of whole tiles.
+            // Winograd (3x3 stride 1, harmonic mean of the channels >= 36): bands of whole tiles.
             (1, 48, 50, 29, 13, 3, 3, 1, 1),
         ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&tall) {
@@ -1828,13 +1830,14 @@ pub(crate) mod tests {
 
     /// The convolution written over its own input gives the new-buffer result bit for bit:
     /// one band, bands of 1-3 rows (at least the padding: 1x1, 3x3, 5x5, 7x7 kernels), batch
-    /// of two, the direct path (few channels) and the tap GEMMs, with and without ReLU; the
+    /// of two, the direct path (few channels), the tap GEMMs (32 channels) and Winograd (40),
+    /// with and without ReLU; the
     /// public entry (conv2d_in_place) too, and a shape it cannot keep falls back.
     #[test]
     fn in_place_matches_the_new_buffer() {
         let mut seed = 1500;
         // (n, c, h, w, k)
-        for &(n, c, h, w, k) in &[(1, 8, 9, 13, 3), (2, 20, 11, 7, 3), (1, 40, 10, 9, 3), (1, 16, 12, 10, 5), (2, 6, 13, 9, 7), (1, 33, 5, 6, 1), (1, 4, 1, 1, 3)] {
+        for &(n, c, h, w, k) in &[(1, 8, 9, 13, 3), (2, 20, 11, 7, 3), (1, 32, 10, 9, 3), (1, 40, 10, 9, 3), (1, 16, 12, 10, 5), (2, 6, 13, 9, 7), (1, 33, 5, 6, 1), (1, 4, 1, 1, 3)] {
             seed += 1;
             let p = (k - 1) / 2;
             let x = values(n * c * h * w, seed);
@@ -1932,6 +1935,21 @@ pub(crate) mod tests {
             let shared = if path == ConvPath::TapGemm { conv2d_with(&x, &wt7, Some(&b), 3, 1, true, Some(&cache)) } else { conv2d_with(&x, &Tensor::zeros((2 * c, c, 3, 3), DType::F32, &dev).unwrap(), None, 1, 1, true, Some(&cache)) };
             assert!(shared.is_err());
         }
+    }
+
+    /// Which path the engine picks for the shapes the thresholds were measured on.
+    #[test]
+    fn conv_path_follows_the_measured_thresholds() {
+        let path = |cout, cin, k, s| conv_path(cout, cin, (k, k), s);
+        assert_eq!(path(32, 96, 3, 1), ConvPath::Winograd, "the GRUs' 96 -> 32");
+        assert_eq!(path(32, 112, 3, 1), ConvPath::Winograd);
+        assert_eq!(path(31, 48, 3, 1), ConvPath::Direct, "direct before Winograd below 32 outputs");
+        assert_eq!(path(32, 32, 3, 1), ConvPath::TapGemm, "harmonic mean 32 < 36");
+        assert_eq!(path(16, 16, 3, 1), ConvPath::Direct);
+        assert_eq!(path(8, 72, 3, 1), ConvPath::Direct, "72 x 9 = DIRECT_MAX_INPUTS");
+        assert_eq!(path(8, 80, 3, 1), ConvPath::TapGemm, "past DIRECT_MAX_INPUTS");
+        assert_eq!(path(32, 96, 3, 2), ConvPath::TapGemm, "Winograd is stride 1 only");
+        assert_eq!(path(48, 8, 3, 1), ConvPath::Gathered);
     }
 
     /// Winograd F(2x2, 3x3) (the path forced, so below its channel threshold too) against the

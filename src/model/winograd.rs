@@ -36,8 +36,8 @@ fn task_floats() -> usize {
 /// transforms' with cin + cout, so the test is on their ratio, the channels' harmonic mean
 /// 2 cin cout / (cin + cout), at least 36. Measured (scratch timings, one Zen 3 core, 1 and
 /// 2 threads, medians of 11): faster at 48 -> 31 (128x192: 12.7 vs 19.2 ms), 32 -> 48,
-/// 96 -> 32 (15.2 vs 22.0 ms), 112 -> 32 (3.6 vs 6.5 ms); a tie at 24 -> 24 and 32 -> 32
-/// (left to the GEMMs), slower at 16 -> 16. The earlier rule (both at least 48) left the GRUs'
+/// 96 -> 32 (15.2 vs 22.0 ms), 112 -> 32 (3.6 vs 6.5 ms); a tie at 24 -> 24 and 32 -> 32,
+/// slower at 16 -> 16 (those go to the direct loops, 32 -> 32 to the tap GEMMs). The earlier rule (both at least 48) left the GRUs'
 /// 96/112 -> 32 out. kernels::conv_path tries the direct loops first (48 -> 31 stays there:
 /// after their 12-accumulator rewrite, 14.0 ms against Winograd's 12.5, and no change over a
 /// whole Motorcycle run when it moved).
