@@ -4,8 +4,8 @@
 # StereoDiT_1/4 on stage-2 inputs made with it, then the f16 export.
 #   scripts/train_dits.sh [CKPT] [OUT]   defaults: training/stereoflow-cpu/ckpt.pt runs/dits
 # Environment: CORE (the cores it may use, a taskset list, default 0) and THREADS (PyTorch's
-# threads, default 1; e.g. CORE=0,1 THREADS=2 when nothing else runs). About 25 + 40 minutes of one core;
-# the caches (OUT/cache1.pt, OUT/cache2.pt, 1-3 GB) are built on first use and reused for
+# threads, default 1; e.g. CORE=0,1 THREADS=2 when nothing else runs). About 37 + 30 minutes
+# of one core, 26 + 22 with CORE=0,1 THREADS=2 (README, "Default model"); the caches (OUT/cache1.pt, OUT/cache2.pt, 1-3 GB) are built on first use and reused for
 # the same checkpoint (dit_lab.py refuses a cache built from other weights: delete it).
 set -e
 cd "$(dirname "$0")/.."

@@ -5,8 +5,9 @@
 //! 8 output channels x one vector of columns in registers (AVX2: up to 6 channels x two
 //! vectors), every tap a load of the input row at the tap's shift (at the image's edges
 //! and the row's end masked in AVX-512, read through a zero-padded copy of the edge strip's
-//! rows in AVX2, so the padding is never materialised as whole planes) and one FMA per output channel; the accumulators start at the
-//! bias and are written once, ReLU applied, to the output row. Through padded planes the
+//! rows in AVX2, so the padding is never materialised as whole planes) and one FMA per
+//! output channel; the accumulators start at the bias and are written once, ReLU applied,
+//! to the output row. Through padded planes the
 //! full-resolution 8-24-channel convolutions spent about three quarters of their time
 //! copying (the padded input, the crop of the wide rows, the in-place bands).
 //!
@@ -249,6 +250,8 @@ unsafe fn rows_avx512(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f
 /// tap's 2 loads and 6 broadcasts feed 12 FMAs (8 channels x one vector: 9 loads for 8
 /// FMAs, every pipe waiting on its accumulator).
 const AVX2_GROUP: usize = 6;
+/// Columns of one [`rows_avx2`] strip: two AVX2 vectors.
+const AVX2_COLUMNS: usize = 16;
 
 /// [`output_row`] with 16 columns per strip (two AVX2 vectors) and groups of up to
 /// AVX2_GROUP output channels; edge strips read their rows from a zero-padded copy (AVX2's
@@ -260,7 +263,7 @@ const AVX2_GROUP: usize = 6;
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rows_avx2(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32], relu: bool, y: usize, dst: Rows) {
-    const W: usize = 16;
+    const W: usize = AVX2_COLUMNS;
     let tap_rows = g.tap_rows(y);
     // Edge strips: the cin x kh input rows under them copied, zero outside the image, into
     // one padded block before any group reads it (written just before each read, a copy
@@ -321,7 +324,7 @@ struct Strip<'a> {
 #[allow(clippy::too_many_arguments)]
 unsafe fn group_avx2<const G: usize>(g: &Geometry, x: *const f32, packed: *const f32, bias: &[f32], relu: bool, y: usize, dst: Rows, strip: Strip, o0: usize) {
     use std::arch::x86_64::*;
-    const W: usize = 16;
+    const W: usize = AVX2_COLUMNS;
     let (taps, k) = (g.kh * g.kw, g.cin * g.kh * g.kw);
     let Strip { x0, width, from } = strip;
     // Channel o's weight for input i sits at packed[((o / 8) * k + i) * 8 + o % 8] (pack).

@@ -1831,8 +1831,8 @@ pub(crate) mod tests {
     /// The convolution written over its own input gives the new-buffer result bit for bit:
     /// one band, bands of 1-3 rows (at least the padding: 1x1, 3x3, 5x5, 7x7 kernels), batch
     /// of two, the direct path (few channels), the tap GEMMs (32 channels) and Winograd (40),
-    /// with and without ReLU; the
-    /// public entry (conv2d_in_place) too, and a shape it cannot keep falls back.
+    /// with and without ReLU; the public entry (conv2d_in_place) too, and a shape it cannot
+    /// keep falls back.
     #[test]
     fn in_place_matches_the_new_buffer() {
         let mut seed = 1500;
@@ -1956,8 +1956,9 @@ pub(crate) mod tests {
     /// per-tap GEMMs it replaces: odd and even sizes (half tiles at the right and bottom),
     /// paddings 0-2, one pixel, batches, up to the GRUs' 384 inputs, several blocks of tiles
     /// (256 channels on 40x50: 8 blocks whatever the thread count) and output-channel splits
-    /// (cout 65, 70, 130), fewer outputs than a GEMM tile (24, 31), fresh and in place (bands of 2 rows, and 3 asked for: rounded to
-    /// whole tiles; batch of two), with and without ReLU; within 1e-5 of the output's scale.
+    /// (cout 65, 70, 130), fewer outputs than a GEMM tile (24, 31), fresh and in place (bands
+    /// of 2 rows, and 3 asked for: rounded to whole tiles; batch of two), with and without
+    /// ReLU; within 1e-5 of the output's scale.
     #[test]
     fn winograd_matches_the_tap_gemms_over_random_shapes() {
         let mut seed = 2500;
