@@ -145,6 +145,18 @@ fn main() {
         let ours = median_ms(5, || drop(kernels::sample1d(&v, &x).unwrap()));
         rows.push(("sample1d 34560 x 240 at 9 taps (corr lookup)".into(), 0.0, candle, ours));
     }
+    // The StereoDiT pixel decoder's block, one call of 240 patches of 16 x 16 pixels, with
+    // stereoflow-s's widths and stereoflow-cpu's; "candle" is its composition.
+    for (name, hx, ratio) in [("nerf block 240 x 256 px, hx 32, ratio 4 (StereoDiT decoder)", 32, 4), ("nerf block 240 x 256 px, hx 16, ratio 2 (stereoflow-cpu)", 16, 2)] {
+        let (patches, pixels) = (240, 256);
+        let x = randn(&[patches, pixels, hx]);
+        let params = randn(&[patches, 2 * hx * hx * ratio]);
+        let g = randn(&[hx]);
+        let gflop = 4.0 * (patches * pixels * hx * hx * ratio) as f64 / 1e9;
+        let candle = median_ms(5, || drop(stereoflow::model::fused::nerf_block_composed(&x, &params, &g, hx, ratio, 1e-6).unwrap()));
+        let ours = median_ms(5, || drop(stereoflow::model::fused::nerf_block(&x, &params, &g, hx, ratio, 1e-6).unwrap()));
+        rows.push((name.to_string(), gflop, candle, ours));
+    }
     let a = randn(&[2048, 2048]);
     let b = randn(&[2048, 2048]);
     let mm = median_ms(5, || drop(a.matmul(&b).unwrap()));

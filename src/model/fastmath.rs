@@ -52,6 +52,41 @@ pub fn silu(x: f32) -> f32 {
     x * sigmoid(x)
 }
 
+/// [`exp`] of eight lanes with FMA: the same reduction, polynomial and exponent bits, each
+/// multiply-add fused (plain Rust may not fuse them), so within exp's bounds and rounded
+/// slightly differently.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn exp_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    // max(lo, x) then min(hi, .): each returns its second operand when one is NaN.
+    let x = _mm256_min_ps(_mm256_set1_ps(88.3), _mm256_max_ps(_mm256_set1_ps(-87.3), x));
+    let shifted = _mm256_fmadd_ps(x, _mm256_set1_ps(LOG2E), _mm256_set1_ps(ROUNDER));
+    let n = _mm256_sub_ps(shifted, _mm256_set1_ps(ROUNDER));
+    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x));
+    let mut p = _mm256_set1_ps(1.0 / 5040.0);
+    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+    }
+    let biased = _mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(ROUNDER.to_bits() as i32)), _mm256_set1_epi32(127));
+    _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32(biased, 23)))
+}
+
+/// [`silu`] of eight lanes, x / (1 + e^-x) with [`exp_avx2`].
+///
+/// # Safety
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn silu_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let e = exp_avx2(_mm256_sub_ps(_mm256_setzero_ps(), x));
+    _mm256_div_ps(x, _mm256_add_ps(_mm256_set1_ps(1.0), e))
+}
+
 /// erf by Abramowitz and Stegun 7.1.26 (|error| < 1.5e-7), odd extension;
 /// below 0.5 by its Taylor series, where 7.1.26's difference would cancel.
 #[inline(always)]
@@ -336,6 +371,43 @@ mod tests {
 
     fn sweep(lo: f32, hi: f32, n: usize) -> impl Iterator<Item = f32> {
         (0..=n).map(move |i| lo + (hi - lo) * i as f32 / n as f32)
+    }
+
+    /// The AVX2 exp and silu against f64 within the scalar functions' bounds, over the same
+    /// sweeps, plus saturation and NaN.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_exp_and_silu_are_close_to_f64() {
+        if !Isa::available().contains(&Isa::Avx2) {
+            return;
+        }
+        use std::arch::x86_64::*;
+        let lanes = |f: unsafe fn(__m256) -> __m256, xs: &[f32]| -> Vec<f32> {
+            xs.chunks(8)
+                .flat_map(|c| {
+                    let mut v = [0f32; 8];
+                    v[..c.len()].copy_from_slice(c);
+                    // SAFETY: the CPU has AVX2 and FMA (checked above); v holds 8 values.
+                    unsafe { _mm256_storeu_ps(v.as_mut_ptr(), f(_mm256_loadu_ps(v.as_ptr()))) };
+                    v.into_iter().take(c.len())
+                })
+                .collect()
+        };
+        let xs: Vec<f32> = sweep(-87.0, 88.0, 400_000).collect();
+        for (&x, y) in xs.iter().zip(lanes(exp_avx2, &xs)) {
+            let want = (x as f64).exp();
+            assert!(((y as f64 - want) / want).abs() < 2e-7, "exp({x}): {y} vs {want}");
+        }
+        let xs: Vec<f32> = sweep(-30.0, 30.0, 600_001).collect();
+        for (&x, y) in xs.iter().zip(lanes(silu_avx2, &xs)) {
+            let xd = x as f64;
+            let want = xd / (1.0 + (-xd).exp());
+            assert!((y as f64 - want).abs() < 3e-7 * (1.0 + xd.abs()), "silu({x}): {y} vs {want}");
+        }
+        let edge = lanes(exp_avx2, &[-1000.0, 1000.0, f32::NAN, 0.0]);
+        assert!(edge[0] < 1e-37 && edge[0] >= 0.0 && edge[1] > 1e38 && edge[1].is_finite() && edge[2].is_nan() && edge[3] == 1.0, "{edge:?}");
+        let edge = lanes(silu_avx2, &[-1000.0, 1000.0, f32::NAN]);
+        assert!(edge[0].abs() < 1e-30 && edge[1] == 1000.0 && edge[2].is_nan(), "{edge:?}");
     }
 
     #[test]

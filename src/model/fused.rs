@@ -619,7 +619,9 @@ fn normalize_inputs(w: &Tensor) -> Result<Tensor> {
     w.broadcast_div(&norm)
 }
 
-fn nerf_block_composed(x: &Tensor, params: &Tensor, rms_weight: &Tensor, hx: usize, ratio: usize, eps: f64) -> Result<Tensor> {
+/// [`nerf_block`] as candle ops: its path off the CPU, and the reference of its tests and
+/// of `examples/bench_ops.rs`.
+pub fn nerf_block_composed(x: &Tensor, params: &Tensor, rms_weight: &Tensor, hx: usize, ratio: usize, eps: f64) -> Result<Tensor> {
     let n = hx * hx * ratio;
     let w1 = normalize_inputs(&params.narrow(1, 0, n)?.reshape(((), hx, hx * ratio))?)?;
     let w2 = normalize_inputs(&params.narrow(1, n, n)?.reshape(((), hx * ratio, hx))?)?;
@@ -646,50 +648,211 @@ impl candle_core::CustomOp3 for NerfBlock {
         if hx_x != hx || l2.shape().dims2()? != (patches, 2 * n) || g.len() != hx {
             candle_core::bail!("stereoflow-nerf-block: shapes {:?} {:?} {:?} do not fit hx {hx}, ratio {}", l1.shape(), l2.shape(), l3.shape(), self.ratio);
         }
-        // RMSNorm as GroupNorm's loop: the weight as scale, no shift.
-        let rms = GroupNorm { len: hx, eps: self.eps, norm: Norm::Rms, relu: false };
-        let g_affine: Vec<f32> = g.iter().copied().chain(std::iter::repeat_n(0.0, hx)).collect();
-        let out = fastmath::par_filled(x.len(), pixels * hx, |i, dst| fastmath::vectorized(#[inline(always)] || {
+        let isa = fastmath::Isa::best();
+        let out = fastmath::par_filled(x.len(), pixels * hx, |i, dst| {
             let (src, p) = (&x[i * pixels * hx..][..dst.len()], &params[i * 2 * n..][..2 * n]);
-            // Normalised weights: column o of W (rows = inputs) divided by its L2 norm.
-            let normalized = |w: &[f32], rows: usize, cols: usize| -> Vec<f32> {
-                let mut norms = vec![0f32; cols];
-                for row in w.chunks_exact(cols) {
-                    for (s, &v) in norms.iter_mut().zip(row) {
-                        *s += v * v;
-                    }
-                }
-                for s in &mut norms {
-                    *s = 1.0 / s.sqrt().max(1e-12);
-                }
-                let mut out = w.to_vec();
-                for row in out.chunks_exact_mut(cols).take(rows) {
-                    for (v, &s) in row.iter_mut().zip(&norms) {
-                        *v *= s;
-                    }
-                }
-                out
-            };
-            let w1 = normalized(&p[..n], hx, wide);
-            let w2 = normalized(&p[n..], wide, hx);
-            let mut xn = src.to_vec();
-            for row in xn.chunks_exact_mut(hx) {
-                rms.normalise_here(row, &g_affine);
-            }
-            let mut h = vec![0f32; pixels * wide];
-            dst.copy_from_slice(src);
-            // SAFETY: row-major operands of the stated sizes: h (pixels x wide) = xn (pixels x
-            // hx) w1 (hx x wide); then dst (pixels x hx) += silu(h) w2 (wide x hx).
-            unsafe {
-                gemm::gemm(pixels, wide, hx, h.as_mut_ptr(), 1, wide as isize, false, xn.as_ptr(), 1, hx as isize, w1.as_ptr(), 1, wide as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
-            }
-            let mut hs = vec![0f32; pixels * wide];
-            fastmath::map1(&mut hs, &h, fastmath::silu);
-            unsafe {
-                gemm::gemm(pixels, hx, wide, dst.as_mut_ptr(), 1, hx as isize, true, hs.as_ptr(), 1, wide as isize, w2.as_ptr(), 1, hx as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
-            }
-        }));
+            nerf_patch(isa, src, &p[..n], &p[n..], g, wide, self.eps, dst);
+        });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Column norms of w (rows x cols, row-major), as F.normalize over the rows: 1 / max(|col|, 1e-12).
+fn inverse_column_norms(w: &[f32], cols: usize) -> Vec<f32> {
+    let mut norms = vec![0f32; cols];
+    for row in w.chunks_exact(cols) {
+        for (s, &v) in norms.iter_mut().zip(row) {
+            *s += v * v;
+        }
+    }
+    norms.iter().map(|s| 1.0 / s.sqrt().max(1e-12)).collect()
+}
+
+/// One patch of [`NerfBlock`]: dst = src + silu(rms(src) W1) W2, src (pixels, hx), W1 (hx,
+/// wide) and W2 (wide, hx) as the parameters hold them (normalised here); by the AVX2 tiles
+/// where the CPU has them, else by two GEMMs.
+#[allow(clippy::too_many_arguments)]
+fn nerf_patch(isa: fastmath::Isa, src: &[f32], w1: &[f32], w2: &[f32], g: &[f32], wide: usize, eps: f64, dst: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if isa != fastmath::Isa::Portable {
+        // SAFETY: the CPU has AVX2 and FMA (every Isa but Portable implies them); the slices
+        // have the sizes the function states (checked by the caller's shape test).
+        return unsafe { nerf_patch_avx2(src, w1, w2, g, wide, eps as f32, dst) };
+    }
+    let _ = isa;
+    nerf_patch_gemm(src, w1, w2, g, wide, eps, dst)
+}
+
+/// [`nerf_patch`] by the gemm crate: normalised copies of the weights and of src, then
+/// h = xn W1, silu, dst = src + silu(h) W2.
+fn nerf_patch_gemm(src: &[f32], w1: &[f32], w2: &[f32], g: &[f32], wide: usize, eps: f64, dst: &mut [f32]) {
+    let hx = g.len();
+    let pixels = src.len() / hx;
+    let scaled = |w: &[f32], cols: usize| -> Vec<f32> {
+        let inv = inverse_column_norms(w, cols);
+        w.chunks_exact(cols).flat_map(|row| row.iter().zip(&inv).map(|(v, s)| v * s)).collect()
+    };
+    let (w1, w2) = (scaled(w1, wide), scaled(w2, hx));
+    // RMSNorm as GroupNorm's loop: the weight as scale, no shift.
+    let rms = GroupNorm { len: hx, eps, norm: Norm::Rms, relu: false };
+    let g_affine: Vec<f32> = g.iter().copied().chain(std::iter::repeat_n(0.0, hx)).collect();
+    let mut xn = src.to_vec();
+    for row in xn.chunks_exact_mut(hx) {
+        rms.normalise_here(row, &g_affine);
+    }
+    let mut h = vec![0f32; pixels * wide];
+    dst.copy_from_slice(src);
+    // SAFETY: row-major operands of the stated sizes: h (pixels x wide) = xn (pixels x
+    // hx) w1 (hx x wide); then dst (pixels x hx) += silu(h) w2 (wide x hx).
+    unsafe {
+        gemm::gemm(pixels, wide, hx, h.as_mut_ptr(), 1, wide as isize, false, xn.as_ptr(), 1, hx as isize, w1.as_ptr(), 1, wide as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None);
+    }
+    let mut hs = vec![0f32; pixels * wide];
+    fastmath::map1(&mut hs, &h, fastmath::silu);
+    unsafe {
+        gemm::gemm(pixels, hx, wide, dst.as_mut_ptr(), 1, hx as isize, true, hs.as_ptr(), 1, wide as isize, w2.as_ptr(), 1, hx as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+    }
+}
+
+/// Pixels per register tile of [`nerf_patch_avx2`].
+const NERF_ROWS: usize = 4;
+/// Columns per register tile: two AVX2 vectors, so a tile holds 4 x 2 accumulators and
+/// leaves registers for the two weight loads and the broadcasts.
+const NERF_COLS: usize = 16;
+
+/// [`nerf_patch`] in register tiles. The RMS scale and the norm's weight fold into the
+/// first product, h = (src diag(g) W1) / rms(src) row by row, so src is read in place; the
+/// weights are copied once, normalised and padded with zero columns to whole tiles. The
+/// products are small (256 x 16 x 32 for stereoflow-cpu), where the gemm crate spent as
+/// long packing and dispatching as multiplying, and silu runs on each tile while it is in
+/// cache. Same values as the GEMMs up to rounding (the sums in another order).
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; src and dst hold whole rows of g.len() values, w1 is
+/// g.len() x wide and w2 wide x g.len().
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn nerf_patch_avx2(src: &[f32], w1: &[f32], w2: &[f32], g: &[f32], wide: usize, eps: f32, dst: &mut [f32]) {
+    let hx = g.len();
+    let pixels = src.len() / hx;
+    let (wp, hp) = (wide.next_multiple_of(NERF_COLS), hx.next_multiple_of(NERF_COLS));
+    assert!(src.len() == pixels * hx && dst.len() == src.len() && w1.len() == hx * wide && w2.len() == wide * hx);
+    let mut a = vec![0f32; hx * wp];
+    let inv1 = inverse_column_norms(w1, wide);
+    for ((row, src_row), &gi) in a.chunks_exact_mut(wp).zip(w1.chunks_exact(wide)).zip(g) {
+        for ((d, &v), &s) in row.iter_mut().zip(src_row).zip(&inv1) {
+            *d = v * s * gi;
+        }
+    }
+    let mut b = vec![0f32; wide * hp];
+    let inv2 = inverse_column_norms(w2, hx);
+    for (row, src_row) in b.chunks_exact_mut(hp).zip(w2.chunks_exact(hx)) {
+        for ((d, &v), &s) in row.iter_mut().zip(src_row).zip(&inv2) {
+            *d = v * s;
+        }
+    }
+    // The sums first, then 1 / sqrt in a loop of its own, which vectorizes.
+    let mut inv_rms: Vec<f32> = src.chunks_exact(hx).map(|row| sum_of_squares_avx2(row)).collect();
+    for v in &mut inv_rms {
+        *v = 1.0 / (*v / hx as f32 + eps).sqrt();
+    }
+    let mut h = vec![0f32; pixels * wp];
+    let full = pixels - pixels % NERF_ROWS;
+    for p0 in (0..full).step_by(NERF_ROWS) {
+        nerf_tile_a::<NERF_ROWS>(&src[p0 * hx..], hx, &a, wp, &inv_rms[p0..], &mut h[p0 * wp..]);
+    }
+    for p0 in full..pixels {
+        nerf_tile_a::<1>(&src[p0 * hx..], hx, &a, wp, &inv_rms[p0..], &mut h[p0 * wp..]);
+    }
+    for p0 in (0..full).step_by(NERF_ROWS) {
+        nerf_tile_b::<NERF_ROWS>(&h[p0 * wp..], wp, wide, &b, hp, &src[p0 * hx..], hx, &mut dst[p0 * hx..]);
+    }
+    for p0 in full..pixels {
+        nerf_tile_b::<1>(&h[p0 * wp..], wp, wide, &b, hp, &src[p0 * hx..], hx, &mut dst[p0 * hx..]);
+    }
+}
+
+/// The sum of the squares of row, eight lanes at a time (a plain f32 sum is one chain of
+/// dependent adds: LLVM may not reorder it).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn sum_of_squares_avx2(row: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let mut acc = _mm256_setzero_ps();
+    let chunks = row.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().map(|v| v * v).sum();
+    for c in chunks {
+        // SAFETY: c holds 8 values.
+        let v = _mm256_loadu_ps(c.as_ptr());
+        acc = _mm256_fmadd_ps(v, v, acc);
+    }
+    let half = _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps(acc, 1));
+    let pair = _mm_add_ps(half, _mm_movehl_ps(half, half));
+    _mm_cvtss_f32(_mm_add_ss(pair, _mm_shuffle_ps(pair, pair, 1))) + tail
+}
+
+/// h (R rows of wp) = silu(inv_rms[r] * src (R rows of hx) a (hx x wp)), NERF_COLS columns at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn nerf_tile_a<const R: usize>(src: &[f32], hx: usize, a: &[f32], wp: usize, inv_rms: &[f32], h: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(src.len() >= R * hx && a.len() == hx * wp && inv_rms.len() >= R && h.len() >= R * wp && wp % NERF_COLS == 0);
+    for c0 in (0..wp).step_by(NERF_COLS) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for i in 0..hx {
+            // SAFETY: i < hx and c0 + 16 <= wp: inside a (asserted above).
+            let (w0, w1) = (_mm256_loadu_ps(a.as_ptr().add(i * wp + c0)), _mm256_loadu_ps(a.as_ptr().add(i * wp + c0 + 8)));
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm256_set1_ps(src[r * hx + i]);
+                acc[0] = _mm256_fmadd_ps(x, w0, acc[0]);
+                acc[1] = _mm256_fmadd_ps(x, w1, acc[1]);
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            let row = &mut h[r * wp + c0..][..NERF_COLS];
+            let s = _mm256_set1_ps(inv_rms[r]);
+            // SAFETY: row holds 16 values.
+            _mm256_storeu_ps(row.as_mut_ptr(), fastmath::silu_avx2(_mm256_mul_ps(acc[0], s)));
+            _mm256_storeu_ps(row.as_mut_ptr().add(8), fastmath::silu_avx2(_mm256_mul_ps(acc[1], s)));
+        }
+    }
+}
+
+/// dst (R rows of hx) = src + h (R rows of wp, the first `wide` read) b (wide x hp), the
+/// columns past hx dropped.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn nerf_tile_b<const R: usize>(h: &[f32], wp: usize, wide: usize, b: &[f32], hp: usize, src: &[f32], hx: usize, dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(h.len() >= R * wp && wide <= wp && b.len() == wide * hp && hx <= hp && hp % NERF_COLS == 0 && src.len() >= R * hx && dst.len() >= R * hx);
+    for c0 in (0..hp).step_by(NERF_COLS) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for o in 0..wide {
+            // SAFETY: o < wide and c0 + 16 <= hp: inside b (asserted above).
+            let (w0, w1) = (_mm256_loadu_ps(b.as_ptr().add(o * hp + c0)), _mm256_loadu_ps(b.as_ptr().add(o * hp + c0 + 8)));
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm256_set1_ps(h[r * wp + o]);
+                acc[0] = _mm256_fmadd_ps(x, w0, acc[0]);
+                acc[1] = _mm256_fmadd_ps(x, w1, acc[1]);
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            let (s, d) = (&src[r * hx..][..hx], &mut dst[r * hx..][..hx]);
+            if c0 + NERF_COLS <= hx {
+                // SAFETY: columns c0..c0 + 16 are inside the row of hx.
+                _mm256_storeu_ps(d.as_mut_ptr().add(c0), _mm256_add_ps(_mm256_loadu_ps(s.as_ptr().add(c0)), acc[0]));
+                _mm256_storeu_ps(d.as_mut_ptr().add(c0 + 8), _mm256_add_ps(_mm256_loadu_ps(s.as_ptr().add(c0 + 8)), acc[1]));
+                continue;
+            }
+            let mut tile = [0f32; NERF_COLS];
+            // SAFETY: tile holds 16 values.
+            _mm256_storeu_ps(tile.as_mut_ptr(), acc[0]);
+            _mm256_storeu_ps(tile.as_mut_ptr().add(8), acc[1]);
+            for j in c0..hx {
+                d[j] = s[j] + tile[j - c0];
+            }
+        }
     }
 }
 
@@ -985,11 +1148,14 @@ mod tests {
     }
 
     /// The fused pixel-decoder block against its candle composition, with
-    /// weights generated far from unit norm and a non-contiguous input.
+    /// weights generated far from unit norm and a non-contiguous input; then each patch
+    /// kernel this CPU has (the AVX2 tiles, the GEMMs) on its own: stereoflow-cpu's shape
+    /// (256 pixels, hx 16, ratio 2), pixels not a whole number of tiles (7, 9, 18), and
+    /// widths that are not whole tiles (hx 4 and 20, wide 12 and 40).
     #[test]
     fn nerf_block_matches_the_composition() {
         let dev = Device::Cpu;
-        for (i, &(patches, pixels, hx, ratio)) in [(3, 16, 8, 2), (2, 256, 32, 4), (5, 9, 4, 3)].iter().enumerate() {
+        for (i, &(patches, pixels, hx, ratio)) in [(3, 16, 8, 2), (2, 256, 32, 4), (5, 9, 4, 3), (3, 256, 16, 2), (2, 7, 20, 2), (2, 18, 16, 1)].iter().enumerate() {
             let seed = 500 + 7 * i as u64;
             let x = Tensor::from_vec(values(patches * pixels * hx, seed), (patches, pixels, hx), &dev).unwrap();
             let params: Vec<f32> = values(patches * 2 * hx * hx * ratio, seed + 1).iter().map(|v| v * 5.0).collect();
@@ -1001,6 +1167,18 @@ mod tests {
             let xt = x.transpose(0, 1).unwrap().contiguous().unwrap().transpose(0, 1).unwrap();
             let d = max_diff(&nerf_block(&xt, &params, &g, hx, ratio, 1e-6).unwrap(), &want);
             assert!(d <= 1e-5, "non-contiguous case {i}: {d}");
+            let (xs, ps, gs) = (x.flatten_all().unwrap().to_vec1::<f32>().unwrap(), params.flatten_all().unwrap().to_vec1::<f32>().unwrap(), g.to_vec1::<f32>().unwrap());
+            let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let n = hx * hx * ratio;
+            for isa in fastmath::Isa::available() {
+                for q in 0..patches {
+                    let mut got = vec![f32::NAN; pixels * hx];
+                    let p = &ps[q * 2 * n..][..2 * n];
+                    nerf_patch(isa, &xs[q * pixels * hx..][..pixels * hx], &p[..n], &p[n..], &gs, hx * ratio, 1e-6, &mut got);
+                    let d = got.iter().zip(&want[q * pixels * hx..]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                    assert!(d <= 1e-5, "case {i}, {isa:?}, patch {q}: {d}");
+                }
+            }
         }
     }
 
