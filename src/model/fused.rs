@@ -382,12 +382,70 @@ pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     }
 }
 
-/// dst = softmax(src) of one row: max-subtracted, fastmath's exp in vector loops, the sum
-/// over f32 lanes added in f64. Shared by softmax and the attention kernels.
+/// dst = softmax(src) of one row: max-subtracted, exp in vector loops (AVX2 with FMA where
+/// the CPU has it, else fastmath's exp), the sum over f32 lanes added in f64. Shared by
+/// softmax and the attention kernels.
 pub(super) fn softmax_row(dst: &mut [f32], src: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if fastmath::Isa::best() != fastmath::Isa::Portable {
+        // SAFETY: every Isa but Portable has AVX2 and FMA.
+        return unsafe { softmax_row_avx2(dst, src) };
+    }
+    softmax_row_portable(dst, src)
+}
+
+fn softmax_row_portable(dst: &mut [f32], src: &[f32]) {
     let max = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
     fastmath::map1(dst, src, move |v| fastmath::exp(v - max));
     let inv = 1.0 / lane_sum(dst, |v| v) as f32;
+    for d in dst.iter_mut() {
+        *d *= inv;
+    }
+}
+
+/// [`softmax_row`] in three AVX2 passes: the max, exp and the sum together (the sum's
+/// lanes in f32 over at most 4096 values each, as [`lane_sum`]), the scale.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softmax_row_avx2(dst: &mut [f32], src: &[f32]) {
+    use std::arch::x86_64::*;
+    assert_eq!(dst.len(), src.len());
+    // max_ps(v, acc) keeps acc where v is NaN, as f32::max in the portable fold does.
+    let mut acc = _mm256_set1_ps(f32::NEG_INFINITY);
+    let chunks = src.chunks_exact(8);
+    let mut max = chunks.remainder().iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    for c in chunks {
+        // SAFETY: c holds 8 values.
+        acc = _mm256_max_ps(_mm256_loadu_ps(c.as_ptr()), acc);
+    }
+    let mut l = [0f32; 8];
+    _mm256_storeu_ps(l.as_mut_ptr(), acc);
+    max = l.iter().fold(max, |m, &v| m.max(v));
+    let m = _mm256_set1_ps(max);
+    let mut total = 0f64;
+    for (d, s) in dst.chunks_mut(4096).zip(src.chunks(4096)) {
+        let mut lanes = _mm256_setzero_ps();
+        let mut tail = 0f64;
+        for (d, s) in d.chunks_mut(8).zip(s.chunks(8)) {
+            if d.len() == 8 {
+                // SAFETY: both chunks hold 8 values.
+                let e = fastmath::exp_avx2(_mm256_sub_ps(_mm256_loadu_ps(s.as_ptr()), m));
+                _mm256_storeu_ps(d.as_mut_ptr(), e);
+                lanes = _mm256_add_ps(lanes, e);
+            } else {
+                for (d, &s) in d.iter_mut().zip(s) {
+                    *d = fastmath::exp(s - max);
+                    tail += *d as f64;
+                }
+            }
+        }
+        _mm256_storeu_ps(l.as_mut_ptr(), lanes);
+        total += l.iter().map(|&v| v as f64).sum::<f64>() + tail;
+    }
+    let inv = 1.0 / total as f32;
     for d in dst.iter_mut() {
         *d *= inv;
     }
@@ -1145,6 +1203,32 @@ mod tests {
         let xt = x.transpose(1, 2).unwrap();
         let d = max_diff(&softmax(&xt, 2).unwrap(), &candle_nn::ops::softmax(&xt, 2).unwrap());
         assert!(d <= 1e-6, "non-contiguous: {d}");
+    }
+
+    /// The AVX2 softmax row against the portable one: lengths around the vector width and
+    /// the 4096-value sum blocks, large and spread values, a -inf entry, and (one row) a NaN.
+    #[test]
+    fn softmax_row_avx2_matches_the_portable_row() {
+        if !fastmath::Isa::available().contains(&fastmath::Isa::Avx2) {
+            return;
+        }
+        for (i, &len) in [1usize, 7, 8, 9, 100, 1536, 4096, 4103, 9000].iter().enumerate() {
+            let mut src: Vec<f32> = values(len, 900 + i as u64).iter().map(|v| v * 30.0).collect();
+            if len > 9 {
+                src[3] = f32::NEG_INFINITY;
+            }
+            // A NaN makes the whole row NaN on both sides: one length only.
+            if len == 100 {
+                src[5] = f32::NAN;
+            }
+            let (mut want, mut got) = (vec![0f32; len], vec![0f32; len]);
+            softmax_row_portable(&mut want, &src);
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            unsafe { softmax_row_avx2(&mut got, &src) };
+            for (k, (a, b)) in got.iter().zip(&want).enumerate() {
+                assert!(a.to_bits() == b.to_bits() || (a - b).abs() <= 1e-6 * b.abs().max(1e-30), "len {len}, value {k}: {a} vs {b}");
+            }
+        }
     }
 
     /// The fused pixel-decoder block against its candle composition, with
