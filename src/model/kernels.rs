@@ -1251,6 +1251,32 @@ struct SampleInto {
     from_x: bool,
 }
 
+/// How many pixels ahead [`SampleInto`] asks for the signals it will read. Each pixel's
+/// signals lie in a row of their own (768 bytes apart for stereoflow-cpu's 1/4-scale
+/// correlation), of which the taps read one or two cache lines: from DRAM at most pixels
+/// (the volume is 19 MB at Motorcycle), one miss after another without the hint.
+const LOOKUP_PREFETCH: usize = 8;
+
+impl SampleInto {
+    /// Hints the cache lines of pixel px's taps (disparity d, column x) into L1.
+    #[inline(always)]
+    fn prefetch(&self, v: &[f32], d: f32, x: usize, px: usize, c: usize, l: usize) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let base = if self.from_x { (x as f32 - d) * self.inv_scale } else { d * self.inv_scale };
+            let first = (base - self.radius as f32).floor().clamp(0.0, (l - 1) as f32) as usize;
+            let last = (base + self.radius as f32 + 1.0).floor().clamp(0.0, (l - 1) as f32) as usize;
+            for cc in 0..c {
+                let row = (px * c + cc) * l;
+                for t in [first, last] {
+                    // SAFETY: a prefetch reads nothing; the address is inside v (t < l).
+                    unsafe { std::arch::x86_64::_mm_prefetch(v.as_ptr().add(row + t) as *const i8, std::arch::x86_64::_MM_HINT_T0) };
+                }
+            }
+        }
+    }
+}
+
 impl candle_core::InplaceOp3 for SampleInto {
     fn name(&self) -> &'static str {
         "stereoflow-sample-into"
@@ -1275,6 +1301,9 @@ impl candle_core::InplaceOp3 for SampleInto {
             let (bi, y) = (row / h, row % h);
             for x in 0..w {
                 let px = row * w + x;
+                if x + LOOKUP_PREFETCH < w {
+                    self.prefetch(v, disp[px + LOOKUP_PREFETCH], x + LOOKUP_PREFETCH, px + LOOKUP_PREFETCH, c, l);
+                }
                 let d = disp[px];
                 // In the composition's order: (x - d) * (1 / scale), then the offset.
                 let base = if self.from_x { (x as f32 - d) * self.inv_scale } else { d * self.inv_scale };
