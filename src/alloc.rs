@@ -35,11 +35,14 @@ const KEPT_SLOTS: usize = 64;
 /// Kept bytes at most LIVE / KEPT_SHARE within KEPT_FLOOR..KEPT_CEIL. Half of the live bytes
 /// (it was an eighth): stereoflow-cpu on Motorcycle, 2 threads, alternating, sys time
 /// 0.63-0.82 -> 0.42-0.58 s and wall 2.19-2.48 -> 2.09-2.35 s for a peak of 174 -> 207 MB;
-/// at 2964x1988 2.32 -> 2.40 GB (session 15). The memory guard counts the floor in its fixed
-/// cost: with this allocator tiny's peak at 320x240 was about 51 MB in the test profile
-/// (about 39 MB with glibc's), with a 64 MB floor and a 16 MB one alike.
+/// at 2964x1988 2.32 -> 2.40 GB (session 15). A floor of 64 MB (it was 16): the encoders'
+/// full-resolution maps (25 MB at Motorcycle) are made and freed while few bytes are live,
+/// and under a 16 MB cap each was unmapped and the next one faulted in and zeroed afresh
+/// (the 8 -> 16 1x1 convolution took 23 ms in the run against 7.5 ms alone). Motorcycle, 2
+/// threads, alternating, 5 rounds: sys 0.64-0.81 -> 0.43-0.53 s, wall median 2.88 -> 2.75 s,
+/// peak 197 -> 219 MB (session 17). The memory guard counts the floor in its fixed cost.
 const KEPT_SHARE: usize = 2;
-pub const KEPT_FLOOR: usize = 16 << 20;
+pub const KEPT_FLOOR: usize = 64 << 20;
 const KEPT_CEIL: usize = 256 << 20;
 
 pub struct HugePageAlloc;
