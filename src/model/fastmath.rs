@@ -139,10 +139,13 @@ impl Isa {
         let mut isas = Vec::new();
         #[cfg(target_arch = "x86_64")]
         {
-            if std::is_x86_feature_detected!("avx512f") {
+            // The AVX-512 kernels' callers also run AVX2+FMA code (exp_avx2, the AVX2 tiles):
+            // a VM that shows avx512f but masks avx2 or fma gets the portable loops.
+            let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+            if avx2 && std::is_x86_feature_detected!("avx512f") {
                 isas.push(Isa::Avx512);
             }
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            if avx2 {
                 isas.push(Isa::Avx2);
             }
         }

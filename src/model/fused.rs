@@ -403,8 +403,9 @@ fn softmax_row_portable(dst: &mut [f32], src: &[f32]) {
     }
 }
 
-/// [`softmax_row`] in three AVX2 passes: the max, exp and the sum together (the sum's
-/// lanes in f32 over at most 4096 values each, as [`lane_sum`]), the scale.
+/// [`softmax_row`] in three AVX2 passes: the max, exp and the sum together (8 f32 lanes
+/// over blocks of 4096 values, each block's lanes added in f64, like [`lane_sum`]'s 16), the
+/// scale.
 ///
 /// # Safety
 /// The CPU has AVX2 and FMA.
@@ -783,7 +784,8 @@ const NERF_COLS: usize = 16;
 /// weights are copied once, normalised and padded with zero columns to whole tiles. The
 /// products are small (256 x 16 x 32 for stereoflow-cpu), where the gemm crate spent as
 /// long packing and dispatching as multiplying, and silu runs on each tile while it is in
-/// cache. Same values as the GEMMs up to rounding (the sums in another order).
+/// cache. Same values as the GEMMs up to rounding: the sums in another order, the RMS sum
+/// in f32 (GroupNorm's adds its lanes in f64), silu by the FMA exp.
 ///
 /// # Safety
 /// The CPU has AVX2 and FMA; src and dst hold whole rows of g.len() values, w1 is
@@ -1207,6 +1209,7 @@ mod tests {
 
     /// The AVX2 softmax row against the portable one: lengths around the vector width and
     /// the 4096-value sum blocks, large and spread values, a -inf entry, and (one row) a NaN.
+    #[cfg(target_arch = "x86_64")]
     #[test]
     fn softmax_row_avx2_matches_the_portable_row() {
         if !fastmath::Isa::available().contains(&fastmath::Isa::Avx2) {
@@ -1226,7 +1229,9 @@ mod tests {
             // SAFETY: the CPU has AVX2 and FMA (checked above).
             unsafe { softmax_row_avx2(&mut got, &src) };
             for (k, (a, b)) in got.iter().zip(&want).enumerate() {
-                assert!(a.to_bits() == b.to_bits() || (a - b).abs() <= 1e-6 * b.abs().max(1e-30), "len {len}, value {k}: {a} vs {b}");
+                // Relative to the value down to the smallest normal float (the -inf entry's
+                // output is about 1e-39): tiny outputs are checked too.
+                assert!(a.to_bits() == b.to_bits() || (a - b).abs() <= 1e-6 * b.abs().max(f32::MIN_POSITIVE), "len {len}, value {k}: {a} vs {b}");
             }
         }
     }
@@ -1234,12 +1239,12 @@ mod tests {
     /// The fused pixel-decoder block against its candle composition, with
     /// weights generated far from unit norm and a non-contiguous input; then each patch
     /// kernel this CPU has (the AVX2 tiles, the GEMMs) on its own: stereoflow-cpu's shape
-    /// (256 pixels, hx 16, ratio 2), pixels not a whole number of tiles (7, 9, 18), and
+    /// (256 pixels, hx 16, ratio 2), pixels not a whole number of tiles (3, 7, 9, 18), and
     /// widths that are not whole tiles (hx 4 and 20, wide 12 and 40).
     #[test]
     fn nerf_block_matches_the_composition() {
         let dev = Device::Cpu;
-        for (i, &(patches, pixels, hx, ratio)) in [(3, 16, 8, 2), (2, 256, 32, 4), (5, 9, 4, 3), (3, 256, 16, 2), (2, 7, 20, 2), (2, 18, 16, 1)].iter().enumerate() {
+        for (i, &(patches, pixels, hx, ratio)) in [(3, 16, 8, 2), (2, 256, 32, 4), (5, 9, 4, 3), (3, 256, 16, 2), (2, 7, 20, 2), (2, 18, 16, 1), (2, 3, 20, 2)].iter().enumerate() {
             let seed = 500 + 7 * i as u64;
             let x = Tensor::from_vec(values(patches * pixels * hx, seed), (patches, pixels, hx), &dev).unwrap();
             let params: Vec<f32> = values(patches * 2 * hx * hx * ratio, seed + 1).iter().map(|v| v * 5.0).collect();
@@ -1259,7 +1264,8 @@ mod tests {
                     let mut got = vec![f32::NAN; pixels * hx];
                     let p = &ps[q * 2 * n..][..2 * n];
                     nerf_patch(isa, &xs[q * pixels * hx..][..pixels * hx], &p[..n], &p[n..], &gs, hx * ratio, 1e-6, &mut got);
-                    let d = got.iter().zip(&want[q * pixels * hx..]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                    // A NaN (an output left unwritten, or a bad value) counts as infinitely far.
+                    let d = got.iter().zip(&want[q * pixels * hx..]).map(|(a, b)| (a - b).abs()).fold(0f32, |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) });
                     assert!(d <= 1e-5, "case {i}, {isa:?}, patch {q}: {d}");
                 }
             }

@@ -1269,8 +1269,8 @@ impl SampleInto {
             for cc in 0..c {
                 let row = (px * c + cc) * l;
                 for t in [first, last] {
-                    // SAFETY: a prefetch reads nothing; the address is inside v (t < l).
-                    unsafe { std::arch::x86_64::_mm_prefetch(v.as_ptr().add(row + t) as *const i8, std::arch::x86_64::_MM_HINT_T0) };
+                    // SAFETY: a prefetch reads nothing (and the address is inside v: t < l).
+                    unsafe { std::arch::x86_64::_mm_prefetch(v.as_ptr().wrapping_add(row + t) as *const i8, std::arch::x86_64::_MM_HINT_T0) };
                 }
             }
         }
