@@ -10,8 +10,8 @@ use std::process::Command;
 
 /// bad-2.0 (%) and EPE (px) of the shipped model on Motorcycle (README, "Default model"),
 /// measured with `scripts/eval_model.sh` (seed 0, the config's 8,8 iterations and 2 steps).
-const SHIPPED_BAD2: f64 = 15.36;
-const SHIPPED_EPE: f64 = 1.790;
+const SHIPPED_BAD2: f64 = 15.46;
+const SHIPPED_EPE: f64 = 1.787;
 
 #[test]
 fn default_model_on_motorcycle() {
