@@ -851,6 +851,29 @@ unsafe fn sum_of_squares_avx2(row: &[f32]) -> f32 {
     _mm_cvtss_f32(_mm_add_ss(pair, _mm_shuffle_ps(pair, pair, 1))) + tail
 }
 
+/// R rows of x (row stride xs, the first k values of each read) times the k x 16 block of w
+/// at columns c0.. (row stride ws): the register tile both of [`nerf_patch_avx2`]'s products
+/// accumulate, two vectors per row.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn nerf_tile<const R: usize>(x: &[f32], xs: usize, k: usize, w: &[f32], ws: usize, c0: usize) -> [[std::arch::x86_64::__m256; 2]; R] {
+    use std::arch::x86_64::*;
+    assert!(R == 0 || x.len() >= (R - 1) * xs + k);
+    assert!(c0 + NERF_COLS <= ws && w.len() >= k * ws);
+    let mut acc = [[_mm256_setzero_ps(); 2]; R];
+    for i in 0..k {
+        // SAFETY: i < k and c0 + 16 <= ws: inside w (asserted above).
+        let (w0, w1) = (_mm256_loadu_ps(w.as_ptr().add(i * ws + c0)), _mm256_loadu_ps(w.as_ptr().add(i * ws + c0 + 8)));
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let v = _mm256_set1_ps(x[r * xs + i]);
+            acc[0] = _mm256_fmadd_ps(v, w0, acc[0]);
+            acc[1] = _mm256_fmadd_ps(v, w1, acc[1]);
+        }
+    }
+    acc
+}
+
 /// h (R rows of wp) = silu(inv_rms[r] * src (R rows of hx) a (hx x wp)), NERF_COLS columns at a time.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
@@ -858,16 +881,7 @@ unsafe fn nerf_tile_a<const R: usize>(src: &[f32], hx: usize, a: &[f32], wp: usi
     use std::arch::x86_64::*;
     assert!(src.len() >= R * hx && a.len() == hx * wp && inv_rms.len() >= R && h.len() >= R * wp && wp % NERF_COLS == 0);
     for c0 in (0..wp).step_by(NERF_COLS) {
-        let mut acc = [[_mm256_setzero_ps(); 2]; R];
-        for i in 0..hx {
-            // SAFETY: i < hx and c0 + 16 <= wp: inside a (asserted above).
-            let (w0, w1) = (_mm256_loadu_ps(a.as_ptr().add(i * wp + c0)), _mm256_loadu_ps(a.as_ptr().add(i * wp + c0 + 8)));
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let x = _mm256_set1_ps(src[r * hx + i]);
-                acc[0] = _mm256_fmadd_ps(x, w0, acc[0]);
-                acc[1] = _mm256_fmadd_ps(x, w1, acc[1]);
-            }
-        }
+        let acc = nerf_tile::<R>(src, hx, hx, a, wp, c0);
         for (r, acc) in acc.iter().enumerate() {
             let row = &mut h[r * wp + c0..][..NERF_COLS];
             let s = _mm256_set1_ps(inv_rms[r]);
@@ -887,16 +901,7 @@ unsafe fn nerf_tile_b<const R: usize>(h: &[f32], wp: usize, wide: usize, b: &[f3
     use std::arch::x86_64::*;
     assert!(h.len() >= R * wp && wide <= wp && b.len() == wide * hp && hx <= hp && hp % NERF_COLS == 0 && src.len() >= R * hx && dst.len() >= R * hx);
     for c0 in (0..hp).step_by(NERF_COLS) {
-        let mut acc = [[_mm256_setzero_ps(); 2]; R];
-        for o in 0..wide {
-            // SAFETY: o < wide and c0 + 16 <= hp: inside b (asserted above).
-            let (w0, w1) = (_mm256_loadu_ps(b.as_ptr().add(o * hp + c0)), _mm256_loadu_ps(b.as_ptr().add(o * hp + c0 + 8)));
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let x = _mm256_set1_ps(h[r * wp + o]);
-                acc[0] = _mm256_fmadd_ps(x, w0, acc[0]);
-                acc[1] = _mm256_fmadd_ps(x, w1, acc[1]);
-            }
-        }
+        let acc = nerf_tile::<R>(h, wp, wide, b, hp, c0);
         for (r, acc) in acc.iter().enumerate() {
             let (s, d) = (&src[r * hx..][..hx], &mut dst[r * hx..][..hx]);
             if c0 + NERF_COLS <= hx {

@@ -1258,12 +1258,23 @@ struct SampleInto {
 const LOOKUP_PREFETCH: usize = 8;
 
 impl SampleInto {
+    /// The position of tap 0 for the pixel at column x with disparity d, in the
+    /// composition's order: (x - d) * (1 / scale), then the offset.
+    #[inline(always)]
+    fn base(&self, x: usize, d: f32) -> f32 {
+        if self.from_x {
+            (x as f32 - d) * self.inv_scale
+        } else {
+            d * self.inv_scale
+        }
+    }
+
     /// Hints the cache lines of pixel px's taps (disparity d, column x) into L1.
     #[inline(always)]
     fn prefetch(&self, v: &[f32], d: f32, x: usize, px: usize, c: usize, l: usize) {
         #[cfg(target_arch = "x86_64")]
         {
-            let base = if self.from_x { (x as f32 - d) * self.inv_scale } else { d * self.inv_scale };
+            let base = self.base(x, d);
             let first = (base - self.radius as f32).floor().clamp(0.0, (l - 1) as f32) as usize;
             let last = (base + self.radius as f32 + 1.0).floor().clamp(0.0, (l - 1) as f32) as usize;
             for cc in 0..c {
@@ -1304,9 +1315,7 @@ impl candle_core::InplaceOp3 for SampleInto {
                 if x + LOOKUP_PREFETCH < w {
                     self.prefetch(v, disp[px + LOOKUP_PREFETCH], x + LOOKUP_PREFETCH, px + LOOKUP_PREFETCH, c, l);
                 }
-                let d = disp[px];
-                // In the composition's order: (x - d) * (1 / scale), then the offset.
-                let base = if self.from_x { (x as f32 - d) * self.inv_scale } else { d * self.inv_scale };
+                let base = self.base(x, disp[px]);
                 let signals = &v[px * c * l..(px + 1) * c * l];
                 for j in 0..k {
                     let taps = LinearTaps::at(base + (j as f32 - self.radius as f32), last);
