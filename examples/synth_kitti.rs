@@ -28,7 +28,10 @@ impl Rng {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let out = PathBuf::from(args.get(1).expect("usage: synth_kitti OUT_DIR [N]"));
-    let n: usize = args.get(2).map(|s| s.parse().expect("N must be a number")).unwrap_or(200);
+    let n: usize = args
+        .get(2)
+        .map(|s| s.parse().expect("N must be a number"))
+        .unwrap_or(200);
     let t = out.join("kitti/training");
     let pred = out.join("pred/training/image_2");
     for d in ["image_2", "image_3", "disp_occ_0", "disp_noc_0", "obj_map"] {
@@ -36,7 +39,8 @@ fn main() {
     }
     std::fs::create_dir_all(&pred).unwrap();
     (0..n).into_par_iter().for_each(|i| {
-        let mut rng = Rng(0x9e37_79b9_7f4a_7c15 ^ (i as u64 + 1).wrapping_mul(0x2545_f491_4f6c_dd1d));
+        let mut rng =
+            Rng(0x9e37_79b9_7f4a_7c15 ^ (i as u64 + 1).wrapping_mul(0x2545_f491_4f6c_dd1d));
         let name = format!("{i:06}_10.png");
         // Ground truth: a slanted road plane plus one box-shaped "car".
         let (cx, cy) = (200.0 + rng.next() * 800.0, 150.0 + rng.next() * 150.0);
@@ -56,7 +60,11 @@ fn main() {
                     noc[k] = if x > 40 { d } else { 0.0 };
                 }
                 obj[k] = car as u8;
-                est[k] = if rng.next() < 0.05 { f32::INFINITY } else { d + (rng.next() - 0.5) * 4.0 };
+                est[k] = if rng.next() < 0.05 {
+                    f32::INFINITY
+                } else {
+                    d + (rng.next() - 0.5) * 4.0
+                };
             }
         }
         let img: ImageBuffer<Rgb<u8>, _> = ImageBuffer::from_fn(W as u32, H as u32, |x, y| {
@@ -65,10 +73,21 @@ fn main() {
         });
         img.save(t.join("image_2").join(&name)).unwrap();
         img.save(t.join("image_3").join(&name)).unwrap();
-        let as_map = |v: &[f32]| DisparityMap::new(W, H, v.iter().map(|&d| if d > 0.0 { d } else { f32::INFINITY }).collect());
+        let as_map = |v: &[f32]| {
+            DisparityMap::new(
+                W,
+                H,
+                v.iter()
+                    .map(|&d| if d > 0.0 { d } else { f32::INFINITY })
+                    .collect(),
+            )
+        };
         write_kitti_png(&t.join("disp_occ_0").join(&name), &as_map(&occ)).unwrap();
         write_kitti_png(&t.join("disp_noc_0").join(&name), &as_map(&noc)).unwrap();
-        ImageBuffer::<Luma<u8>, _>::from_raw(W as u32, H as u32, obj).unwrap().save(t.join("obj_map").join(&name)).unwrap();
+        ImageBuffer::<Luma<u8>, _>::from_raw(W as u32, H as u32, obj)
+            .unwrap()
+            .save(t.join("obj_map").join(&name))
+            .unwrap();
         write_kitti_png(&pred.join(&name), &DisparityMap::new(W, H, est)).unwrap();
     });
     println!("wrote {n} frames under {}", out.display());

@@ -1,86 +1,23 @@
 //! Scoring stored predictions against a dataset's ground truth.
 
 use crate::datasets::{self, middlebury::Calib, DatasetKind, DatasetSpec, Sample};
-use crate::error_map::{self, Rgb};
+use crate::evaluation::error_map::{self, Rgb};
+use crate::evaluation::metrics::protocol::Validity;
+use crate::evaluation::metrics::{
+    self, kitti, middlebury as mb, uncertainty, InvalidPolicy, MetricSet, PixelRule, Prepared,
+    Protocol, ProtocolName, Region,
+};
+use crate::evaluation::scores::{
+    assemble, region_metrics, ImageScore, Pictures, RegionScore, Report, Skipped,
+};
 use crate::io::{self, image_file::image_size, DisparityMap};
-use crate::metrics::{self, kitti, middlebury as mb, uncertainty, ProtocolName, Accum, InvalidPolicy, MetricSet, PixelRule, Pooling, Prepared, Protocol, Region};
-use crate::metrics::protocol::Validity;
-use crate::outputs::{self, OutputPlan};
+use crate::outputs::plan::OutputPlan;
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
 /// Extensions searched for a prediction, in order.
 pub const PRED_EXTENSIONS: [&str; 4] = ["pfm", "exr", "png", "npy"];
-
-/// One region of one image.
-#[derive(Clone, Debug)]
-pub struct RegionScore {
-    pub region: Region,
-    pub acc: Accum,
-    /// KITTI: the same counts over the originally valid predictions only.
-    pub est: Option<Accum>,
-    /// None when the region has no ground-truth pixel after filtering.
-    pub metrics: Option<MetricSet>,
-}
-
-#[derive(Clone, Debug)]
-pub struct ImageScore {
-    pub id: String,
-    /// Position in the dataset's listing before sharding: merged parts are put
-    /// back in this order, so their sums run as in the whole run.
-    pub index: usize,
-    pub regions: Vec<RegionScore>,
-    /// The pictures written for this image (--error-maps, --report).
-    pub pictures: Option<Pictures>,
-}
-
-/// Where an image's pictures are: its left view, the error map and the colour
-/// map of the prediction (absolute paths, so a merged report finds them).
-#[derive(Clone, Debug, PartialEq)]
-pub struct Pictures {
-    pub left: PathBuf,
-    pub error: PathBuf,
-    pub color: PathBuf,
-}
-
-/// A sample left out of the scores, with the reason.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Skipped {
-    pub index: usize,
-    pub id: String,
-    pub reason: String,
-}
-
-#[derive(Clone, Debug)]
-pub struct Report {
-    pub dataset: DatasetKind,
-    pub protocol: Protocol,
-    pub notes: Vec<String>,
-    pub images: Vec<ImageScore>,
-    pub summary: Vec<(Region, Option<MetricSet>)>,
-    /// Samples left out under --skip-missing, in listing order.
-    pub skipped: Vec<Skipped>,
-    /// Which part of the listing this is (None: all of it).
-    pub shard: Option<(usize, usize)>,
-    /// Samples in the whole listing, before sharding.
-    pub listed: usize,
-    /// The resolution the listing found (Middlebury: 1, 2 or 4), which the protocol depends on.
-    pub split_factor: u32,
-    /// The listing's own notes (the warnings about hidden invalid pixels are derived from the summary).
-    pub listing_notes: Vec<String>,
-}
-
-impl Report {
-    /// Images with no ground-truth pixel in the primary region after filtering.
-    pub fn without_ground_truth(&self) -> Vec<&str> {
-        self.images
-            .iter()
-            .filter(|im| im.regions.iter().any(|r| r.region == self.protocol.primary && r.metrics.is_none()))
-            .map(|im| im.id.as_str())
-            .collect()
-    }
-}
 
 /// Where the prediction of `sample` is stored: PRED_DIR/<id>.<ext>.
 pub fn find_prediction(pred_dir: &Path, sample: &Sample) -> Result<PathBuf> {
@@ -101,14 +38,27 @@ fn read_mask(path: &Path, size: (usize, usize)) -> Result<Vec<u8>> {
     let img = io::image_file::decode_image(path)?.to_luma8();
     let (w, h) = img.dimensions();
     if (w as usize, h as usize) != size {
-        bail!("{}: mask is {w}x{h}, the ground truth is {}x{}", path.display(), size.0, size.1);
+        bail!(
+            "{}: mask is {w}x{h}, the ground truth is {}x{}",
+            path.display(),
+            size.0,
+            size.1
+        );
     }
     Ok(img.into_raw())
 }
 
 fn check_size(path: &Path, got: (usize, usize), want: (usize, usize), what: &Path) -> Result<()> {
     if got != want {
-        bail!("{}: size {}x{} does not match {} ({}x{})", path.display(), got.0, got.1, what.display(), want.0, want.1);
+        bail!(
+            "{}: size {}x{} does not match {} ({}x{})",
+            path.display(),
+            got.0,
+            got.1,
+            what.display(),
+            want.0,
+            want.1
+        );
     }
     Ok(())
 }
@@ -132,12 +82,20 @@ pub fn score_sample(
     pictures: bool,
     std: Option<(DisparityMap, &Path)>,
 ) -> Result<(ImageScore, Option<(Rgb, Rgb)>)> {
-    let gt_path = sample.gt.as_ref().with_context(|| format!("sample {}: no ground truth in this dataset", sample.id))?;
+    let gt_path = sample
+        .gt
+        .as_ref()
+        .with_context(|| format!("sample {}: no ground truth in this dataset", sample.id))?;
     let gt = io::read_disparity(gt_path)?;
     let size = gt.size();
     // The views must agree with each other and with the ground truth.
     let left_size = image_size(&sample.left)?;
-    check_size(&sample.right, image_size(&sample.right)?, left_size, &sample.left)?;
+    check_size(
+        &sample.right,
+        image_size(&sample.right)?,
+        left_size,
+        &sample.left,
+    )?;
     check_size(gt_path, size, left_size, &sample.left)?;
 
     let mut pred = pred_map;
@@ -149,16 +107,27 @@ pub fn score_sample(
         None => None,
     };
     if protocol.upsample_lower_res {
-        let k = mb::resolution_factor(pred.size(), size).with_context(|| format!("{}: wrong size", pred_path.display()))?;
+        let k = mb::resolution_factor(pred.size(), size)
+            .with_context(|| format!("{}: wrong size", pred_path.display()))?;
         pred = mb::upsample_nearest(&pred, k);
         std = std.map(|s| mb::upsample_nearest(&s, k)); // a spread scales with the disparity
     } else {
         check_size(pred_path, pred.size(), size, gt_path)?;
     }
-    let valid: Vec<bool> = pred.data.iter().map(|&d| is_valid(protocol.validity, d, size.0)).collect();
+    let valid: Vec<bool> = pred
+        .data
+        .iter()
+        .map(|&d| is_valid(protocol.validity, d, size.0))
+        .collect();
     if protocol.clamp_to_ndisp {
-        let calib = sample.calib.as_ref().with_context(|| format!("sample {}: no calib.txt for ndisp", sample.id))?;
-        let ndisp = Calib::read(calib)?.ndisp().with_context(|| format!("{}: cannot use", calib.display()))? as f32;
+        let calib = sample
+            .calib
+            .as_ref()
+            .with_context(|| format!("sample {}: no calib.txt for ndisp", sample.id))?;
+        let ndisp = Calib::read(calib)?
+            .ndisp()
+            .with_context(|| format!("{}: cannot use", calib.display()))?
+            as f32;
         for (d, &ok) in pred.data.iter_mut().zip(&valid) {
             if ok {
                 *d = d.clamp(0.0, ndisp);
@@ -176,11 +145,20 @@ pub fn score_sample(
     let fill = protocol.invalid == InvalidPolicy::FillBackground;
     let main = if fill {
         // Every pixel has a value after interpolation (or -1 if none had one).
-        Prepared { values: kitti::interpolate_background(&pred), valid: vec![true; valid.len()] }
+        Prepared {
+            values: kitti::interpolate_background(&pred),
+            valid: vec![true; valid.len()],
+        }
     } else {
-        Prepared { values: pred.clone(), valid: valid.clone() }
+        Prepared {
+            values: pred.clone(),
+            valid: valid.clone(),
+        }
     };
-    let original = fill.then(|| Prepared { values: pred, valid });
+    let original = fill.then_some(Prepared {
+        values: pred,
+        valid,
+    });
 
     let obj_map = match (&sample.obj_map, fill) {
         (Some(p), true) => Some(read_mask(p, size)?),
@@ -197,7 +175,12 @@ pub fn score_sample(
             Some(noc)
         }
         (_, Some(m)) => {
-            let data = gt.data.iter().zip(m).map(|(&g, &mv)| if mv == 255 { g } else { f32::INFINITY }).collect();
+            let data = gt
+                .data
+                .iter()
+                .zip(m)
+                .map(|(&g, &mv)| if mv == 255 { g } else { f32::INFINITY })
+                .collect();
             Some(DisparityMap::new(size.0, size.1, data))
         }
         _ => None, // this dataset has no occlusion information
@@ -219,28 +202,59 @@ pub fn score_sample(
             },
         };
         let acc = metrics::score(region_gt, &main, obj_map.as_deref(), &rule);
-        let est = original.as_ref().map(|o| metrics::score(region_gt, o, obj_map.as_deref(), &rule));
+        let est = original
+            .as_ref()
+            .map(|o| metrics::score(region_gt, o, obj_map.as_deref(), &rule));
         let mut metrics = region_metrics(&acc, est.as_ref(), &rule, protocol);
         if let (Some(m), Some(std)) = (metrics.as_mut(), &std) {
             // Over the prediction as made (before any filling of its holes).
             let made = original.as_ref().unwrap_or(&main);
-            m.extend(uncertainty_metrics(region_gt, &made.values, &made.valid, std, &rule));
+            m.extend(uncertainty_metrics(
+                region_gt,
+                &made.values,
+                &made.valid,
+                std,
+                &rule,
+            ));
         }
         let mut acc = acc;
         acc.errors = Vec::new(); // only needed for this image's quantiles
-        regions.push(RegionScore { region, acc, est, metrics });
+        regions.push(RegionScore {
+            region,
+            acc,
+            est,
+            metrics,
+        });
     }
-    Ok((ImageScore { id: sample.id.clone(), index: 0, regions, pictures: None }, drawn))
+    Ok((
+        ImageScore {
+            id: sample.id.clone(),
+            index: 0,
+            regions,
+            pictures: None,
+        },
+        drawn,
+    ))
 }
 
 /// AUSE (against the oracle and a random ranking) and Spearman's correlation of the
 /// spread `std` with the error, over the pixels with ground truth (under the rule's
 /// filter), a valid prediction and a finite spread.
-fn uncertainty_metrics(gt: &DisparityMap, pred: &DisparityMap, valid: &[bool], std: &DisparityMap, rule: &PixelRule) -> MetricSet {
+fn uncertainty_metrics(
+    gt: &DisparityMap,
+    pred: &DisparityMap,
+    valid: &[bool],
+    std: &DisparityMap,
+    rule: &PixelRule,
+) -> MetricSet {
     let (mut errors, mut spread) = (Vec::new(), Vec::new());
     for i in 0..gt.data.len() {
         let g = gt.data[i];
-        if g.is_finite() && rule.gt_max.is_none_or(|m| g.abs() < m) && valid[i] && std.data[i].is_finite() {
+        if g.is_finite()
+            && rule.gt_max.is_none_or(|m| g.abs() < m)
+            && valid[i]
+            && std.data[i].is_finite()
+        {
             errors.push((pred.data[i] - g).abs());
             spread.push(std.data[i]);
         }
@@ -249,7 +263,11 @@ fn uncertainty_metrics(gt: &DisparityMap, pred: &DisparityMap, valid: &[bool], s
         return Vec::new();
     }
     let (ause, ause_random) = uncertainty::ause(&errors, &spread);
-    vec![("ause".into(), ause), ("ause_random".into(), ause_random), ("spearman".into(), uncertainty::spearman(&spread, &errors))]
+    vec![
+        ("ause".into(), ause),
+        ("ause_random".into(), ause_random),
+        ("spearman".into(), uncertainty::spearman(&spread, &errors)),
+    ]
 }
 
 /// The spread file beside a prediction: X.std.EXT for X.EXT.
@@ -261,64 +279,18 @@ pub fn std_path(pred: &Path) -> Option<PathBuf> {
 
 /// Whether the scene's calib.txt says its disparities are integers (isint=1).
 fn scene_is_integer(sample: &Sample) -> Result<bool> {
-    let Some(calib) = &sample.calib else { return Ok(false) };
-    Ok(Calib::read(calib)?.number("isint")?.is_some_and(|v| v == 1.0))
-}
-
-/// Metrics of one region from its accumulators, including the KITTI
-/// `*_est` figures and density where the protocol fills invalid pixels.
-fn region_metrics(acc: &Accum, est: Option<&Accum>, rule: &PixelRule, protocol: &Protocol) -> Option<MetricSet> {
-    let mut m = metrics::derive(acc, rule, protocol.invalid, protocol.quantiles)?;
-    if let Some(est) = est {
-        // As the KITTI 2012 devkit scores it: a frame with nothing valid gets 0.
-        let zero = protocol.empty_est_scores_zero && est.valid == 0;
-        if let Some(e) = metrics::derive(est, rule, InvalidPolicy::Exclude, false) {
-            for (k, v) in e {
-                if k != "coverage" && k != "rmse" {
-                    m.push((format!("{k}_est"), if zero { 0.0 } else { v }));
-                }
-            }
-        }
-        m.push(("density".into(), 100.0 * est.valid as f64 / est.total as f64));
-    }
-    Some(m)
-}
-
-/// Summary of one region over all images, taking each metric from the
-/// pooling the protocol prescribes for its kind (errors or rates).
-pub fn summarize(images: &[ImageScore], region: Region, protocol: &Protocol) -> Option<MetricSet> {
-    let rule = protocol.pixel_rule();
-    let scores: Vec<&RegionScore> = images.iter().flat_map(|im| im.regions.iter().filter(|r| r.region == region)).collect();
-    if scores.is_empty() {
-        return None;
-    }
-    let mut total = Accum::new(rule.thresholds.len());
-    let mut total_est: Option<Accum> = None;
-    for s in &scores {
-        total.merge(&s.acc);
-        if let Some(e) = &s.est {
-            total_est.get_or_insert_with(|| Accum::new(rule.thresholds.len())).merge(e);
-        }
-    }
-    let pooled = region_metrics(&total, total_est.as_ref(), &rule, protocol);
-    let mean = metrics::mean_over_images(scores.iter().filter_map(|s| s.metrics.as_ref()));
-    let template = mean.as_ref().or(pooled.as_ref())?;
-    let pick = |key: &str| -> Option<f64> {
-        let error = metrics::is_error_metric(key);
-        let pooling = if error { protocol.error_pooling } else { protocol.rate_pooling };
-        let from = match pooling {
-            Pooling::Pixel => pooled.as_ref().filter(|p| p.iter().any(|(k, _)| k == key)).or(mean.as_ref()),
-            Pooling::ImageMean => mean.as_ref(),
-        };
-        from.and_then(|set| set.iter().find(|(k, _)| k == key).map(|(_, v)| *v))
+    let Some(calib) = &sample.calib else {
+        return Ok(false);
     };
-    Some(template.iter().filter_map(|(k, _)| pick(k).map(|v| (k.clone(), v))).collect())
+    Ok(Calib::read(calib)?
+        .number("isint")?
+        .is_some_and(|v| v == 1.0))
 }
 
 /// The model `eval` runs on every sample when there are no stored predictions.
 #[derive(Clone, Debug)]
 pub struct ModelRun {
-    pub engine: crate::infer::EngineSpec,
+    pub engine: crate::engine::runner::EngineSpec,
     /// Memory a pair may use, in bytes (None: what the machine has available).
     pub max_memory: Option<u64>,
 }
@@ -350,19 +322,29 @@ pub struct EvalJob {
 impl EvalJob {
     /// The folder the pictures are written to, if any are wanted.
     pub fn maps_dir(&self) -> Option<PathBuf> {
-        self.error_maps.clone().or_else(|| self.report_dir.as_ref().map(|d| d.join("maps")))
+        self.error_maps
+            .clone()
+            .or_else(|| self.report_dir.as_ref().map(|d| d.join("maps")))
     }
 }
 
 /// The error map and colour map file names of a sample under `dir`.
 pub fn picture_paths(dir: &Path, id: &str) -> Result<(PathBuf, PathBuf)> {
-    Ok((outputs::output_path(dir, id, ".error.png")?, outputs::output_path(dir, id, ".color.png")?))
+    Ok((
+        crate::outputs::plan::output_path(dir, id, ".error.png")?,
+        crate::outputs::plan::output_path(dir, id, ".color.png")?,
+    ))
 }
 
 /// Writes the JSON and CSV results together: both are in place, or neither is touched.
 pub fn write_results(report: &Report, json: Option<&Path>, csv: Option<&Path>) -> Result<()> {
-    let json_text = json.map(|_| serde_json::to_string_pretty(&crate::report::to_json(report)).map(|t| t + "\n")).transpose()?;
-    let csv_text = csv.map(|_| crate::report::to_csv(report));
+    let json_text = json
+        .map(|_| {
+            serde_json::to_string_pretty(&crate::evaluation::report::json::to_json(report))
+                .map(|t| t + "\n")
+        })
+        .transpose()?;
+    let csv_text = csv.map(|_| crate::evaluation::report::csv::to_csv(report));
     let mut files: Vec<(&Path, &[u8])> = Vec::new();
     if let (Some(p), Some(t)) = (json, &json_text) {
         files.push((p, t.as_bytes()));
@@ -375,12 +357,20 @@ pub fn write_results(report: &Report, json: Option<&Path>, csv: Option<&Path>) -
 
 /// Writes the results (JSON and CSV together) and the HTML report, after checking
 /// that none of them replaces one of `inputs` (a merge's parts) or another output.
-pub fn write_outputs(report: &Report, json: Option<&Path>, csv: Option<&Path>, report_dir: Option<&Path>, inputs: &[PathBuf]) -> Result<()> {
+pub fn write_outputs(
+    report: &Report,
+    json: Option<&Path>,
+    csv: Option<&Path>,
+    report_dir: Option<&Path>,
+    inputs: &[PathBuf],
+) -> Result<()> {
     let mut plan = OutputPlan::new();
     inputs.iter().for_each(|p| plan.input(p));
     for im in &report.images {
         if let Some(p) = &im.pictures {
-            [&p.left, &p.error, &p.color].into_iter().for_each(|f| plan.input(f));
+            [&p.left, &p.error, &p.color]
+                .into_iter()
+                .for_each(|f| plan.input(f));
         }
     }
     for p in json.iter().chain(csv.iter()) {
@@ -388,23 +378,26 @@ pub fn write_outputs(report: &Report, json: Option<&Path>, csv: Option<&Path>, r
     }
     if let Some(dir) = report_dir {
         let ids: Vec<&str> = report.images.iter().map(|im| im.id.as_str()).collect();
-        for p in crate::html_report::planned_files(dir, &ids)? {
+        for p in crate::evaluation::report::html::planned_files(dir, &ids)? {
             plan.output(&p)?;
         }
     }
     plan.check()?;
     write_results(report, json, csv)?;
     if let Some(dir) = report_dir {
-        crate::html_report::write(report, dir)?;
+        crate::evaluation::report::html::write(report, dir)?;
     }
     Ok(())
 }
 
 /// Lists the dataset, scores every prediction in parallel and summarises.
 pub fn run(job: &EvalJob) -> Result<Report> {
-    // The listing needs the protocol's name only (subset defaults); the
-    // protocol itself needs the split the listing found.
-    let listing = datasets::list(job.kind, &job.spec, job.protocol)?;
+    // The listing takes the protocol's default subset; the protocol itself needs the split
+    // the listing found.
+    let mut spec = job.spec.clone();
+    spec.subset
+        .get_or_insert_with(|| job.protocol.sceneflow_subset().into());
+    let listing = datasets::list(job.kind, &spec)?;
     let mut protocol = Protocol::new(job.kind, job.protocol, listing.split_factor)?;
     if let Some(t) = &job.thresholds {
         protocol = protocol.with_thresholds(t.clone());
@@ -424,15 +417,26 @@ pub fn run(job: &EvalJob) -> Result<Report> {
         );
     }
     let listed = listing.samples.len();
-    let samples = datasets::take_shard(listing.samples.into_iter().enumerate().collect(), job.shard);
+    let samples =
+        datasets::take_shard(listing.samples.into_iter().enumerate().collect(), job.shard);
     let mut skipped = Vec::new();
     // Missing files are found up front, so a run does not fail at image 190 of 200.
     let mut present: Vec<(usize, Sample)> = Vec::with_capacity(samples.len());
     for (index, s) in samples {
-        let missing = s.first_missing_file().cloned().map(|p| format!("{}: file not found", p.display()));
+        let missing = s
+            .first_missing_file()
+            .cloned()
+            .map(|p| format!("{}: file not found", p.display()));
         match missing {
-            Some(reason) if job.skip_missing => skipped.push(Skipped { index, id: s.id.clone(), reason }),
-            Some(reason) => bail!("{reason} (sample {}); --skip-missing skips such samples", s.id),
+            Some(reason) if job.skip_missing => skipped.push(Skipped {
+                index,
+                id: s.id.clone(),
+                reason,
+            }),
+            Some(reason) => bail!(
+                "{reason} (sample {}); --skip-missing skips such samples",
+                s.id
+            ),
             None => present.push((index, s)),
         }
     }
@@ -446,7 +450,7 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     }
     if let (Some(_), Some(dir)) = (&job.model, &job.save_dir) {
         for (_, s) in &present {
-            plan.output(&outputs::output_path(dir, &s.id, ".pfm")?)?;
+            plan.output(&crate::outputs::plan::output_path(dir, &s.id, ".pfm")?)?;
         }
     }
     let maps_dir = job.maps_dir();
@@ -459,24 +463,36 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     }
     if let Some(dir) = &job.report_dir {
         let ids: Vec<&str> = present.iter().map(|(_, s)| s.id.as_str()).collect();
-        for p in crate::html_report::planned_files(dir, &ids)? {
+        for p in crate::evaluation::report::html::planned_files(dir, &ids)? {
             plan.output(&p)?;
         }
     }
     plan.check()?;
     // The model loads once the run is known to be well formed.
     let engine = job.model.as_ref().map(|m| m.engine.load()).transpose()?;
-    let budget = crate::memory::Budget::new(job.model.as_ref().and_then(|m| m.max_memory))?;
+    let budget = crate::engine::runner::Budget::new(job.model.as_ref().and_then(|m| m.max_memory))?;
     if let (Some(_), Some(dir)) = (&engine, &job.save_dir) {
-        crate::infer::prepare_output_dir(dir)?;
+        crate::outputs::files::prepare_output_dir(dir)?;
     }
-    let predict = |s: &Sample, engine: &crate::infer::Engine| -> Result<DisparityMap> {
+    let predict = |s: &Sample, engine: &crate::engine::runner::Engine| -> Result<DisparityMap> {
         budget.check(engine, image_size(&s.left)?, &s.left)?;
         let (l, r) = io::read_pair(&s.left, &s.right)?;
-        engine.predict(&l, &r, &mut crate::infer::StageTimes::default())
+        engine.predict(&l, &r, &mut crate::engine::runner::StageTimes::default())
     };
-    crate::interrupt::counting(if engine.is_some() { "prediction(s)" } else { "result file(s)" });
-    let bar = crate::progress::bar(present.len() as u64, if engine.is_some() { "inferring" } else { "scoring" }, job.progress);
+    crate::interrupt::counting(if engine.is_some() {
+        "prediction(s)"
+    } else {
+        "result file(s)"
+    });
+    let bar = crate::progress::bar(
+        present.len() as u64,
+        if engine.is_some() {
+            "inferring"
+        } else {
+            "scoring"
+        },
+        job.progress,
+    );
     let stale_spreads = std::sync::atomic::AtomicUsize::new(0);
     let one = |index: usize, s: &Sample| -> Result<ImageScore> {
         let (map, path) = match &engine {
@@ -484,7 +500,7 @@ pub fn run(job: &EvalJob) -> Result<Report> {
                 let map = predict(s, engine)?;
                 let path = match &job.save_dir {
                     Some(dir) => {
-                        let p = outputs::output_path(dir, &s.id, ".pfm")?;
+                        let p = crate::outputs::plan::output_path(dir, &s.id, ".pfm")?;
                         io::pfm::write_pfm(&p, &map)?;
                         crate::interrupt::done_one();
                         p
@@ -511,14 +527,21 @@ pub fn run(job: &EvalJob) -> Result<Report> {
                 fresh
             }),
         };
-        let std = std_file.as_ref().map(|p| io::read_disparity(p).map(|m| (m, p.as_path()))).transpose()?;
+        let std = std_file
+            .as_ref()
+            .map(|p| io::read_disparity(p).map(|m| (m, p.as_path())))
+            .transpose()?;
         let (mut score, drawn) = score_sample(s, map, &path, &protocol, maps_dir.is_some(), std)?;
         score.index = index;
         if let (Some(dir), Some((error, color))) = (&maps_dir, drawn) {
             let (error_path, color_path) = picture_paths(dir, &s.id)?;
             error_map::write_png(&error_path, &error)?;
             error_map::write_png(&color_path, &color)?;
-            score.pictures = Some(Pictures { left: absolute(&s.left), error: absolute(&error_path), color: absolute(&color_path) });
+            score.pictures = Some(Pictures {
+                left: absolute(&s.left),
+                error: absolute(&error_path),
+                color: absolute(&color_path),
+            });
         }
         bar.inc(1);
         Ok(score)
@@ -526,9 +549,15 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     // Stored predictions stream through all cores; a model already uses them
     // all per sample, so samples then go one at a time (bounded memory).
     let results: Vec<(usize, String, Result<ImageScore>)> = if engine.is_some() {
-        present.iter().map(|(i, s)| (*i, s.id.clone(), one(*i, s))).collect()
+        present
+            .iter()
+            .map(|(i, s)| (*i, s.id.clone(), one(*i, s)))
+            .collect()
     } else {
-        present.par_iter().map(|(i, s)| (*i, s.id.clone(), one(*i, s))).collect()
+        present
+            .par_iter()
+            .map(|(i, s)| (*i, s.id.clone(), one(*i, s)))
+            .collect()
     };
     bar.finish_and_clear();
     let stale = stale_spreads.into_inner();
@@ -539,7 +568,11 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     for (index, id, r) in results {
         match r {
             Ok(score) => images.push(score),
-            Err(e) if job.skip_missing => skipped.push(Skipped { index, id, reason: format!("{e:#}") }),
+            Err(e) if job.skip_missing => skipped.push(Skipped {
+                index,
+                id,
+                reason: format!("{e:#}"),
+            }),
             Err(e) => return Err(e),
         }
     }
@@ -548,57 +581,18 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     if images.is_empty() && shard.is_none() {
         bail!("no sample could be scored ({} skipped)", skipped.len());
     }
-    Ok(assemble(job.kind, protocol, listing.notes, images, skipped, shard, listed, listing.split_factor))
-}
-
-/// The report of scored images: skipped samples in listing order, the summaries
-/// pooled as the protocol says, and the notes. The one place a report is made,
-/// for a run and for a merge of parts alike.
-#[allow(clippy::too_many_arguments)]
-pub fn assemble(
-    dataset: DatasetKind,
-    protocol: Protocol,
-    listing_notes: Vec<String>,
-    images: Vec<ImageScore>,
-    mut skipped: Vec<Skipped>,
-    shard: Option<(usize, usize)>,
-    listed: usize,
-    split_factor: u32,
-) -> Report {
-    skipped.sort_by_key(|s| s.index);
-    let summary: Vec<(Region, Option<MetricSet>)> =
-        protocol.regions.iter().map(|&r| (r, summarize(&images, r, &protocol))).filter(|(_, m)| m.is_some()).collect();
-    let mut notes = listing_notes.clone();
-    notes.extend(hidden_invalid_warnings(&summary, &protocol));
-    Report { dataset, protocol, notes, images, summary, skipped, shard, listed, split_factor, listing_notes }
+    Ok(assemble(
+        job.kind,
+        protocol,
+        listing.notes,
+        images,
+        skipped,
+        shard,
+        listed,
+        listing.split_factor,
+    ))
 }
 
 fn absolute(p: &Path) -> PathBuf {
     std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())
-}
-
-/// A warning for each summary whose epe/bad/d1 leave out pixels without a valid
-/// prediction (an all-NaN prediction would otherwise read as d1 = 0): the protocols
-/// that count them only in `invalid`, and ETH3D's, which reports `coverage`.
-fn hidden_invalid_warnings(summary: &[(Region, Option<MetricSet>)], protocol: &Protocol) -> Vec<String> {
-    let get = |m: &MetricSet, k: &str| m.iter().find(|(key, _)| key == k).map(|(_, v)| *v);
-    summary
-        .iter()
-        .filter_map(|(region, m)| {
-            let m = m.as_ref()?;
-            let missing = match protocol.invalid {
-                InvalidPolicy::CountAsBad => get(m, "invalid")?,
-                InvalidPolicy::Exclude => 100.0 - get(m, "coverage")?,
-                InvalidPolicy::FillBackground => return None,
-            };
-            (missing > 0.0).then(|| {
-                format!(
-                    "warning: {}: {missing:.2}% of the ground-truth pixels have no valid prediction; the {} protocol leaves them out of epe, bad and d1 (see {})",
-                    region.name(),
-                    protocol.name,
-                    if protocol.invalid == InvalidPolicy::Exclude { "coverage" } else { "invalid and totbad" }
-                )
-            })
-        })
-        .collect()
 }

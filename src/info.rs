@@ -8,10 +8,14 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 fn describe_safetensors(path: &Path) -> Result<String> {
-    let h = crate::manifest::read_safetensors_header(path)?;
+    let h = crate::weights::manifest::read_safetensors_header(path)?;
     let mut out = String::new();
     // The header check bounds every tensor by the file's size, so these sums cannot overflow.
-    let params: u64 = h.tensors.values().map(|(_, s)| crate::io::limits::checked_product(s).unwrap_or(u64::MAX)).fold(0, u64::saturating_add);
+    let params: u64 = h
+        .tensors
+        .values()
+        .map(|(_, s)| crate::io::limits::checked_product(s).unwrap_or(u64::MAX))
+        .fold(0, u64::saturating_add);
     let mut dtypes: BTreeMap<&str, usize> = BTreeMap::new();
     for (d, _) in h.tensors.values() {
         *dtypes.entry(d.as_str()).or_default() += 1;
@@ -20,7 +24,15 @@ fn describe_safetensors(path: &Path) -> Result<String> {
     writeln!(out, "  tensors:    {}", h.tensors.len())?;
     writeln!(out, "  parameters: {params}")?;
     writeln!(out, "  data:       {:.2} MB", h.data_bytes as f64 / 1e6)?;
-    writeln!(out, "  dtypes:     {}", dtypes.iter().map(|(d, n)| format!("{d} x{n}")).collect::<Vec<_>>().join(", "))?;
+    writeln!(
+        out,
+        "  dtypes:     {}",
+        dtypes
+            .iter()
+            .map(|(d, n)| format!("{d} x{n}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    )?;
     match h.metadata.get("config") {
         Some(cfg) => {
             let name = serde_json::from_str::<serde_json::Value>(cfg)
@@ -29,7 +41,10 @@ fn describe_safetensors(path: &Path) -> Result<String> {
                 .unwrap_or_else(|| "(unnamed)".into());
             writeln!(out, "  config:     {name}")?;
         }
-        None => writeln!(out, "  config:     none stored (not converted by stereoflow)")?,
+        None => writeln!(
+            out,
+            "  config:     none stored (not converted by stereoflow)"
+        )?,
     }
     for (k, v) in h.metadata.iter().filter(|(k, _)| k.as_str() != "config") {
         writeln!(out, "  meta {k}: {v}")?;
@@ -40,7 +55,12 @@ fn describe_safetensors(path: &Path) -> Result<String> {
 fn describe_disparity(path: &Path) -> Result<String> {
     let m = io::read_disparity(path)?;
     let finite: Vec<f32> = m.data.iter().copied().filter(|v| v.is_finite()).collect();
-    let mut out = format!("{}: disparity map {}x{}\n", path.display(), m.width, m.height);
+    let mut out = format!(
+        "{}: disparity map {}x{}\n",
+        path.display(),
+        m.width,
+        m.height
+    );
     writeln!(out, "  finite pixels: {} of {}", finite.len(), m.data.len())?;
     if !finite.is_empty() {
         let min = finite.iter().copied().fold(f32::INFINITY, f32::min);
@@ -56,14 +76,29 @@ fn describe_dataset(path: &Path, kind: Option<DatasetKind>, spec: &DatasetSpec) 
     spec.root = path.to_path_buf();
     let kinds: Vec<DatasetKind> = match kind {
         Some(k) => vec![k],
-        None => vec![DatasetKind::Kitti2015, DatasetKind::Kitti2012, DatasetKind::Middlebury, DatasetKind::Eth3d, DatasetKind::SceneFlow],
+        None => vec![
+            DatasetKind::Kitti2015,
+            DatasetKind::Kitti2012,
+            DatasetKind::Middlebury,
+            DatasetKind::Eth3d,
+            DatasetKind::SceneFlow,
+        ],
     };
     let mut last_err = None;
     for k in kinds {
-        match datasets::list(k, &spec, crate::metrics::ProtocolName::Official) {
+        match datasets::list(k, &spec) {
             Ok(listing) => {
-                let missing = listing.samples.iter().filter(|s| s.first_missing_file().is_some()).count();
-                let mut out = format!("{}: {} dataset, {} samples\n", path.display(), k.name(), listing.samples.len());
+                let missing = listing
+                    .samples
+                    .iter()
+                    .filter(|s| s.first_missing_file().is_some())
+                    .count();
+                let mut out = format!(
+                    "{}: {} dataset, {} samples\n",
+                    path.display(),
+                    k.name(),
+                    listing.samples.len()
+                );
                 for n in &listing.notes {
                     writeln!(out, "  {n}")?;
                 }
@@ -78,14 +113,23 @@ fn describe_dataset(path: &Path, kind: Option<DatasetKind>, spec: &DatasetSpec) 
     }
     match (kind, last_err) {
         (Some(_), Some(e)) => Err(e),
-        _ => bail!("{}: no known dataset layout found (give --dataset to see why)", path.display()),
+        _ => bail!(
+            "{}: no known dataset layout found (give --dataset to see why)",
+            path.display()
+        ),
     }
 }
 
 /// Decodes the whole image, so a truncated or corrupt file is reported, not only its header.
 fn describe_image(path: &Path) -> Result<String> {
     let img = io::image_file::decode_image(path)?;
-    Ok(format!("{}: image {}x{}, {:?}\n", path.display(), img.width(), img.height(), img.color()))
+    Ok(format!(
+        "{}: image {}x{}, {:?}\n",
+        path.display(),
+        img.width(),
+        img.height(),
+        img.color()
+    ))
 }
 
 pub fn describe(path: &Path, dataset: Option<DatasetKind>, spec: &DatasetSpec) -> Result<String> {
@@ -95,7 +139,10 @@ pub fn describe(path: &Path, dataset: Option<DatasetKind>, spec: &DatasetSpec) -
     if !path.exists() {
         bail!("{}: file not found", path.display());
     }
-    let ext = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+    let ext = path
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
     match ext.as_str() {
         "safetensors" => describe_safetensors(path),
         "pfm" | "exr" | "npy" => describe_disparity(path),

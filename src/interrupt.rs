@@ -33,7 +33,10 @@ pub fn install() {
             if what.is_empty() {
                 eprintln!("interrupted ({name})");
             } else {
-                eprintln!("interrupted ({name}): {} {what} written", DONE.load(Ordering::SeqCst));
+                eprintln!(
+                    "interrupted ({name}): {} {what} written",
+                    DONE.load(Ordering::SeqCst)
+                );
             }
             std::process::exit(128 + sig);
         }

@@ -1,34 +1,31 @@
 //! stereoflow: the StereoFlow stereo-matching model and benchmark evaluation.
 //!
-//! Modules: `io` (images and disparity formats), `metrics` (per-pixel scoring
-//! and the protocols of the official benchmarks and of the papers' scripts),
-//! `datasets` (benchmark layouts), `eval` (scoring stored predictions),
-//! `report` (table, JSON, CSV), `manifest` (the weights contract),
-//! `convert` (checkpoints to checked safetensors), `model` (the engine),
-//! `infer` (running it over pairs and datasets), `info`, `cli`, and `alloc` (the
-//! binary's allocator).
+//! The modules, from the command line down (imports point down only; docs/architecture.md
+//! has the map and the path of a pair and of a frame):
+//! - `cli`: clap options per command, made into typed jobs;
+//! - `infer`, `eval`, `info`: the commands;
+//! - `engine`: the network (one module per part of the graph) and the run-level engine
+//!   (weights, noise, memory guard); `evaluation`: metrics, protocols, scores, merge,
+//!   reports; `outputs`: where files may go and what a pair writes; `weights`: the
+//!   contract, checkpoints and `convert`; `datasets`: benchmark layouts and pair lists;
+//! - `kernels`: CPU compute behind candle CustomOps, and the binary's allocator;
+//! - `io`: image and disparity formats, atomic writes, limits, sample ids.
 
-pub mod alloc;
+// Numeric loops index several parallel buffers by one counter, and the kernels' entry
+// points take shapes as plain scalars: both read better as they are.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
 pub mod cli;
-pub mod convert;
 pub mod datasets;
-pub mod depth;
-pub mod error_map;
+pub mod engine;
 pub mod eval;
-pub mod html_report;
+pub mod evaluation;
 pub mod infer;
 pub mod info;
 pub mod interrupt;
 pub mod io;
-pub mod manifest;
-pub mod memory;
-pub mod merge;
-pub mod metrics;
-pub mod model;
+pub mod kernels;
 pub mod numpy_rng;
 pub mod outputs;
 pub mod progress;
-pub mod pth;
-pub mod report;
-pub mod samples;
-pub mod submission;
+pub mod weights;

@@ -17,9 +17,15 @@ impl Mt19937 {
         state[0] = seed;
         for i in 1..624 {
             let prev = state[i - 1];
-            state[i] = 1812433253u32.wrapping_mul(prev ^ (prev >> 30)).wrapping_add(i as u32);
+            state[i] = 1812433253u32
+                .wrapping_mul(prev ^ (prev >> 30))
+                .wrapping_add(i as u32);
         }
-        Self { state, index: 624, cached_gauss: None }
+        Self {
+            state,
+            index: 624,
+            cached_gauss: None,
+        }
     }
 
     fn twist(&mut self) {
@@ -65,7 +71,11 @@ impl Mt19937 {
             mask |= mask >> s;
         }
         loop {
-            let v = if max <= 0xffff_ffff { (self.next_u32() as u64) & mask } else { self.next_u64() & mask };
+            let v = if max <= 0xffff_ffff {
+                (self.next_u32() as u64) & mask
+            } else {
+                self.next_u64() & mask
+            };
             if v <= max {
                 return v;
             }

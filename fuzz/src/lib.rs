@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 /// The scratch folder of this fuzzer instance (created on first use). AFL++ forks
 /// every target process from one fork server, so the folder is named after the
 /// target and the parent's pid: one folder per run, not one per forked child.
-/// scripts/fuzz.sh removes it after the run.
+/// scripts/tools/fuzz.sh removes it after the run.
 pub fn scratch_dir() -> PathBuf {
     let base = if Path::new("/dev/shm").is_dir() { PathBuf::from("/dev/shm") } else { std::env::temp_dir() };
     let exe = std::env::current_exe().ok().and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()));

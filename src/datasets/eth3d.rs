@@ -12,17 +12,28 @@ pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
     }
     let test = split == "test"; // two_view_test: images only
     let folder = format!("two_view_{split}");
-    let images = if root.join(&folder).is_dir() { root.join(&folder) } else { root.to_path_buf() };
+    let images = if root.join(&folder).is_dir() {
+        root.join(&folder)
+    } else {
+        root.to_path_buf()
+    };
     let gt_root = root.join("two_view_training_gt");
     let scenes = scene_dirs(&images, "im0.png");
     if scenes.is_empty() {
-        bail!("{}: not an ETH3D two-view folder (expected two_view_training/<scene>/im0.png)", root.display());
+        bail!(
+            "{}: not an ETH3D two-view folder (expected two_view_training/<scene>/im0.png)",
+            root.display()
+        );
     }
     let samples = scenes
         .into_iter()
         .map(|scene| {
             let name = scene.file_name().unwrap().to_owned();
-            let gt_dir = if gt_root.join(&name).is_dir() { gt_root.join(&name) } else { scene.clone() };
+            let gt_dir = if gt_root.join(&name).is_dir() {
+                gt_root.join(&name)
+            } else {
+                scene.clone()
+            };
             let left = scene.join("im0.png");
             Sample {
                 id: sample_id(root, &left),
@@ -34,5 +45,9 @@ pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
             }
         })
         .collect();
-    Ok(Listing { samples, split_factor: 1, notes: vec![] })
+    Ok(Listing {
+        samples,
+        split_factor: 1,
+        notes: vec![],
+    })
 }

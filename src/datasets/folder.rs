@@ -31,15 +31,28 @@ pub fn literal_prefix(pattern: &str) -> PathBuf {
 }
 
 pub fn list(spec: &DatasetSpec) -> Result<Listing> {
-    let left_pat = spec.left.as_deref().context("--dataset folder needs --left PATTERN")?;
-    let right_pat = spec.right.as_deref().context("--dataset folder needs --right PATTERN")?;
+    let left_pat = spec
+        .left
+        .as_deref()
+        .context("--dataset folder needs --left PATTERN")?;
+    let right_pat = spec
+        .right
+        .as_deref()
+        .context("--dataset folder needs --right PATTERN")?;
     let lefts = expand(left_pat, "left")?;
     let rights = expand(right_pat, "right")?;
     let gts = spec.gt.as_deref().map(|g| expand(g, "gt")).transpose()?;
-    let masks = spec.mask.as_deref().map(|m| expand(m, "mask")).transpose()?;
+    let masks = spec
+        .mask
+        .as_deref()
+        .map(|m| expand(m, "mask"))
+        .transpose()?;
     let check = |n: usize, what: &str| -> Result<()> {
         if n != lefts.len() {
-            bail!("--{what} matches {n} files but --left matches {}; they are paired in sorted order", lefts.len());
+            bail!(
+                "--{what} matches {n} files but --left matches {}; they are paired in sorted order",
+                lefts.len()
+            );
         }
         Ok(())
     };
@@ -50,7 +63,11 @@ pub fn list(spec: &DatasetSpec) -> Result<Listing> {
     if let Some(m) = &masks {
         check(m.len(), "mask")?;
     }
-    let root = if spec.root.as_os_str().is_empty() { literal_prefix(left_pat) } else { spec.root.clone() };
+    let root = if spec.root.as_os_str().is_empty() {
+        literal_prefix(left_pat)
+    } else {
+        spec.root.clone()
+    };
     let samples = lefts
         .iter()
         .enumerate()
@@ -66,7 +83,14 @@ pub fn list(spec: &DatasetSpec) -> Result<Listing> {
     let mut ids: Vec<&str> = samples.iter().map(|s| s.id.as_str()).collect();
     ids.sort_unstable();
     if let Some(w) = ids.windows(2).find(|w| w[0] == w[1]) {
-        bail!("two left images share the sample id {:?}; give --root so ids stay unique", w[0]);
+        bail!(
+            "two left images share the sample id {:?}; give --root so ids stay unique",
+            w[0]
+        );
     }
-    Ok(Listing { samples, split_factor: 1, notes: vec![] })
+    Ok(Listing {
+        samples,
+        split_factor: 1,
+        notes: vec![],
+    })
 }

@@ -31,7 +31,14 @@ impl Edition {
                 obj: Some("obj_map"),
                 calib: "calib_cam_to_cam",
             },
-            Edition::K2012 => Layout { left: "colored_0", right: "colored_1", occ: "disp_occ", noc: "disp_noc", obj: None, calib: "calib" },
+            Edition::K2012 => Layout {
+                left: "colored_0",
+                right: "colored_1",
+                occ: "disp_occ",
+                noc: "disp_noc",
+                obj: None,
+                calib: "calib",
+            },
         }
     }
 }
@@ -46,13 +53,21 @@ pub fn list(root: &Path, edition: Edition, split: Option<&str>) -> Result<Listin
     }
     // The test split has images and calibration only: no ground truth.
     let test = split == "testing";
-    let base = if root.join(split).join(layout.left).is_dir() { root.join(split) } else { root.to_path_buf() };
+    let base = if root.join(split).join(layout.left).is_dir() {
+        root.join(split)
+    } else {
+        root.to_path_buf()
+    };
     let left_dir = base.join(layout.left);
     if !left_dir.is_dir() {
         bail!(
             "{}: not a KITTI {} folder (expected {}/{split}/{}/)",
             root.display(),
-            if edition == Edition::K2015 { "2015" } else { "2012" },
+            if edition == Edition::K2015 {
+                "2015"
+            } else {
+                "2012"
+            },
             root.display(),
             layout.left
         );
@@ -63,7 +78,10 @@ pub fn list(root: &Path, edition: Edition, split: Option<&str>) -> Result<Listin
         .map(|left| {
             let name = left.file_name().unwrap().to_owned();
             // The calibration archive's per-frame file, where it was unpacked beside the images.
-            let frame = name.to_string_lossy().trim_end_matches("_10.png").to_string();
+            let frame = name
+                .to_string_lossy()
+                .trim_end_matches("_10.png")
+                .to_string();
             let calib = base.join(layout.calib).join(format!("{frame}.txt"));
             Sample {
                 calib: calib.is_file().then_some(calib),
@@ -71,11 +89,18 @@ pub fn list(root: &Path, edition: Edition, split: Option<&str>) -> Result<Listin
                 right: base.join(layout.right).join(&name),
                 gt: (!test).then(|| base.join(layout.occ).join(&name)),
                 gt_noc: (!test).then(|| base.join(layout.noc).join(&name)),
-                obj_map: layout.obj.filter(|_| !test).map(|o| base.join(o).join(&name)),
+                obj_map: layout
+                    .obj
+                    .filter(|_| !test)
+                    .map(|o| base.join(o).join(&name)),
                 left,
                 ..Default::default()
             }
         })
         .collect();
-    Ok(Listing { samples, split_factor: 1, notes: vec![] })
+    Ok(Listing {
+        samples,
+        split_factor: 1,
+        notes: vec![],
+    })
 }

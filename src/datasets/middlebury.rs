@@ -22,27 +22,61 @@ pub fn split_factor(split: &str) -> Result<u32> {
 fn resolve(root: &Path, split: Option<&str>) -> Result<(PathBuf, u32, bool)> {
     if let Some(s) = split {
         // F, H, Q (training) or the folder's own name: trainingH, testQ, ...
-        let (set, letter) = match s.strip_prefix("training").or_else(|| s.strip_prefix("test")) {
-            Some(l) => (if s.starts_with("test") { "test" } else { "training" }, l),
+        let (set, letter) = match s
+            .strip_prefix("training")
+            .or_else(|| s.strip_prefix("test"))
+        {
+            Some(l) => (
+                if s.starts_with("test") {
+                    "test"
+                } else {
+                    "training"
+                },
+                l,
+            ),
             None => ("training", s),
         };
         let factor = split_factor(letter)?;
         let dir = root.join(format!("{set}{}", letter.to_ascii_uppercase()));
-        return Ok((if dir.is_dir() { dir } else { root.to_path_buf() }, factor, set == "test"));
+        return Ok((
+            if dir.is_dir() {
+                dir
+            } else {
+                root.to_path_buf()
+            },
+            factor,
+            set == "test",
+        ));
     }
-    let present: Vec<&str> = ["F", "H", "Q"].into_iter().filter(|s| root.join(format!("training{s}")).is_dir()).collect();
+    let present: Vec<&str> = ["F", "H", "Q"]
+        .into_iter()
+        .filter(|s| root.join(format!("training{s}")).is_dir())
+        .collect();
     match present.as_slice() {
-        [one] => Ok((root.join(format!("training{one}")), split_factor(one)?, false)),
+        [one] => Ok((
+            root.join(format!("training{one}")),
+            split_factor(one)?,
+            false,
+        )),
         [] => {
             // A folder named trainingX / testX says its own split.
-            let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = root
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             let factor = match name.chars().last() {
-                Some(c) if name.starts_with("training") || name.starts_with("test") => split_factor(&c.to_string()).unwrap_or(1),
+                Some(c) if name.starts_with("training") || name.starts_with("test") => {
+                    split_factor(&c.to_string()).unwrap_or(1)
+                }
                 _ => 1,
             };
             Ok((root.to_path_buf(), factor, name.starts_with("test")))
         }
-        many => bail!("{}: holds several splits ({}); choose one with --split", root.display(), many.join(", ")),
+        many => bail!(
+            "{}: holds several splits ({}); choose one with --split",
+            root.display(),
+            many.join(", ")
+        ),
     }
 }
 
@@ -50,7 +84,10 @@ pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
     let (dir, factor, test) = resolve(root, split)?;
     let scenes = scene_dirs(&dir, "im0.png");
     if scenes.is_empty() {
-        bail!("{}: not a Middlebury folder (expected trainingF|H|Q/<Scene>/im0.png)", root.display());
+        bail!(
+            "{}: not a Middlebury folder (expected trainingF|H|Q/<Scene>/im0.png)",
+            root.display()
+        );
     }
     let samples = scenes
         .into_iter()
@@ -74,7 +111,11 @@ pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
         _ => "F",
     };
     let set = if test { "test" } else { "training" };
-    Ok(Listing { samples, split_factor: factor, notes: vec![format!("split {set}{letter}")] })
+    Ok(Listing {
+        samples,
+        split_factor: factor,
+        notes: vec![format!("split {set}{letter}")],
+    })
 }
 
 /// calib.txt as key = value pairs. Spacing around '=' varies between
@@ -92,21 +133,28 @@ impl Calib {
             if line.is_empty() || line.starts_with('#') {
                 continue;
             }
-            let (k, v) = line.split_once('=').with_context(|| format!("line {}: expected key=value, found {line:?}", n + 1))?;
+            let (k, v) = line
+                .split_once('=')
+                .with_context(|| format!("line {}: expected key=value, found {line:?}", n + 1))?;
             values.insert(k.trim().to_ascii_lowercase(), v.trim().to_string());
         }
         Ok(Calib { values })
     }
 
     pub fn read(path: &Path) -> Result<Calib> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
-        Calib::parse(&text).with_context(|| format!("{}: not a Middlebury calib.txt", path.display()))
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read", path.display()))?;
+        Calib::parse(&text)
+            .with_context(|| format!("{}: not a Middlebury calib.txt", path.display()))
     }
 
     pub fn number(&self, key: &str) -> Result<Option<f64>> {
         match self.values.get(key) {
             None => Ok(None),
-            Some(v) => v.parse::<f64>().map(Some).with_context(|| format!("{key} = {v:?} is not a number")),
+            Some(v) => v
+                .parse::<f64>()
+                .map(Some)
+                .with_context(|| format!("{key} = {v:?} is not a number")),
         }
     }
 

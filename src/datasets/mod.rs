@@ -5,6 +5,7 @@ pub mod eth3d;
 pub mod folder;
 pub mod kitti;
 pub mod middlebury;
+pub mod pairs;
 pub mod sceneflow;
 
 use anyhow::{bail, Result};
@@ -32,8 +33,14 @@ impl DatasetKind {
     /// By name or alias, as on the command line (e.g. from a result JSON).
     pub fn parse(s: &str) -> Result<Self> {
         <Self as clap::ValueEnum>::from_str(s, true).map_err(|_| {
-            let names: Vec<&str> = <Self as clap::ValueEnum>::value_variants().iter().map(|k| k.name()).collect();
-            anyhow::anyhow!("unknown dataset {s:?} (expected one of {})", names.join(", "))
+            let names: Vec<&str> = <Self as clap::ValueEnum>::value_variants()
+                .iter()
+                .map(|k| k.name())
+                .collect();
+            anyhow::anyhow!(
+                "unknown dataset {s:?} (expected one of {})",
+                names.join(", ")
+            )
         })
     }
 
@@ -92,7 +99,7 @@ pub struct DatasetSpec {
     /// Which part: Middlebury F, H, Q (training) or testF/testH/testQ; KITTI training or
     /// testing; ETH3D training or test. None: training (Middlebury: the only one present).
     pub split: Option<String>,
-    /// Scene Flow: "full" or "raft400"; None = the protocol's default.
+    /// Scene Flow: "full" or "raft400"; None = "full" (eval puts in its protocol's default).
     pub subset: Option<String>,
     /// Scene Flow render pass: finalpass (default) or cleanpass.
     pub pass: Option<String>,
@@ -113,18 +120,24 @@ pub struct Listing {
     pub notes: Vec<String>,
 }
 
-/// Lists the samples of `kind` under `spec.root`. `protocol` picks defaults
-/// that differ between protocols (the Scene Flow subset).
-pub fn list(kind: DatasetKind, spec: &DatasetSpec, protocol: crate::metrics::ProtocolName) -> Result<Listing> {
+/// Lists the samples of `kind` under `spec.root`.
+pub fn list(kind: DatasetKind, spec: &DatasetSpec) -> Result<Listing> {
     if kind != DatasetKind::Folder && !spec.root.is_dir() {
-        bail!("{}: dataset root not found (or not a folder)", spec.root.display());
+        bail!(
+            "{}: dataset root not found (or not a folder)",
+            spec.root.display()
+        );
     }
     let listing = match kind {
-        DatasetKind::Kitti2015 => kitti::list(&spec.root, kitti::Edition::K2015, spec.split.as_deref())?,
-        DatasetKind::Kitti2012 => kitti::list(&spec.root, kitti::Edition::K2012, spec.split.as_deref())?,
+        DatasetKind::Kitti2015 => {
+            kitti::list(&spec.root, kitti::Edition::K2015, spec.split.as_deref())?
+        }
+        DatasetKind::Kitti2012 => {
+            kitti::list(&spec.root, kitti::Edition::K2012, spec.split.as_deref())?
+        }
         DatasetKind::Middlebury => middlebury::list(&spec.root, spec.split.as_deref())?,
         DatasetKind::Eth3d => eth3d::list(&spec.root, spec.split.as_deref())?,
-        DatasetKind::SceneFlow => sceneflow::list(&spec.root, spec, protocol)?,
+        DatasetKind::SceneFlow => sceneflow::list(&spec.root, spec)?,
         DatasetKind::Folder => folder::list(spec)?,
     };
     if listing.samples.is_empty() {
@@ -135,23 +148,29 @@ pub fn list(kind: DatasetKind, spec: &DatasetSpec, protocol: crate::metrics::Pro
 
 /// `path` relative to `root` without its extension, with '/' separators;
 /// parts outside `root` are dropped so the id stays inside an output folder
-/// (see [`crate::outputs::derived_id`]).
+/// (see [`crate::io::paths::derived_id`]).
 pub fn sample_id(root: &Path, path: &Path) -> String {
-    crate::outputs::derived_id(root, path)
+    crate::io::paths::derived_id(root, path)
 }
 
 /// Part `index` of `count` of `items` (positions index, index + count, ...), as `--shard K/N` takes it.
 pub fn take_shard<T>(items: Vec<T>, shard: Option<(usize, usize)>) -> Vec<T> {
     match shard {
         None => items,
-        Some((index, count)) => items.into_iter().enumerate().filter(|(i, _)| i % count == index).map(|(_, x)| x).collect(),
+        Some((index, count)) => items
+            .into_iter()
+            .enumerate()
+            .filter(|(i, _)| i % count == index)
+            .map(|(_, x)| x)
+            .collect(),
     }
 }
 
 /// Sorted files of `dir` whose names satisfy `keep`.
 pub(crate) fn sorted_files(dir: &Path, keep: impl Fn(&str) -> bool) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
-    let entries = std::fs::read_dir(dir).map_err(|e| anyhow::anyhow!("{}: cannot list folder: {e}", dir.display()))?;
+    let entries = std::fs::read_dir(dir)
+        .map_err(|e| anyhow::anyhow!("{}: cannot list folder: {e}", dir.display()))?;
     for entry in entries.flatten() {
         let path = entry.path();
         let name = entry.file_name().to_string_lossy().into_owned();

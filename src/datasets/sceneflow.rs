@@ -2,8 +2,8 @@
 //! frames_<pass>/TEST/{A,B,C}/NNNN/{left,right}/*.png and
 //! disparity/TEST/{A,B,C}/NNNN/left/*.pfm.
 
-use crate::numpy_rng::subset_indices;
 use super::{sample_id, DatasetSpec, Listing, Sample};
+use crate::numpy_rng::subset_indices;
 use anyhow::{bail, Result};
 use std::path::{Path, PathBuf};
 
@@ -19,18 +19,32 @@ fn glob_sorted(pattern: &Path) -> Result<Vec<PathBuf>> {
         .flatten()
         .collect();
     // Python's sorted() on the path strings, which the subset depends on.
-    paths.sort_by(|a, b| a.to_string_lossy().as_bytes().cmp(b.to_string_lossy().as_bytes()));
+    paths.sort_by(|a, b| {
+        a.to_string_lossy()
+            .as_bytes()
+            .cmp(b.to_string_lossy().as_bytes())
+    });
     Ok(paths)
 }
 
 fn replace_component(path: &Path, from: &str, to: &str) -> PathBuf {
     path.components()
-        .map(|c| if c.as_os_str() == from { std::ffi::OsStr::new(to) } else { c.as_os_str() })
+        .map(|c| {
+            if c.as_os_str() == from {
+                std::ffi::OsStr::new(to)
+            } else {
+                c.as_os_str()
+            }
+        })
         .collect()
 }
 
-pub fn list(root: &Path, spec: &DatasetSpec, protocol: crate::metrics::ProtocolName) -> Result<Listing> {
-    let base = if root.join("FlyingThings3D").is_dir() { root.join("FlyingThings3D") } else { root.to_path_buf() };
+pub fn list(root: &Path, spec: &DatasetSpec) -> Result<Listing> {
+    let base = if root.join("FlyingThings3D").is_dir() {
+        root.join("FlyingThings3D")
+    } else {
+        root.to_path_buf()
+    };
     let pass = spec.pass.as_deref().unwrap_or("finalpass");
     if !matches!(pass, "finalpass" | "cleanpass") {
         bail!("unknown Scene Flow pass {pass:?} (expected finalpass or cleanpass)");
@@ -38,16 +52,15 @@ pub fn list(root: &Path, spec: &DatasetSpec, protocol: crate::metrics::ProtocolN
     let frames = format!("frames_{pass}");
     let test = base.join(&frames).join("TEST");
     if !test.is_dir() {
-        bail!("{}: not a FlyingThings3D folder (expected {}/{frames}/TEST/)", root.display(), base.display());
+        bail!(
+            "{}: not a FlyingThings3D folder (expected {}/{frames}/TEST/)",
+            root.display(),
+            base.display()
+        );
     }
     let lefts = glob_sorted(&test.join("*").join("*").join("left").join("*.png"))?;
-    // RAFT-Stereo and DEFOM-Stereo evaluate a 400-image subset, IGEV the full list.
-    use crate::metrics::ProtocolName as P;
-    let default_subset = match protocol {
-        P::Raft | P::Defom => "raft400",
-        P::Official | P::Igev => "full",
-    };
-    let subset = spec.subset.as_deref().unwrap_or(default_subset);
+    // Without a subset the whole TEST list; eval fills in its protocol's default.
+    let subset = spec.subset.as_deref().unwrap_or("full");
     let mut notes = vec![format!("{pass}, {} TEST images found", lefts.len())];
     let keep: Vec<usize> = match subset {
         "full" => (0..lefts.len()).collect(),
@@ -58,7 +71,9 @@ pub fn list(root: &Path, spec: &DatasetSpec, protocol: crate::metrics::ProtocolN
                     lefts.len()
                 ));
             }
-            notes.push(format!("subset: {SUBSET_SIZE} drawn with numpy seed {SUBSET_SEED} (RAFT-Stereo)"));
+            notes.push(format!(
+                "subset: {SUBSET_SIZE} drawn with numpy seed {SUBSET_SEED} (RAFT-Stereo)"
+            ));
             subset_indices(lefts.len(), SUBSET_SIZE, SUBSET_SEED)
         }
         other => bail!("unknown Scene Flow subset {other:?} (expected full or raft400)"),
@@ -69,8 +84,18 @@ pub fn list(root: &Path, spec: &DatasetSpec, protocol: crate::metrics::ProtocolN
             let left = lefts[i].clone();
             let right = replace_component(&left, "left", "right");
             let gt = replace_component(&left, &frames, "disparity").with_extension("pfm");
-            Sample { id: sample_id(root, &left), left, right, gt: Some(gt), ..Default::default() }
+            Sample {
+                id: sample_id(root, &left),
+                left,
+                right,
+                gt: Some(gt),
+                ..Default::default()
+            }
         })
         .collect();
-    Ok(Listing { samples, split_factor: 1, notes })
+    Ok(Listing {
+        samples,
+        split_factor: 1,
+        notes,
+    })
 }

@@ -26,8 +26,15 @@ const TMP_SUFFIX: &str = ".tmp";
 pub struct Staged(Option<Pending>);
 
 enum Pending {
-    Temp { tmp: tempfile::TempPath, target: PathBuf, shown: PathBuf },
-    Through { target: PathBuf, bytes: Vec<u8> },
+    Temp {
+        tmp: tempfile::TempPath,
+        target: PathBuf,
+        shown: PathBuf,
+    },
+    Through {
+        target: PathBuf,
+        bytes: Vec<u8>,
+    },
 }
 
 impl Staged {
@@ -38,11 +45,18 @@ impl Staged {
                 let tmp_path = tmp.to_path_buf();
                 let done = tmp.persist(&target);
                 reg.retain(|p| p != &tmp_path);
-                done.map(|_| ()).map_err(|e| anyhow::anyhow!("{}: cannot rename into place: {}", shown.display(), e.error))
+                done.map(|_| ()).map_err(|e| {
+                    anyhow::anyhow!("{}: cannot rename into place: {}", shown.display(), e.error)
+                })
             }),
             Some(Pending::Through { target, bytes }) => {
-                let mut f = std::fs::OpenOptions::new().write(true).open(&target).with_context(|| format!("{}: cannot open for writing", target.display()))?;
-                f.write_all(&bytes).and_then(|_| f.flush()).with_context(|| format!("{}: write failed", target.display()))
+                let mut f = std::fs::OpenOptions::new()
+                    .write(true)
+                    .open(&target)
+                    .with_context(|| format!("{}: cannot open for writing", target.display()))?;
+                f.write_all(&bytes)
+                    .and_then(|_| f.flush())
+                    .with_context(|| format!("{}: write failed", target.display()))
             }
             None => Ok(()),
         }
@@ -75,8 +89,11 @@ fn target_of(path: &Path) -> Result<Target> {
         Err(_) => return Ok(Target::Replace(path.to_path_buf())),
     };
     let (real, meta) = if meta.file_type().is_symlink() {
-        let real = path.canonicalize().with_context(|| format!("{}: symbolic link to a missing file", path.display()))?;
-        let meta = std::fs::metadata(&real).with_context(|| format!("{}: cannot read", real.display()))?;
+        let real = path
+            .canonicalize()
+            .with_context(|| format!("{}: symbolic link to a missing file", path.display()))?;
+        let meta =
+            std::fs::metadata(&real).with_context(|| format!("{}: cannot read", real.display()))?;
         (real, meta)
     } else {
         (path.to_path_buf(), meta)
@@ -100,7 +117,10 @@ where
         Target::Through(target) => {
             let mut buf = Cursor::new(Vec::new());
             fill(&mut buf).with_context(|| format!("{}: write failed", path.display()))?;
-            return Ok(Staged(Some(Pending::Through { target, bytes: buf.into_inner() })));
+            return Ok(Staged(Some(Pending::Through {
+                target,
+                bytes: buf.into_inner(),
+            })));
         }
         Target::Replace(target) => target,
     };
@@ -108,8 +128,12 @@ where
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create output folder", dir.display()))?;
-    let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
+    std::fs::create_dir_all(&dir)
+        .with_context(|| format!("{}: cannot create output folder", dir.display()))?;
+    let name = target
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
     let prefix = format!(".{name}.");
     let mut builder = tempfile::Builder::new();
     builder.prefix(&prefix).suffix(TMP_SUFFIX);
@@ -121,12 +145,18 @@ where
     }
     // Created and registered in one step, so an interrupt never misses it.
     let (file, tmp) = crate::interrupt::with_registry(|reg| -> Result<_> {
-        let tmp = builder.tempfile_in(&dir).with_context(|| format!("{}: cannot create a file in this folder", dir.display()))?;
+        let tmp = builder
+            .tempfile_in(&dir)
+            .with_context(|| format!("{}: cannot create a file in this folder", dir.display()))?;
         let (file, tmp) = tmp.into_parts();
         reg.push(tmp.to_path_buf());
         Ok((file, tmp))
     })?;
-    let staged = Staged(Some(Pending::Temp { tmp, target, shown: path.to_path_buf() }));
+    let staged = Staged(Some(Pending::Temp {
+        tmp,
+        target,
+        shown: path.to_path_buf(),
+    }));
     let mut writer = BufWriter::new(file);
     fill(&mut writer)
         .and_then(|_| Ok(writer.flush()?))
@@ -150,21 +180,33 @@ pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Writes several files so that either all are in place or none is touched
 /// (up to a rename failing midway, which leaves the earlier ones in place).
 pub fn write_all_atomic(files: &[(&Path, &[u8])]) -> Result<()> {
-    let staged: Vec<Staged> = files.iter().map(|(p, b)| stage(p, |w| Ok(w.write_all(b)?))).collect::<Result<_>>()?;
+    let staged: Vec<Staged> = files
+        .iter()
+        .map(|(p, b)| stage(p, |w| Ok(w.write_all(b)?)))
+        .collect::<Result<_>>()?;
     staged.into_iter().try_for_each(Staged::commit)
 }
 
 /// Removes this tool's temporary files for the targets in `names` left in `dir` by an
 /// interrupted run (`.NAME.XXXXXX.tmp`). Returns how many were removed.
 pub fn remove_stale_temps(dir: &Path, names: &std::collections::HashSet<String>) -> usize {
-    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
     let mut removed = 0;
     for entry in entries.flatten() {
         let file_name = entry.file_name().to_string_lossy().into_owned();
-        let stem = file_name.strip_prefix('.').and_then(|s| s.strip_suffix(TMP_SUFFIX));
+        let stem = file_name
+            .strip_prefix('.')
+            .and_then(|s| s.strip_suffix(TMP_SUFFIX));
         // `.NAME.XXXXXX`: the random part is after the last dot.
-        let Some(name) = stem.and_then(|s| s.rsplit_once('.')).map(|(n, _)| n) else { continue };
-        if names.contains(name) && entry.file_type().is_ok_and(|t| t.is_file()) && std::fs::remove_file(entry.path()).is_ok() {
+        let Some(name) = stem.and_then(|s| s.rsplit_once('.')).map(|(n, _)| n) else {
+            continue;
+        };
+        if names.contains(name)
+            && entry.file_type().is_ok_and(|t| t.is_file())
+            && std::fs::remove_file(entry.path()).is_ok()
+        {
             removed += 1;
         }
     }

@@ -1,7 +1,7 @@
 //! Turbo colour-mapped 8-bit PNG of a disparity map, for looking at.
 
 use super::atomic::write_atomic;
-use super::disparity::{ColorRange, DisparityMap};
+use super::map::{ColorRange, DisparityMap};
 use anyhow::Result;
 use image::ImageEncoder;
 use std::path::Path;
@@ -18,7 +18,10 @@ pub fn resolve_range(map: &DisparityMap, range: ColorRange) -> (f32, f32) {
             } else {
                 finite.sort_by(|a, b| a.total_cmp(b));
                 let pick = |q: f64| finite[((finite.len() - 1) as f64 * q).round() as usize];
-                (range.vmin.unwrap_or(pick(0.02)), range.vmax.unwrap_or(pick(0.98)))
+                (
+                    range.vmin.unwrap_or(pick(0.02)),
+                    range.vmax.unwrap_or(pick(0.98)),
+                )
             }
         }
     };

@@ -1,45 +1,9 @@
-//! The disparity map type and format dispatch.
+//! Disparity formats: the `--format` names and the dispatch to each format's reader and writer.
 
 use anyhow::{bail, Context, Result};
 use std::path::Path;
 
-/// A single-channel f32 map, rows top to bottom. Unknown or invalid pixels are
-/// non-finite (+inf when read from a format that marks them, e.g. KITTI's 0).
-#[derive(Clone, Debug, PartialEq)]
-pub struct DisparityMap {
-    pub width: usize,
-    pub height: usize,
-    pub data: Vec<f32>,
-}
-
-impl DisparityMap {
-    pub fn new(width: usize, height: usize, data: Vec<f32>) -> Self {
-        assert_eq!(data.len(), width * height, "disparity buffer does not match its size");
-        Self { width, height, data }
-    }
-
-    pub fn filled(width: usize, height: usize, value: f32) -> Self {
-        Self::new(width, height, vec![value; width * height])
-    }
-
-    #[inline]
-    pub fn get(&self, x: usize, y: usize) -> f32 {
-        self.data[y * self.width + x]
-    }
-
-    #[inline]
-    pub fn set(&mut self, x: usize, y: usize, v: f32) {
-        self.data[y * self.width + x] = v;
-    }
-
-    pub fn row(&self, y: usize) -> &[f32] {
-        &self.data[y * self.width..(y + 1) * self.width]
-    }
-
-    pub fn size(&self) -> (usize, usize) {
-        (self.width, self.height)
-    }
-}
+use super::map::{ColorRange, DisparityMap};
 
 /// Output formats, named as on the command line (`--format`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
@@ -65,8 +29,17 @@ pub enum DispFormat {
 }
 
 impl DispFormat {
-    pub const ALL: [DispFormat; 9] =
-        [Self::Pfm, Self::Exr, Self::Png16, Self::Npy, Self::Color, Self::DepthPfm, Self::DepthExr, Self::DepthNpy, Self::Ply];
+    pub const ALL: [DispFormat; 9] = [
+        Self::Pfm,
+        Self::Exr,
+        Self::Png16,
+        Self::Npy,
+        Self::Color,
+        Self::DepthPfm,
+        Self::DepthExr,
+        Self::DepthNpy,
+        Self::Ply,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -84,9 +57,11 @@ impl DispFormat {
 
     /// Whether writing this format needs the camera (depth and point clouds).
     pub fn needs_camera(self) -> bool {
-        matches!(self, Self::DepthPfm | Self::DepthExr | Self::DepthNpy | Self::Ply)
+        matches!(
+            self,
+            Self::DepthPfm | Self::DepthExr | Self::DepthNpy | Self::Ply
+        )
     }
-
 
     /// File suffix written for this format. The colour map gets its own suffix
     /// so it never collides with a KITTI PNG of the same sample.
@@ -105,13 +80,6 @@ impl DispFormat {
     }
 }
 
-/// Value range of the colour map: fixed, or robust percentiles of the map.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct ColorRange {
-    pub vmin: Option<f32>,
-    pub vmax: Option<f32>,
-}
-
 /// Reads a disparity map, choosing the reader by extension:
 /// `.pfm`, `.exr`, `.png` (KITTI uint16) or `.npy`.
 pub fn read_disparity(path: &Path) -> Result<DisparityMap> {
@@ -127,22 +95,31 @@ pub fn read_disparity(path: &Path) -> Result<DisparityMap> {
         "exr" => super::exr_file::read_exr(path),
         "png" => super::kitti_png::read_kitti_png(path),
         "npy" => super::npy::read_npy(path),
-        _ => bail!("{}: unknown disparity format (expected .pfm, .exr, .png or .npy)", path.display()),
+        _ => bail!(
+            "{}: unknown disparity format (expected .pfm, .exr, .png or .npy)",
+            path.display()
+        ),
     }
 }
 
 /// Writes a disparity map in `format` to exactly `path` (atomically). The depth
 /// formats write `map` as given (the caller converts it with the camera); a point
 /// cloud is not a map (`depth::write_ply`).
-pub fn write_disparity(path: &Path, map: &DisparityMap, format: DispFormat, range: ColorRange) -> Result<()> {
+pub fn write_disparity(
+    path: &Path,
+    map: &DisparityMap,
+    format: DispFormat,
+    range: ColorRange,
+) -> Result<()> {
     match format {
         DispFormat::Pfm | DispFormat::DepthPfm => super::pfm::write_pfm(path, map),
         DispFormat::Exr | DispFormat::DepthExr => super::exr_file::write_exr(path, map),
         DispFormat::Png16 => super::kitti_png::write_kitti_png(path, map),
         DispFormat::Npy | DispFormat::DepthNpy => super::npy::write_npy(path, map),
         DispFormat::Color => super::colormap::write_color_png(path, map, range),
-        DispFormat::Ply => bail!("a point cloud is written from the disparity with a camera, not as a map"),
+        DispFormat::Ply => {
+            bail!("a point cloud is written from the disparity with a camera, not as a map")
+        }
     }
     .with_context(|| format!("writing {} as {}", path.display(), format.name()))
 }
-

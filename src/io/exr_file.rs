@@ -1,8 +1,8 @@
 //! Single-channel f32 OpenEXR.
 
 use super::atomic::write_atomic;
-use super::disparity::DisparityMap;
 use super::limits::check_pixels;
+use super::map::DisparityMap;
 use anyhow::{bail, Context, Result};
 use exr::prelude::*;
 use std::path::Path;
@@ -21,7 +21,11 @@ pub fn write_exr(path: &Path, map: &DisparityMap) -> Result<()> {
     );
     let image = Image::from_layer(layer);
     write_atomic(path, |w| {
-        image.write().non_parallel().to_buffered(w).map_err(|e| anyhow::anyhow!("{e}"))?;
+        image
+            .write()
+            .non_parallel()
+            .to_buffered(w)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(())
     })
 }
@@ -37,14 +41,19 @@ const MAX_EXPANSION: u64 = 2048;
 /// Checks the sizes the headers claim before any pixel is decoded, so a
 /// small file that claims a huge image is refused instead of allocated.
 fn check_claimed_size(path: &Path) -> Result<()> {
-    let file_len = std::fs::metadata(path).with_context(|| format!("{}: cannot read", path.display()))?.len();
+    let file_len = std::fs::metadata(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?
+        .len();
     let meta = exr::meta::MetaData::read_from_file(path, false)
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("{}: not a readable OpenEXR file", path.display()))?;
     let what = path.display().to_string();
     let mut decoded = 0u64;
     for header in meta.headers.iter() {
-        let (w, h) = (header.layer_size.width() as u64, header.layer_size.height() as u64);
+        let (w, h) = (
+            header.layer_size.width() as u64,
+            header.layer_size.height() as u64,
+        );
         check_pixels(w, h, &what)?;
         let bytes = (w * h).saturating_mul(header.channels.bytes_per_pixel as u64);
         let holds = match header.compression {
@@ -65,10 +74,21 @@ fn check_claimed_size(path: &Path) -> Result<()> {
 pub fn read_exr(path: &Path) -> Result<DisparityMap> {
     check_claimed_size(path)?;
     let decoded = super::decoder_guard::catch(|| {
-        read().no_deep_data().largest_resolution_level().all_channels().first_valid_layer().all_attributes().from_file(path)
+        read()
+            .no_deep_data()
+            .largest_resolution_level()
+            .all_channels()
+            .first_valid_layer()
+            .all_attributes()
+            .from_file(path)
     });
     let image = decoded
-        .with_context(|| format!("{}: corrupt OpenEXR file (the decoder failed on it)", path.display()))?
+        .with_context(|| {
+            format!(
+                "{}: corrupt OpenEXR file (the decoder failed on it)",
+                path.display()
+            )
+        })?
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("{}: not a readable OpenEXR file", path.display()))?;
     let layer = &image.layer_data;
@@ -77,14 +97,26 @@ pub fn read_exr(path: &Path) -> Result<DisparityMap> {
     let chosen = ACCEPTED
         .iter()
         .find_map(|name| channels.iter().find(|c| c.name.to_string() == *name))
-        .or(if channels.len() == 1 { channels.first() } else { None });
+        .or(if channels.len() == 1 {
+            channels.first()
+        } else {
+            None
+        });
     let Some(channel) = chosen else {
         let names: Vec<String> = channels.iter().map(|c| c.name.to_string()).collect();
-        bail!("{}: no disparity channel (found {:?}, expected one of {:?})", path.display(), names, ACCEPTED);
+        bail!(
+            "{}: no disparity channel (found {:?}, expected one of {:?})",
+            path.display(),
+            names,
+            ACCEPTED
+        );
     };
     let data: Vec<f32> = channel.sample_data.values_as_f32().collect();
     if data.len() != size.width() * size.height() {
-        bail!("{}: channel size does not match the image size", path.display());
+        bail!(
+            "{}: channel size does not match the image size",
+            path.display()
+        );
     }
     Ok(DisparityMap::new(size.width(), size.height(), data))
 }

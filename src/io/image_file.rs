@@ -1,7 +1,7 @@
 //! Input images: PNG or JPEG, 8 or 16 bit, gray or RGB(A), as RGB f32 in 0..255.
 
-use anyhow::{bail, Context, Result};
 use super::limits::{check_pixels, MAX_SIDE};
+use anyhow::{bail, Context, Result};
 use std::path::Path;
 
 /// Interleaved RGB, rows top to bottom, values 0..255 (16-bit input is scaled by 1/257).
@@ -22,7 +22,10 @@ fn open_limited(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std
         .with_guessed_format()
         .with_context(|| format!("{}: cannot read", path.display()))?;
     if reader.format().is_none() {
-        bail!("{}: unreadable image format (expected PNG or JPEG)", path.display());
+        bail!(
+            "{}: unreadable image format (expected PNG or JPEG)",
+            path.display()
+        );
     }
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_SIDE as u32);
@@ -41,7 +44,12 @@ pub fn decode_image(path: &Path) -> Result<image::DynamicImage> {
     image_size(path)?;
     let reader = open_limited(path)?;
     super::decoder_guard::catch(|| reader.decode())
-        .with_context(|| format!("{}: corrupt image (the decoder failed on it)", path.display()))?
+        .with_context(|| {
+            format!(
+                "{}: corrupt image (the decoder failed on it)",
+                path.display()
+            )
+        })?
         .with_context(|| format!("{}: corrupt or unsupported image", path.display()))
 }
 
@@ -57,18 +65,35 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     // Exact integer conversions: 8-bit values as they are, deeper ones / 257.
     let data = if img.color().bytes_per_pixel() / img.color().channel_count() == 1 {
-        img.to_rgb8().into_raw().into_iter().map(|v| v as f32).collect()
+        img.to_rgb8()
+            .into_raw()
+            .into_iter()
+            .map(|v| v as f32)
+            .collect()
     } else {
-        img.to_rgb16().into_raw().into_iter().map(|v| v as f32 / 257.0).collect()
+        img.to_rgb16()
+            .into_raw()
+            .into_iter()
+            .map(|v| v as f32 / 257.0)
+            .collect()
     };
-    Ok(RgbImage { width: w, height: h, data })
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data,
+    })
 }
 
 /// Image size from the file header only (cheap: no pixel decoding).
 pub fn image_size(path: &Path) -> Result<(usize, usize)> {
     let reader = open_limited(path)?;
     let (w, h) = super::decoder_guard::catch(|| reader.into_dimensions())
-        .with_context(|| format!("{}: corrupt image header (the decoder failed on it)", path.display()))?
+        .with_context(|| {
+            format!(
+                "{}: corrupt image header (the decoder failed on it)",
+                path.display()
+            )
+        })?
         .with_context(|| format!("{}: unreadable image header", path.display()))?;
     let shown = path.display().to_string();
     check_pixels(w as u64, h as u64, &shown)?;

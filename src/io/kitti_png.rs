@@ -1,7 +1,7 @@
 //! KITTI disparity PNG: one-channel uint16, disparity = value / 256, 0 = invalid.
 
 use super::atomic::write_atomic;
-use super::disparity::DisparityMap;
+use super::map::DisparityMap;
 use anyhow::{bail, Result};
 use image::{DynamicImage, ImageEncoder};
 use std::path::Path;

@@ -44,18 +44,21 @@ pub fn check_pixels(width: u64, height: u64, what: &str) -> Result<()> {
 
 /// The product of `dims`, or None if it overflows u64.
 pub fn checked_product(dims: &[usize]) -> Option<u64> {
-    dims.iter().try_fold(1u64, |acc, &d| acc.checked_mul(d as u64))
+    dims.iter()
+        .try_fold(1u64, |acc, &d| acc.checked_mul(d as u64))
 }
 
 /// A text file of at most `max` bytes, refused beyond (metadata can lie for special files).
 pub fn read_text(path: &Path, max: u64) -> Result<String> {
     use std::io::Read;
-    let file = std::fs::File::open(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let file =
+        std::fs::File::open(path).with_context(|| format!("{}: cannot read", path.display()))?;
     let mut text = String::new();
-    file.take(max + 1).read_to_string(&mut text).with_context(|| format!("{}: cannot read as text", path.display()))?;
+    file.take(max + 1)
+        .read_to_string(&mut text)
+        .with_context(|| format!("{}: cannot read as text", path.display()))?;
     if text.len() as u64 > max {
         bail!("{}: larger than {max} bytes", path.display());
     }
     Ok(text)
 }
-

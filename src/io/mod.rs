@@ -11,9 +11,13 @@ pub mod exr_file;
 pub mod image_file;
 pub mod kitti_png;
 pub mod limits;
+pub mod map;
 pub mod npy;
+pub mod paths;
 pub mod pfm;
 pub mod resize;
+pub mod stdout;
 
-pub use disparity::{read_disparity, write_disparity, DispFormat, DisparityMap};
+pub use disparity::{read_disparity, write_disparity, DispFormat};
 pub use image_file::{read_pair, read_rgb, RgbImage};
+pub use map::{ColorRange, DisparityMap};

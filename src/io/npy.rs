@@ -1,7 +1,7 @@
 //! NumPy `.npy` files holding one 2-D float map.
 
 use super::atomic::write_atomic;
-use super::disparity::DisparityMap;
+use super::map::DisparityMap;
 use anyhow::{bail, Context, Result};
 use std::path::Path;
 
@@ -55,11 +55,16 @@ pub fn parse_npy(bytes: &[u8]) -> Result<DisparityMap> {
             if bytes.len() < 12 {
                 bail!("truncated header");
             }
-            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
         }
         v => bail!("unsupported .npy version {v}"),
     };
-    let header = bytes.get(start..start + header_len).context("truncated header")?;
+    let header = bytes
+        .get(start..start + header_len)
+        .context("truncated header")?;
     let header = std::str::from_utf8(header).context("header is not text")?;
     let descr = dict_value(header, "descr").context("header has no 'descr'")?;
     let descr = descr.trim_matches(|c| c == '\'' || c == '"');
@@ -75,7 +80,10 @@ pub fn parse_npy(bytes: &[u8]) -> Result<DisparityMap> {
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<usize>().with_context(|| format!("bad shape entry {s:?}")))
+        .map(|s| {
+            s.parse::<usize>()
+                .with_context(|| format!("bad shape entry {s:?}"))
+        })
         .collect::<Result<_>>()?;
     let (h, w) = match dims.as_slice() {
         [h, w] => (*h, *w),
@@ -91,10 +99,16 @@ pub fn parse_npy(bytes: &[u8]) -> Result<DisparityMap> {
         other => bail!("dtype {other:?} is not float32 or float64"),
     };
     let data = &bytes[start + header_len..];
-    let needed = h.checked_mul(w).and_then(|n| n.checked_mul(size)).context("shape overflows")?;
+    let needed = h
+        .checked_mul(w)
+        .and_then(|n| n.checked_mul(size))
+        .context("shape overflows")?;
     super::limits::check_pixels(w as u64, h as u64, "shape")?;
     if data.len() < needed {
-        bail!("truncated: shape ({h}, {w}) needs {needed} bytes of data, found {}", data.len());
+        bail!(
+            "truncated: shape ({h}, {w}) needs {needed} bytes of data, found {}",
+            data.len()
+        );
     }
     let values: Vec<f32> = data[..needed]
         .chunks_exact(size)
@@ -124,7 +138,9 @@ pub fn parse_npy(bytes: &[u8]) -> Result<DisparityMap> {
 fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
     let needle_single = format!("'{key}'");
     let needle_double = format!("\"{key}\"");
-    let at = header.find(&needle_single).or_else(|| header.find(&needle_double))?;
+    let at = header
+        .find(&needle_single)
+        .or_else(|| header.find(&needle_double))?;
     let rest = &header[at + key.len() + 2..];
     let rest = rest.trim_start().strip_prefix(':')?.trim_start();
     let mut depth = 0i32;

@@ -2,7 +2,7 @@
 //! byte order given by the sign of the scale (negative = little-endian).
 
 use super::atomic::write_atomic;
-use super::disparity::DisparityMap;
+use super::map::DisparityMap;
 use anyhow::{bail, Context, Result};
 use std::path::Path;
 
@@ -49,9 +49,15 @@ pub fn parse_pfm(bytes: &[u8]) -> Result<DisparityMap> {
         "PF" => 3usize,
         other => bail!("unknown PFM type {other:?} (expected Pf or PF)"),
     };
-    let width: usize = tokens[1].parse().with_context(|| format!("bad width {:?}", tokens[1]))?;
-    let height: usize = tokens[2].parse().with_context(|| format!("bad height {:?}", tokens[2]))?;
-    let scale: f64 = tokens[3].parse().with_context(|| format!("bad scale {:?}", tokens[3]))?;
+    let width: usize = tokens[1]
+        .parse()
+        .with_context(|| format!("bad width {:?}", tokens[1]))?;
+    let height: usize = tokens[2]
+        .parse()
+        .with_context(|| format!("bad height {:?}", tokens[2]))?;
+    let scale: f64 = tokens[3]
+        .parse()
+        .with_context(|| format!("bad scale {:?}", tokens[3]))?;
     super::limits::check_pixels(width as u64, height as u64, "header")?;
     if scale == 0.0 || !scale.is_finite() {
         bail!("scale must be non-zero, found {scale}");
@@ -74,12 +80,19 @@ pub fn parse_pfm(bytes: &[u8]) -> Result<DisparityMap> {
         );
     }
     let mut out = vec![0f32; width * height];
-    for (file_row, chunk) in data[..needed].chunks_exact(width * channels * 4).enumerate() {
+    for (file_row, chunk) in data[..needed]
+        .chunks_exact(width * channels * 4)
+        .enumerate()
+    {
         let y = height - 1 - file_row; // stored bottom to top
         for x in 0..width {
             let o = x * channels * 4;
             let b = [chunk[o], chunk[o + 1], chunk[o + 2], chunk[o + 3]];
-            out[y * width + x] = if little_endian { f32::from_le_bytes(b) } else { f32::from_be_bytes(b) };
+            out[y * width + x] = if little_endian {
+                f32::from_le_bytes(b)
+            } else {
+                f32::from_be_bytes(b)
+            };
         }
     }
     Ok(DisparityMap::new(width, height, out))

@@ -41,7 +41,9 @@ mod tests {
         let data: Vec<f32> = (0..12).map(|v| v as f32).collect();
         assert_eq!(bilinear(&data, 4, 3, 1, 4, 3), data);
         let flat = vec![7.0f32; 5 * 4 * 3];
-        assert!(bilinear(&flat, 5, 4, 3, 13, 9).iter().all(|&v| (v - 7.0).abs() < 1e-6));
+        assert!(bilinear(&flat, 5, 4, 3, 13, 9)
+            .iter()
+            .all(|&v| (v - 7.0).abs() < 1e-6));
     }
 
     #[test]

@@ -4,7 +4,7 @@
 use stereoflow::datasets::middlebury::Calib;
 use stereoflow::datasets::{DatasetKind, Sample};
 use stereoflow::io::DisparityMap;
-use stereoflow::metrics::Protocol;
+use stereoflow::evaluation::metrics::Protocol;
 
 fn main() {
     let dir = stereoflow_fuzz::scratch_dir();
@@ -15,7 +15,7 @@ fn main() {
     let gt = DisparityMap::new(4, 4, (0..16).map(|i| i as f32).collect());
     stereoflow::io::pfm::write_pfm(&dir.join("disp0GT.pfm"), &gt).unwrap();
     let pred = DisparityMap::new(4, 4, (0..16).map(|i| i as f32 * 0.9 - 1.0).collect());
-    let protocol = Protocol::new(DatasetKind::Middlebury, stereoflow::metrics::ProtocolName::Official, 1).unwrap();
+    let protocol = Protocol::new(DatasetKind::Middlebury, stereoflow::evaluation::metrics::ProtocolName::Official, 1).unwrap();
     let sample = Sample {
         id: "fuzz".into(),
         left: dir.join("im0.png"),

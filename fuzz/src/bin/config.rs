@@ -3,7 +3,7 @@
 fn main() {
     afl::fuzz!(|data: &[u8]| {
         let text = stereoflow_fuzz::text(data);
-        if let Ok(cfg) = stereoflow::model::config::Config::from_json(&text) {
+        if let Ok(cfg) = stereoflow::engine::config::Config::from_json(&text) {
             if cfg.validate().is_ok() {
                 let _ = cfg.stage1_settings().clip();
                 let _ = cfg.stage2_settings().clip();
@@ -11,6 +11,6 @@ fn main() {
                 let _ = cfg.stage1_candidates();
             }
         }
-        let _ = stereoflow::manifest::Spec::from_config_json(&text);
+        let _ = stereoflow::weights::manifest::Spec::from_config_json(&text);
     });
 }

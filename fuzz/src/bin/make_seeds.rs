@@ -2,9 +2,9 @@
 //! small crops of the shipped Middlebury Motorcycle pair and ground truth,
 //! in every layout the readers accept, written by the tool's own writers.
 //!
-//! Usage: make_seeds REPO_ROOT (run by scripts/fuzz.sh seeds).
+//! Usage: make_seeds REPO_ROOT (run by scripts/tools/fuzz.sh seeds).
 use std::path::{Path, PathBuf};
-use stereoflow::io::disparity::ColorRange;
+use stereoflow::io::ColorRange;
 use stereoflow::io::{read_disparity, read_rgb, write_disparity, DispFormat, DisparityMap};
 
 fn main() {

@@ -3,7 +3,7 @@
 fn main() {
     afl::fuzz!(|data: &[u8]| {
         let path = stereoflow_fuzz::write_input("mapping.toml", data);
-        if let Ok(m) = stereoflow::convert::Mapping::read(&path) {
+        if let Ok(m) = stereoflow::weights::convert::Mapping::read(&path) {
             for name in ["module.fnet.conv1.weight", "", "a*b", "stage1.gru.0.convz.bias"] {
                 let _ = m.apply(name);
             }

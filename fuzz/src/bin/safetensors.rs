@@ -4,12 +4,12 @@
 fn main() {
     let spec = stereoflow::datasets::DatasetSpec::default();
     afl::fuzz!(|data: &[u8]| {
-        if let Ok(h) = stereoflow::manifest::safetensors_header_of_buffer(data, "input.safetensors") {
-            let _ = stereoflow::manifest::check_weights_header(h, "input.safetensors");
+        if let Ok(h) = stereoflow::weights::manifest::safetensors_header_of_buffer(data, "input.safetensors") {
+            let _ = stereoflow::weights::manifest::check_weights_header(h, "input.safetensors");
         }
         let path = stereoflow_fuzz::write_input("input.safetensors", data);
-        let _ = stereoflow::manifest::check_weights_file(&path);
+        let _ = stereoflow::weights::manifest::check_weights_file(&path);
         let _ = stereoflow::info::describe(&path, None, &spec);
-        let _ = stereoflow::convert::read_checkpoint(&path);
+        let _ = stereoflow::weights::convert::read_checkpoint(&path);
     });
 }

@@ -1,0 +1,412 @@
+//! The engine as a run uses it: the weights loaded once (a file or the built-in model), the
+//! sampler's noise, the iterations and ablations, the memory guard, and one call that turns
+//! a pair of images into a disparity map (optionally on the pair resized by `--scale`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+
+use super::memory::{self, available};
+use super::{Noise, RunOptions, StereoFlow, Taps};
+use crate::io::{self, DisparityMap, RgbImage};
+use crate::kernels::Precision;
+
+/// Wall time of each stage, summed over pairs.
+#[derive(Clone, Debug, Default)]
+pub struct StageTimes {
+    pub read: f64,
+    pub encoders: f64,
+    pub stage1: f64,
+    pub stage2: f64,
+    pub write: f64,
+    pub pairs: usize,
+}
+
+impl StageTimes {
+    pub fn summary(&self) -> String {
+        let n = self.pairs.max(1) as f64;
+        let total = self.read + self.encoders + self.stage1 + self.stage2 + self.write;
+        let row =
+            |name: &str, s: f64| format!("  {name:<9} {:>9.3} s total {:>9.3} s/pair\n", s, s / n);
+        let mut out = format!("timings over {} pair(s):\n", self.pairs);
+        out += &row("read", self.read);
+        out += &row("encoders", self.encoders);
+        out += &row("stage 1", self.stage1);
+        out += &row("stage 2", self.stage2);
+        out += &row("write", self.write);
+        out += &row("total", total);
+        out
+    }
+}
+
+/// Where the sampler noise comes from.
+#[derive(Clone, Debug)]
+pub enum NoiseSource {
+    /// numpy's `RandomState(seed).standard_normal`, stage 1 then stage 2:
+    /// the same noise the PyTorch reference draws for this seed.
+    Seed(u32),
+    /// `noise.stage1` and `noise.stage2` from a safetensors file (padded size).
+    File(PathBuf),
+}
+
+/// The shipped default model: `stereoflow-cpu` trained on synthetic scenes by
+/// scripts/train/train_cpu.sh and scripts/train/train_dits.sh (f16), embedded so `stereoflow infer
+/// left.png right.png` works from any folder without a weights file.
+pub const BUILT_IN_WEIGHTS: &[u8] = include_bytes!("../../weights/stereoflow-cpu.safetensors");
+const BUILT_IN_NAME: &str = "built-in model (weights/stereoflow-cpu.safetensors)";
+
+/// Which weights a run uses.
+#[derive(Clone, Debug, PartialEq)]
+pub enum WeightsSource {
+    File(PathBuf),
+    /// [`BUILT_IN_WEIGHTS`], used when no `--weights` is given.
+    BuiltIn,
+}
+
+/// How to build the engine: parsed options, loaded only once every output has been checked.
+#[derive(Clone, Debug)]
+pub struct EngineSpec {
+    pub weights: WeightsSource,
+    pub device: Device,
+    pub noise: NoiseSource,
+    pub max_disp: Option<usize>,
+    /// GRU iterations of stage 1 and 2 (None: the config's).
+    pub iters: Option<[usize; 2]>,
+    /// Euler steps of each StereoDiT (None: the config's).
+    pub steps: Option<usize>,
+    /// The paper's ablation rows: skip both StereoDiTs, skip StereoDiT_1/4, stop after stage 1.
+    pub no_dit: bool,
+    pub no_final_dit: bool,
+    pub stage1_only: bool,
+    /// Rounding of the CPU kernels' matrix products (`--precision`).
+    pub precision: Precision,
+}
+
+impl EngineSpec {
+    pub fn load(&self) -> Result<Engine> {
+        if self.precision == Precision::Bf16 && !matches!(self.device, Device::Cpu) {
+            anyhow::bail!("--precision bf16 is a CPU mode (AMX); on CUDA the engine runs in f32");
+        }
+        crate::kernels::set_precision(self.precision).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let mut engine = Engine::load(
+            &self.weights,
+            self.device.clone(),
+            self.noise.clone(),
+            self.max_disp,
+        )?;
+        if let Some(iters) = self.iters {
+            engine.opts.iters = iters;
+        }
+        if let Some(n) = self.steps {
+            engine.opts.steps = n;
+        }
+        engine.opts.refine = !self.no_dit;
+        engine.opts.final_dit = !self.no_final_dit;
+        engine.opts.stage1_only = self.stage1_only;
+        Ok(engine)
+    }
+
+    /// The files the engine reads, so no output may replace them.
+    pub fn input_files(&self) -> Vec<&Path> {
+        let weights = match &self.weights {
+            WeightsSource::File(p) => Some(p.as_path()),
+            WeightsSource::BuiltIn => None,
+        };
+        let noise = match &self.noise {
+            NoiseSource::File(p) => Some(p.as_path()),
+            NoiseSource::Seed(_) => None,
+        };
+        weights.into_iter().chain(noise).collect()
+    }
+}
+
+/// The model, loaded once, with the options of a run.
+pub struct Engine {
+    pub model: StereoFlow,
+    pub device: Device,
+    /// Iterations, steps and ablations of every pair.
+    pub opts: RunOptions,
+    noise: LoadedNoise,
+    /// Bytes of the weights as the engine holds them (f32), for the memory estimate.
+    weight_bytes: u64,
+}
+
+/// The noise as the engine holds it: a noise file is read once at load, not per pair.
+enum LoadedNoise {
+    Seed(u32),
+    Fixed { noise: Noise, path: PathBuf },
+}
+
+fn candle_err(e: candle_core::Error) -> anyhow::Error {
+    anyhow::anyhow!("{e}")
+}
+
+pub fn image_tensor(img: &RgbImage, device: &Device) -> Result<Tensor> {
+    Tensor::from_slice(&img.data, (img.height, img.width, 3), device)
+        .and_then(|t| t.permute((2, 0, 1))?.unsqueeze(0)?.contiguous())
+        .map_err(candle_err)
+}
+
+impl Engine {
+    /// Loads weights after checking them against their config's manifest,
+    /// so a wrong or truncated file is refused with a list of what is wrong.
+    pub fn load(
+        weights: &WeightsSource,
+        device: Device,
+        noise: NoiseSource,
+        max_disp: Option<usize>,
+    ) -> Result<Engine> {
+        let (model, header) = match weights {
+            WeightsSource::File(path) => {
+                if !path.is_file() {
+                    bail!("{}: weights file not found", path.display());
+                }
+                let header = crate::weights::manifest::read_safetensors_header(path)?;
+                crate::weights::manifest::check_weights_header(
+                    header.clone(),
+                    &path.display().to_string(),
+                )?;
+                let model = StereoFlow::load_with(path, &device, max_disp)
+                    .map_err(|e| anyhow::anyhow!("{}: cannot load weights: {e}", path.display()))?;
+                (model, header)
+            }
+            WeightsSource::BuiltIn => {
+                let header = crate::weights::manifest::safetensors_header_of_buffer(
+                    BUILT_IN_WEIGHTS,
+                    BUILT_IN_NAME,
+                )?;
+                crate::weights::manifest::check_weights_header(header.clone(), BUILT_IN_NAME)?;
+                let model = StereoFlow::load_buffer(BUILT_IN_WEIGHTS, &device, max_disp)
+                    .map_err(|e| anyhow::anyhow!("{BUILT_IN_NAME}: {e}"))?;
+                (model, header)
+            }
+        };
+        // The engine holds every tensor in f32, whatever the file stores.
+        let weight_bytes = header
+            .tensors
+            .values()
+            .filter_map(|(_, shape)| crate::io::limits::checked_product(shape))
+            .sum::<u64>()
+            * 4;
+        let noise = match noise {
+            NoiseSource::Seed(s) => LoadedNoise::Seed(s),
+            NoiseSource::File(path) => {
+                let noise = Noise::from_file(&path, &device)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                LoadedNoise::Fixed { noise, path }
+            }
+        };
+        let opts = model.default_options();
+        Ok(Engine {
+            model,
+            device,
+            opts,
+            noise,
+            weight_bytes,
+        })
+    }
+
+    /// Estimated peak memory in bytes of a pair of `size` (width, height): see `memory`.
+    pub fn memory_estimate(&self, size: (usize, usize)) -> u64 {
+        let padded = self.model.padded_size(size.1, size.0);
+        memory::estimate(self.model.config(), self.held_weight_bytes(), padded)
+    }
+
+    /// The terms of [`Engine::memory_estimate`] before its coefficients (for refitting them).
+    pub fn memory_terms(&self, size: (usize, usize)) -> memory::Terms {
+        let padded = self.model.padded_size(size.1, size.0);
+        memory::terms(self.model.config(), self.held_weight_bytes(), padded)
+    }
+
+    /// The weights as held: f32, plus in bf16 mode the linear layers' AMX packs (bf16, so
+    /// at most half the f32 bytes).
+    fn held_weight_bytes(&self) -> u64 {
+        match crate::kernels::precision() {
+            crate::kernels::Precision::Bf16 => self.weight_bytes + self.weight_bytes / 2,
+            crate::kernels::Precision::F32 => self.weight_bytes,
+        }
+    }
+
+    /// Runs one pair; `times` accumulates the stage times.
+    pub fn predict(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        times: &mut StageTimes,
+    ) -> Result<DisparityMap> {
+        Ok(self.predict_samples(left, right, 1, times)?.remove(0))
+    }
+
+    /// `count` samples of the pair, with the sampler noises of seeds seed, seed+1, ...
+    /// (a noise file gives one sample only); the encoders and the stage-1 prior run once.
+    pub fn predict_samples(
+        &self,
+        left: &RgbImage,
+        right: &RgbImage,
+        count: usize,
+        times: &mut StageTimes,
+    ) -> Result<Vec<DisparityMap>> {
+        let (l, r) = (
+            image_tensor(left, &self.device)?,
+            image_tensor(right, &self.device)?,
+        );
+        let (hp, wp) = self.model.padded_size(left.height, left.width);
+        let noises: Vec<Noise> = match &self.noise {
+            LoadedNoise::Seed(s) => (0..count)
+                .map(|i| {
+                    let seed = s
+                        .checked_add(i as u32)
+                        .context("--seed plus --samples passes 2^32")?;
+                    Noise::from_seed(seed, (1, 1, hp, wp), &self.device).map_err(candle_err)
+                })
+                .collect::<Result<_>>()?,
+            LoadedNoise::Fixed { noise, path } => {
+                if count != 1 {
+                    bail!(
+                        "{}: a noise file holds one sample; --samples needs seeds (--seed)",
+                        path.display()
+                    );
+                }
+                if noise.stage1.dims() != [1, 1, hp, wp] || noise.stage2.dims() != [1, 1, hp, wp] {
+                    bail!(
+                        "{}: noise must be 1x1x{hp}x{wp} for this input (padded size)",
+                        path.display()
+                    );
+                }
+                vec![noise.clone()]
+            }
+        };
+        // The one cascade, timed stage by stage through its taps.
+        let mut taps = Taps::timing();
+        let outs = self
+            .model
+            .forward_samples(&l, &r, &noises, self.opts, &mut taps)
+            .map_err(candle_err)?;
+        times.encoders += taps.seconds("encoders");
+        times.stage1 += taps.seconds("stage1");
+        times.stage2 += taps.seconds("stage2");
+        outs.iter()
+            .map(|out| {
+                let data = out
+                    .flatten_all()
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .map_err(candle_err)?;
+                Ok(DisparityMap::new(left.width, left.height, data))
+            })
+            .collect()
+    }
+}
+
+/// Size of a `(width, height)` pair after `--scale`: at least one pixel each way.
+pub fn scaled_size(size: (usize, usize), scale: f64) -> (usize, usize) {
+    let f = |n: usize| ((n as f64 * scale).round() as usize).max(1);
+    (f(size.0), f(size.1))
+}
+
+/// Runs the engine on the pair resized by `scale`, returning the disparity at
+/// the input's size in the input's pixels.
+pub fn predict_scaled(
+    engine: &Engine,
+    left: &RgbImage,
+    right: &RgbImage,
+    scale: f64,
+    times: &mut StageTimes,
+) -> Result<DisparityMap> {
+    Ok(predict_scaled_samples(engine, left, right, scale, 1, times)?.remove(0))
+}
+
+/// [`predict_scaled`] for `count` samples of the sampler (see `Engine::predict_samples`).
+pub fn predict_scaled_samples(
+    engine: &Engine,
+    left: &RgbImage,
+    right: &RgbImage,
+    scale: f64,
+    count: usize,
+    times: &mut StageTimes,
+) -> Result<Vec<DisparityMap>> {
+    if scale == 1.0 {
+        return engine.predict_samples(left, right, count, times);
+    }
+    let (w, h) = (left.width, left.height);
+    let (sw, sh) = scaled_size((w, h), scale);
+    let small = |img: &RgbImage| RgbImage {
+        width: sw,
+        height: sh,
+        data: io::resize::bilinear(&img.data, w, h, 3, sw, sh),
+    };
+    let maps = engine.predict_samples(&small(left), &small(right), count, times)?;
+    // Disparities are in pixels of the width they were measured at.
+    let gain = w as f32 / sw as f32;
+    Ok(maps
+        .into_iter()
+        .map(|map| {
+            let data = io::resize::bilinear(&map.data, sw, sh, 1, w, h)
+                .into_iter()
+                .map(|d| d * gain)
+                .collect();
+            DisparityMap::new(w, h, data)
+        })
+        .collect())
+}
+
+/// What a run may use, checked per pair before its model work.
+pub struct Budget {
+    limit: Option<u64>,
+    given: bool,
+}
+
+impl Budget {
+    /// `max_memory` given by the user, else what the machine has available now.
+    pub fn new(max_memory: Option<u64>) -> Result<Budget> {
+        Ok(match max_memory {
+            Some(m) => Budget {
+                limit: Some(m),
+                given: true,
+            },
+            None => Budget {
+                limit: available(),
+                given: false,
+            },
+        })
+    }
+
+    /// Refuses the pair of `left` (of `size` = width x height) if its estimate exceeds the limit.
+    pub fn check(&self, engine: &Engine, size: (usize, usize), left: &Path) -> Result<()> {
+        self.check_with(engine, size, 0, left)
+    }
+
+    /// [`Budget::check`] with `extra` bytes the run holds beside the engine's own peak
+    /// (e.g. the noises and maps of several samples).
+    pub fn check_with(
+        &self,
+        engine: &Engine,
+        size: (usize, usize),
+        extra: u64,
+        left: &Path,
+    ) -> Result<()> {
+        let Some(limit) = self.limit else {
+            return Ok(());
+        };
+        let need = engine.memory_estimate(size).saturating_add(extra);
+        if need > limit {
+            let gb = |b: u64| b as f64 / (1u64 << 30) as f64;
+            let source = if self.given {
+                "--max-memory"
+            } else {
+                "memory available now"
+            };
+            bail!(
+                "{}: a {}x{} pair needs about {:.2} GiB with {}, more than the {:.2} GiB limit ({source}); \
+                 run it smaller (--scale S, or resize the pair), or raise the limit with --max-memory if more is free",
+                left.display(),
+                size.0,
+                size.1,
+                gb(need),
+                engine.model.config().name,
+                gb(limit)
+            );
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,130 @@
+//! Transition Flow Matching Euler sampler, and the noise it starts from.
+
+use std::path::Path;
+
+use candle_core::{Device, Result, Tensor};
+
+use crate::numpy_rng::Mt19937;
+
+use super::config::Photometric;
+use super::dit::StereoDit;
+use super::lookup::Lookup;
+use super::ops::{avg_pool, PhotometricInput};
+use super::taps::Taps;
+
+/// Standard-normal noise of the two samplers, each (B, 1, Hp, Wp) at padded full resolution.
+#[derive(Clone)]
+pub struct Noise {
+    pub stage1: Tensor,
+    pub stage2: Tensor,
+}
+
+impl Noise {
+    /// Noise from a seed, drawn exactly as the reference's fixtures draw it:
+    /// `numpy.random.RandomState(seed).standard_normal(shape)` cast to f32, stage 1 first, then
+    /// stage 2 from the same stream.
+    pub fn from_seed(seed: u32, shape: (usize, usize, usize, usize), dev: &Device) -> Result<Self> {
+        let n = shape.0 * shape.1 * shape.2 * shape.3;
+        let mut rng = Mt19937::new(seed);
+        let stage1 = rng.standard_normal_f32(n);
+        let stage2 = rng.standard_normal_f32(n);
+        Ok(Self {
+            stage1: Tensor::from_vec(stage1, shape, dev)?,
+            stage2: Tensor::from_vec(stage2, shape, dev)?,
+        })
+    }
+
+    /// Reads `noise.stage1` and `noise.stage2` from a safetensors file.
+    pub fn from_file(path: &Path, dev: &Device) -> Result<Self> {
+        let mut t = candle_core::safetensors::load(path, dev)?;
+        let mut take = |name: &str| {
+            t.remove(name).ok_or_else(|| {
+                candle_core::Error::Msg(format!("{}: no tensor `{name}`", path.display()))
+            })
+        };
+        Ok(Self {
+            stage1: take("noise.stage1")?,
+            stage2: take("noise.stage2")?,
+        })
+    }
+}
+
+/// What the sampler needs besides the DiT: the stage lookup and the padded images.
+pub struct SamplerInputs<'a> {
+    pub lookup: &'a Lookup,
+    /// Stage scale s: the lookup runs at 1/s.
+    pub scale: usize,
+    pub left: &'a Tensor,
+    pub right: &'a Tensor,
+    pub sigma_max: f64,
+    /// What the StereoDiT reads as U (config dit.photometric).
+    pub photometric: Photometric,
+}
+
+/// x = prior + sigma_max * eps; for k < N, t = k/N: C = lookup(avgpool_s(x)/s) nearest-up,
+/// U = photometric features at x (ops::PhotometricInput), x += v(x, t, C, U) / N. Taps
+/// `<prefix>x0`, `<prefix>step<k>.*`, `<prefix>out`.
+pub fn sample(
+    dit: &StereoDit,
+    prior: &Tensor,
+    eps: &Tensor,
+    steps: usize,
+    inp: &SamplerInputs,
+    taps: &mut Taps,
+    prefix: &str,
+) -> Result<Tensor> {
+    let s = inp.scale;
+    if eps.dims() != prior.dims() {
+        candle_core::bail!(
+            "{prefix}: noise {:?} does not match the padded disparity {:?}",
+            eps.dims(),
+            prior.dims()
+        );
+    }
+    let mut x = (prior + (eps * inp.sigma_max)?)?;
+    let photometric = PhotometricInput::new(inp.photometric, inp.left, inp.right)?;
+    taps.put(&format!("{prefix}x0"), &x);
+    for k in 0..steps {
+        let t = k as f64 / steps as f64;
+        let pooled = (avg_pool(&x, s)? / s as f64)?;
+        let cost = inp.lookup.sample(&pooled)?;
+        let unc = photometric.at(inp.left, inp.right, &x)?;
+        let step = format!("{prefix}step{k}.");
+        let v = dit.forward(&x, t, &cost, &unc, taps, &step)?;
+        x = (x + (&v / steps as f64)?)?;
+        taps.put(&format!("{step}cost"), &cost);
+        taps.put(&format!("{step}unc"), &unc);
+        taps.put(&format!("{step}v"), &v);
+        taps.put(&format!("{step}x"), &x);
+    }
+    taps.put(&format!("{prefix}out"), &x);
+    Ok(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeded_noise_matches_numpy_legacy_standard_normal() {
+        // numpy.random.RandomState(2024).standard_normal(6).astype(np.float32)
+        let expected = [
+            1.6680473f32,
+            0.7373477,
+            -0.20153776,
+            -0.15091194,
+            0.9160518,
+            1.1603296,
+        ];
+        let noise = Noise::from_seed(2024, (1, 1, 2, 3), &Device::Cpu).unwrap();
+        let got = noise
+            .stage1
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for (g, e) in got.iter().zip(&expected) {
+            assert!((g - e).abs() <= 1e-6, "{got:?} vs {expected:?}");
+        }
+    }
+}
