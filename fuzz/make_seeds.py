@@ -2,7 +2,7 @@
 """Writes the text, safetensors and .pth seeds of fuzz/seeds/ (stdlib only).
 
 Image and disparity seeds come from the Rust helper (`make_seeds`, the tool's
-own writers); see scripts/fuzz.sh seeds. Every seed stays small (< 100 KB):
+own writers); see scripts/tools/fuzz.sh seeds. Every seed stays small (< 100 KB):
 cut-down copies of the shipped weights, the weights-spec configs and rename
 tables, and hand-built PyTorch zip checkpoints in torch.save's layout.
 """

@@ -47,7 +47,7 @@ def test_committed_case_matches_reference(name):
 
 
 def test_regenerating_is_byte_identical(tmp_path):
-    script = os.path.join(REPO_ROOT, "scripts", "make_fixtures.py")
+    script = os.path.join(REPO_ROOT, "scripts", "fixtures", "make_fixtures.py")
     a, b = tmp_path / "a", tmp_path / "b"
     for out in (a, b):
         subprocess.run([sys.executable, script, "--no-moto", "--out", str(out)], check=True,

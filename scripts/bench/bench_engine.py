@@ -1,0 +1,221 @@
+#!/usr/bin/env python3
+"""Speed and peak memory of the Rust engine against the PyTorch reference, on the same
+random weights and the same input, with equal thread counts, in one command.
+
+  .venv-ref/bin/python scripts/bench/bench_engine.py [--config stereoflow-s] \
+      [--sizes 512x256,960x540] [--threads 1,2] [--repeats 3] [--precision f32,bf16]
+
+Per size it prints the time of each stage (encoders = padding, normalisation, ViT/DPT,
+cnet, fnet; stage 1 = volume, hourglass, GRU, upsampling and StereoDiT_1/8 sampling;
+stage 2 = the 1/4 GRU and StereoDiT_1/4 sampling), the total, the Rust/PyTorch ratio and
+each side's peak resident memory (PyTorch: ru_maxrss of its own process; Rust:
+/usr/bin/time -v). The two sides take turns: PyTorch runs in one process per size
+(weights loaded once) and times one pass whenever asked, then each listed Rust precision
+runs once in a fresh process, and so on `--repeats` times, so a drift in the machine's
+speed (this VM's varies by 10-30 % over minutes) reaches both sides alike. With
+--warmup N, N passes of each side before the timed ones are not counted (default 0:
+PyTorch's first pass is cold, its later ones run in the warm process; each Rust pass is
+cold, weights already loaded). --precision runs the Rust side once per listed
+`--precision` (bf16: AMX), each against the same PyTorch (f32) passes. Needs the release
+binary (built here) and torch.
+"""
+import argparse
+import json
+import os
+import re
+import struct
+import subprocess
+import sys
+import zlib
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+OUT = os.path.join(ROOT, "bench-out", "engine")
+sys.path.insert(0, ROOT)
+
+
+def write_png(path, rgb):
+    """Minimal 8-bit RGB PNG writer (no image library needed)."""
+    h, w, _ = rgb.shape
+    raw = b"".join(b"\x00" + rgb[y].tobytes() for y in range(h))
+    chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d) & 0xFFFFFFFF)
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+def prepare(config, sizes):
+    """Random weights (the fixtures' non-zero init) and one input pair per size."""
+    import numpy as np
+    from scripts.fixtures.make_fixtures import make_model, inference_state, random_pair
+    from scripts.reference.config import config_json
+    from scripts.reference.sfio import save_safetensors
+    os.makedirs(OUT, exist_ok=True)
+    weights = os.path.join(OUT, f"{config}.random.safetensors")
+    if not os.path.exists(weights):
+        cfg, model = make_model(config, 7)
+        save_safetensors(weights, inference_state(model), {"config": config_json(cfg), "seed": "7"})
+    pairs = {}
+    for (w, h) in sizes:
+        l_path, r_path = os.path.join(OUT, f"left_{w}x{h}.png"), os.path.join(OUT, f"right_{w}x{h}.png")
+        if not os.path.exists(l_path):
+            l, r = random_pair(11, h, w)
+            to_rgb = lambda t: t[0].permute(1, 2, 0).numpy().astype(np.uint8)
+            write_png(l_path, to_rgb(l))
+            write_png(r_path, to_rgb(r))
+        pairs[(w, h)] = (l_path, r_path)
+    return weights, pairs
+
+
+TORCH_CHILD = r"""
+import json, resource, sys, time
+import torch
+sys.path.insert(0, ROOT)
+torch.set_num_threads(THREADS)
+from scripts.reference.model import StereoFlow
+from scripts.reference.sfio import load_safetensors, read_png
+tensors, meta = load_safetensors(WEIGHTS)
+cfg = json.loads(meta["config"])
+model = StereoFlow(cfg).eval()
+missing, unexpected = model.load_state_dict(tensors, strict=False)
+assert not [k for k in missing if not k.endswith("num_batches_tracked") and "repa" not in k and "mask_token" not in k], missing
+img = lambda p: torch.from_numpy(read_png(p)[..., :3].astype("float32")).permute(2, 0, 1)[None].contiguous()
+l, r = img(LEFT), img(RIGHT)
+marks = {}
+class Clock:
+    def __call__(self, name, t):
+        if name in ("fnet.fmap_r", "dit1.out", "final"):
+            marks[name] = time.perf_counter()
+def run():
+    marks.clear()
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        model(l, r, seed=0, tap=Clock())
+    return {"encoders": marks["fnet.fmap_r"] - t0, "stage1": marks["dit1.out"] - marks["fnet.fmap_r"],
+            "stage2": marks["final"] - marks["dit1.out"], "total": marks["final"] - t0}
+for _ in range(WARMUP):
+    run()
+# One timed pass per line on stdin; "peak" ends it with the process's peak memory.
+for line in sys.stdin:
+    if line.strip() == "peak":
+        print(json.dumps({"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}), flush=True)
+        break
+    print(json.dumps(run()), flush=True)
+"""
+
+
+class TorchSide:
+    """The PyTorch reference in a process of its own, timing one pass per `run()`."""
+
+    def __init__(self, weights, left, right, threads, warmup):
+        code = (TORCH_CHILD.replace("ROOT", repr(ROOT)).replace("THREADS", str(threads)).replace("WARMUP", str(warmup))
+                .replace("WEIGHTS", repr(weights)).replace("LEFT", repr(left)).replace("RIGHT", repr(right)))
+        self.p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    def ask(self, line):
+        self.p.stdin.write(line + "\n")
+        self.p.stdin.flush()
+        out = self.p.stdout.readline()
+        if not out:
+            raise SystemExit(f"the PyTorch side exited ({self.p.wait()})")
+        return json.loads(out)
+
+    def run(self):
+        return self.ask("run")
+
+    def close(self):
+        """The process's peak resident memory in MB; ends it."""
+        peak = self.ask("peak")["peak_mb"]
+        self.p.stdin.close()
+        self.p.wait()
+        return peak
+
+
+def median(runs):
+    return {k: sorted(x[k] for x in runs)[len(runs) // 2] for k in runs[0]}
+
+
+class RustSide:
+    """The Rust binary, a fresh process per timed pass (a list file of `warmup` + 1 pairs:
+    the warm-up pairs' times, measured alone once, are subtracted)."""
+
+    def __init__(self, binary, weights, left, right, threads, warmup, precision):
+        self.binary, self.weights, self.left, self.right = binary, weights, left, right
+        self.threads, self.warmup, self.precision = threads, warmup, precision
+        self.warm = self.times(warmup)[0] if warmup else {"encoders": 0.0, "stage 1": 0.0, "stage 2": 0.0}
+        self.peak_kb = 0
+
+    def times(self, pairs):
+        lst = os.path.join(OUT, f"pairs_{pairs}.txt")
+        with open(lst, "w") as f:
+            for i in range(pairs):
+                f.write(f"{self.left} {self.right} p{i}\n")
+        c = ["/usr/bin/time", "-v", self.binary, "--threads", str(self.threads), "--quiet", "infer", "--list", lst,
+             "-o", os.path.join(OUT, "rust-out"), "--format", "pfm", "--weights", self.weights, "--seed", "0", "--timings",
+             "--precision", self.precision]
+        p = subprocess.run(c, capture_output=True, text=True)
+        if p.returncode != 0:
+            raise SystemExit(p.stderr)
+        t = {k: float(v) for k, v in re.findall(r"^\s+(encoders|stage 1|stage 2|total)\s+([0-9.]+) s total", p.stderr, re.M)}
+        rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", p.stderr).group(1))
+        return t, rss
+
+    def run(self):
+        both, rss = self.times(self.warmup + 1)
+        self.peak_kb = max(self.peak_kb, rss)
+        w = self.warm
+        r = {"encoders": both["encoders"] - w["encoders"], "stage1": both["stage 1"] - w["stage 1"],
+             "stage2": both["stage 2"] - w["stage 2"]}
+        r["total"] = r["encoders"] + r["stage1"] + r["stage2"]
+        return r
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="stereoflow-s")
+    ap.add_argument("--sizes", default="512x256,960x540")
+    ap.add_argument("--threads", default="2", help="thread counts to compare, e.g. 1,2")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per side; medians are reported")
+    ap.add_argument("--warmup", type=int, default=0)
+    ap.add_argument("--precision", default="f32", help="Rust --precision values to run, e.g. f32,bf16")
+    a = ap.parse_args()
+    sizes = [tuple(int(v) for v in s.split("x")) for s in a.sizes.split(",")]
+    subprocess.run(["cargo", "build", "--release", "--quiet", "--bin", "stereoflow"], cwd=ROOT, check=True)
+    binary = os.path.join(ROOT, "target", "release", "stereoflow")
+    weights, pairs = prepare(a.config, sizes)
+    import platform
+    cpu = next((l.split(":")[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+    import torch
+    print(f"{a.config}, random weights, iters and steps of the config; "
+          f"{a.warmup} warm-up and {a.repeats} timed run(s) per side, taking turns, medians; "
+          f"{os.cpu_count()} cores ({cpu}); torch {torch.__version__}")
+    print(f"{'threads':>7} {'size':>9} {'rust':>5} {'stage':>9} {'torch s':>9} {'rust s':>9} {'rust/torch':>10}", flush=True)
+    results = {}
+    for threads in [int(t) for t in str(a.threads).split(",")]:
+        for size in sizes:
+            l, r = pairs[size]
+            precisions = a.precision.split(",")
+            torch_side = TorchSide(weights, l, r, threads, a.warmup)
+            rust_sides = {p: RustSide(binary, weights, l, r, threads, a.warmup, p) for p in precisions}
+            torch_runs, rust_runs = [], {p: [] for p in precisions}
+            for _ in range(a.repeats):  # taking turns
+                torch_runs.append(torch_side.run())
+                for p in precisions:
+                    rust_runs[p].append(rust_sides[p].run())
+            t = median(torch_runs)
+            t["peak_mb"] = torch_side.close()
+            results[f"{threads}t-{size[0]}x{size[1]}"] = {"torch": t, "torch_runs": torch_runs}
+            for precision in precisions:
+                rs = median(rust_runs[precision])
+                rs["peak_mb"] = rust_sides[precision].peak_kb / 1024
+                results[f"{threads}t-{size[0]}x{size[1]}"][f"rust-{precision}"] = rs
+                results[f"{threads}t-{size[0]}x{size[1]}"][f"rust-{precision}_runs"] = rust_runs[precision]
+                for k in ("encoders", "stage1", "stage2", "total"):
+                    print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {k:>9} {t[k]:9.2f} {rs[k]:9.2f} {rs[k] / t[k]:10.2f}")
+                print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {'peak MB':>9} {t['peak_mb']:9.0f} {rs['peak_mb']:9.0f} "
+                      f"{rs['peak_mb'] / t['peak_mb']:10.2f}", flush=True)
+    with open(os.path.join(OUT, "results.json"), "w") as f:
+        json.dump(results, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
