@@ -417,6 +417,7 @@ pub fn run(job: &EvalJob) -> Result<Report> {
         );
     }
     let listed = listing.samples.len();
+    let fingerprint = datasets::listing_fingerprint(&listing.samples);
     let samples =
         datasets::take_shard(listing.samples.into_iter().enumerate().collect(), job.shard);
     let mut skipped = Vec::new();
@@ -441,30 +442,44 @@ pub fn run(job: &EvalJob) -> Result<Report> {
         }
     }
     // Result files and saved predictions: distinct, and never over a file the run reads.
+    // Every file the run reads is an input: the samples' files, the predictions and their
+    // spread files, the weights and noise of a model run.
     let mut plan = OutputPlan::new();
     for (_, s) in &present {
         s.files().for_each(|f| plan.input(f));
+        if job.model.is_none() {
+            if let Ok(pred) = find_prediction(&job.pred_dir, s) {
+                std_path(&pred).iter().for_each(|p| plan.input(p));
+                plan.input(&pred);
+            }
+        }
+    }
+    if let Some(m) = &job.model {
+        m.engine
+            .input_files()
+            .into_iter()
+            .for_each(|p| plan.input(p));
     }
     for p in &job.result_files {
         plan.output(p)?;
     }
     if let (Some(_), Some(dir)) = (&job.model, &job.save_dir) {
         for (_, s) in &present {
-            plan.output(&crate::outputs::plan::output_path(dir, &s.id, ".pfm")?)?;
+            plan.output_in(dir, &crate::outputs::plan::output_path(dir, &s.id, ".pfm")?)?;
         }
     }
     let maps_dir = job.maps_dir();
     if let Some(dir) = &maps_dir {
         for (_, s) in &present {
             let (error, color) = picture_paths(dir, &s.id)?;
-            plan.output(&error)?;
-            plan.output(&color)?;
+            plan.output_in(dir, &error)?;
+            plan.output_in(dir, &color)?;
         }
     }
     if let Some(dir) = &job.report_dir {
         let ids: Vec<&str> = present.iter().map(|(_, s)| s.id.as_str()).collect();
         for p in crate::evaluation::report::html::planned_files(dir, &ids)? {
-            plan.output(&p)?;
+            plan.output_in(dir, &p)?;
         }
     }
     plan.check()?;
@@ -590,6 +605,7 @@ pub fn run(job: &EvalJob) -> Result<Report> {
         shard,
         listed,
         listing.split_factor,
+        fingerprint,
     ))
 }
 

@@ -5,7 +5,9 @@ use crate::datasets::{
     self,
     pairs::{Pair, PairSource},
 };
-use crate::engine::runner::{predict_scaled_samples, scaled_size, Budget, EngineSpec, StageTimes};
+use crate::engine::runner::{
+    checked_scaled_size, predict_scaled_samples, Budget, EngineSpec, StageTimes,
+};
 use crate::io::{self, ColorRange, DispFormat};
 use crate::outputs::depth::{Camera, CloudOptions};
 use crate::outputs::files::{
@@ -151,7 +153,7 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
             plan.input(c);
         }
         for t in targets(p)? {
-            plan.output(&t.path)?;
+            plan.output_in(&out_dir, &t.path)?;
         }
     }
     job.engine
@@ -168,7 +170,7 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
         .filter(|_| job.shard.is_none_or(|(_, n)| n == 1))
         .and_then(|sub| sub.archive(&out_dir));
     if let Some(a) = &archive {
-        plan.output(a)?;
+        plan.output_in(&out_dir, a)?;
     }
     plan.check()?;
     // Every pair's disparity file, for the archive (pairs --skip-existing leaves included).
@@ -298,7 +300,7 @@ fn run_pairs(
     let mut largest_estimate = 0;
     for p in pairs.iter() {
         let size = io::image_file::image_size(&p.left)?;
-        let run_size = scaled_size(size, job.scale);
+        let run_size = checked_scaled_size(size, job.scale, &p.left)?;
         // Several samples keep their noises (two maps at padded size) and outputs.
         let (hp, wp) = engine.model.padded_size(run_size.1, run_size.0);
         let per_sample = (2 * hp * wp + size.0 * size.1) as u64 * 4;
@@ -321,6 +323,16 @@ fn run_pairs(
             let (value, std) = crate::engine::samples::reduce(&maps, job.reduce);
             (value, Some(std))
         };
+        let bad = map.data.iter().filter(|v| !v.is_finite()).count();
+        if bad > 0 {
+            bar.suspend(|| {
+                eprintln!(
+                    "warning: {}: {bad} of {} output pixels are not finite (NaN or infinity)",
+                    p.left.display(),
+                    map.data.len()
+                )
+            });
+        }
         let t = Instant::now();
         let camera = job.calib_of(p, formats)?.map(Camera::read).transpose()?;
         let scene = camera.as_ref().map(|camera| Scene {

@@ -77,6 +77,11 @@ fn parse_device(name: DeviceName) -> Result<candle_core::Device> {
     }
 }
 
+/// Most ConvGRU iterations per stage and Euler steps per sampler a run accepts: far above
+/// every configuration's defaults (at most 32 and 4), below what would run for hours.
+pub const MAX_ITERS: usize = 256;
+pub const MAX_STEPS: usize = 256;
+
 fn parse_iters(s: &str) -> Result<[usize; 2]> {
     let v: Vec<usize> = s
         .split(',')
@@ -87,6 +92,9 @@ fn parse_iters(s: &str) -> Result<[usize; 2]> {
         })
         .collect::<Result<_>>()?;
     match v.as_slice() {
+        [a, b] if *a > MAX_ITERS || *b > MAX_ITERS => {
+            bail!("--iters {s:?}: at most {MAX_ITERS} iterations per stage")
+        }
         [a, b] if *a > 0 && *b > 0 => Ok([*a, *b]),
         _ => bail!("--iters {s:?}: expected two positive numbers like 8,8"),
     }
@@ -95,6 +103,9 @@ fn parse_iters(s: &str) -> Result<[usize; 2]> {
 pub fn engine_spec(args: &EngineArgs) -> Result<EngineSpec> {
     if args.steps == Some(0) {
         bail!("--steps must be at least 1");
+    }
+    if let Some(n) = args.steps.filter(|&n| n > MAX_STEPS) {
+        bail!("--steps {n}: at most {MAX_STEPS} steps per sampler");
     }
     Ok(EngineSpec {
         // Without --weights, the shipped default model built into the binary.

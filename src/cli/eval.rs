@@ -2,7 +2,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use super::dataset::DatasetArgs;
 use super::engine::{engine_spec, EngineArgs};
@@ -12,7 +12,9 @@ use crate::eval::{self, EvalJob};
 use crate::evaluation::metrics::ProtocolName;
 use crate::evaluation::report;
 use crate::evaluation::scores::Report;
+use crate::io::atomic::is_stdout;
 use crate::io::stdout::print as stdout;
+use crate::outputs::files::CreatedFolders;
 
 pub const EVAL_EXAMPLES: &str = "Examples:
   # KITTI 2015 as the official devkit scores it (D1-bg/fg/all, noc and all, pooled)
@@ -100,6 +102,24 @@ fn parse_thresholds(s: &str) -> Result<Vec<f32>> {
 }
 
 pub fn run(args: &EvalArgs, quiet: bool) -> Result<()> {
+    // Folders the result files need are made on the way; a failure removes them again.
+    let parent = |p: &PathBuf| p.parent().map(Path::to_path_buf).unwrap_or_default();
+    let folders: Vec<PathBuf> = args
+        .json
+        .iter()
+        .chain(&args.csv)
+        .map(parent)
+        .chain(args.report.iter().cloned())
+        .chain(args.error_maps.iter().cloned())
+        .chain(args.save_dir.iter().cloned())
+        .collect();
+    let created = CreatedFolders::before(folders.iter().map(PathBuf::as_path));
+    run_and_write(args, quiet)?;
+    created.keep();
+    Ok(())
+}
+
+fn run_and_write(args: &EvalArgs, quiet: bool) -> Result<()> {
     if !args.merge.is_empty() {
         let result = crate::evaluation::merge::merge(&args.merge)?;
         return finish_eval(&result, args, &args.merge, quiet);
@@ -166,5 +186,15 @@ fn finish_eval(result: &Report, args: &EvalArgs, inputs: &[PathBuf], quiet: bool
     if let (Some(dir), false) = (&args.report, quiet) {
         eprintln!("report: {}", dir.join("index.html").display());
     }
-    stdout(&report::table::to_table(result))
+    let table = report::table::to_table(result);
+    // With a result file on standard output the table goes to standard error.
+    let stdout_taken = args.json.iter().chain(&args.csv).any(|p| is_stdout(p));
+    if stdout_taken {
+        if !quiet {
+            eprint!("{table}");
+        }
+        Ok(())
+    } else {
+        stdout(&table)
+    }
 }

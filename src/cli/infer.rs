@@ -113,7 +113,12 @@ pub fn run(args: &InferArgs, quiet: bool) -> Result<()> {
             if let Some(list) = &args.list {
                 PairSource::List(list.clone())
             } else if let Some(kind) = args.data.dataset {
-                PairSource::Dataset(kind, args.data.spec())
+                let mut spec = args.data.spec();
+                // A submission is made from the test split unless --split says otherwise.
+                if args.submission.is_some() && spec.split.is_none() {
+                    spec.split = crate::datasets::test_split(kind, &spec.root)?;
+                }
+                PairSource::Dataset(kind, spec)
             } else {
                 if args.data.right.is_none() {
                     bail!("--left needs --right");
@@ -125,6 +130,15 @@ pub fn run(args: &InferArgs, quiet: bool) -> Result<()> {
         (_, true) => bail!("give either one pair (LEFT RIGHT) or a batch (--left/--right, --list, --dataset), not both"),
         _ => bail!("nothing to do: give LEFT RIGHT, or --left/--right globs, --list FILE or --dataset NAME --root DIR"),
     };
+    if let (Some(lo), Some(hi)) = (args.vmin, args.vmax) {
+        if lo.partial_cmp(&hi) != Some(std::cmp::Ordering::Less) {
+            bail!("--vmin {lo} --vmax {hi}: expected --vmin below --vmax");
+        }
+    }
+    let ply = args.format.iter().flatten().any(|f| *f == DispFormat::Ply);
+    if args.z_far.is_some() && !ply {
+        bail!("--z-far limits the point cloud: add ply to --format");
+    }
     let job = InferJob {
         source,
         output: args.output.clone(),

@@ -59,9 +59,16 @@ pub enum Command {
 pub fn run(cli: Cli) -> Result<()> {
     crate::kernels::keep_candle_on_the_pool();
     let mut pool = rayon::ThreadPoolBuilder::new().stack_size(WORKER_STACK_BYTES);
-    if let Some(n) = cli.threads {
-        if n == 0 {
+    if let Some(asked) = cli.threads {
+        if asked == 0 {
             bail!("--threads must be at least 1");
+        }
+        // More threads than cores only trade the cores among them (at 1000 threads a
+        // 0.2 s pair takes 45 s), and each thread reserves a stack.
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let n = asked.min(cores);
+        if n < asked && !cli.quiet {
+            eprintln!("warning: --threads {asked}: this machine has {cores} cores; using {cores}");
         }
         // Candle's matmul reads RAYON_NUM_THREADS; the rest uses the global pool.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());

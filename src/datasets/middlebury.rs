@@ -142,8 +142,7 @@ impl Calib {
     }
 
     pub fn read(path: &Path) -> Result<Calib> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("{}: cannot read", path.display()))?;
+        let text = crate::io::limits::read_text(path, crate::io::limits::MAX_SMALL_TEXT_BYTES)?;
         Calib::parse(&text)
             .with_context(|| format!("{}: not a Middlebury calib.txt", path.display()))
     }

@@ -194,3 +194,64 @@ pub(crate) fn scene_dirs(dir: &Path, marker: &str) -> Vec<PathBuf> {
     out.sort();
     out
 }
+
+/// A fingerprint of a listing: its ids in order and the size of each ground-truth file (a
+/// stat per sample, no file read). Every part of one sharded run carries the same; parts
+/// of another listing (other scenes, ground truth regenerated) differ, so a merge of mixed
+/// parts is refused. 64-bit FNV-1a, written as 16 hex digits.
+pub fn listing_fingerprint(samples: &[Sample]) -> String {
+    let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            hash = (hash ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    };
+    for s in samples {
+        eat(s.id.as_bytes());
+        for gt in [&s.gt, &s.gt_noc] {
+            let size = gt
+                .as_ref()
+                .and_then(|p| std::fs::metadata(p).ok())
+                .map_or(u64::MAX, |m| m.len());
+            eat(&[0xff]);
+            eat(&size.to_le_bytes());
+        }
+        eat(&[0]);
+    }
+    format!("{hash:016x}")
+}
+
+/// The split a benchmark submission is made from when `--split` is not given: the test
+/// split (KITTI `testing`, ETH3D `test`, Middlebury the one `test{F,H,Q}` under ROOT).
+/// None where the dataset has none or ROOT is a split folder itself.
+pub fn test_split(kind: DatasetKind, root: &Path) -> anyhow::Result<Option<String>> {
+    Ok(match kind {
+        DatasetKind::Kitti2012 | DatasetKind::Kitti2015 => Some("testing".into()),
+        DatasetKind::Eth3d => Some("test".into()),
+        DatasetKind::Middlebury => {
+            let name = root.file_name().unwrap_or_default().to_string_lossy();
+            if name.starts_with("test") {
+                return Ok(None);
+            }
+            let present: Vec<&str> = ["F", "H", "Q"]
+                .into_iter()
+                .filter(|s| root.join(format!("test{s}")).is_dir())
+                .collect();
+            match present.as_slice() {
+                [one] => Some(format!("test{one}")),
+                [] => anyhow::bail!(
+                    "{}: no testF, testH or testQ folder to submit; give --split",
+                    root.display()
+                ),
+                many => {
+                    anyhow::bail!(
+                    "{}: holds several test splits ({}); choose one with --split testF|testH|testQ",
+                    root.display(),
+                    many.iter().map(|s| format!("test{s}")).collect::<Vec<_>>().join(", ")
+                )
+                }
+            }
+        }
+        DatasetKind::SceneFlow | DatasetKind::Folder => None,
+    })
+}

@@ -22,8 +22,7 @@ pub struct Pair {
 /// Without an id, the left path (relative, without extension) is the id; ids
 /// are confined to the output folder as `outputs` describes.
 pub fn pairs_from_list(list: &Path) -> Result<Vec<Pair>> {
-    let text = std::fs::read_to_string(list)
-        .with_context(|| format!("{}: cannot read the pair list", list.display()))?;
+    let text = crate::io::limits::read_text(list, crate::io::limits::MAX_LIST_BYTES)?;
     let base = list.parent().unwrap_or(Path::new("."));
     let mut pairs = Vec::new();
     for (n, line) in text.lines().enumerate() {
@@ -31,10 +30,11 @@ pub fn pairs_from_list(list: &Path) -> Result<Vec<Pair>> {
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let fields: Vec<&str> = line.split_whitespace().collect();
+        let fields = list_fields(line)
+            .map_err(|e| anyhow::anyhow!("{}: line {}: {e}", list.display(), n + 1))?;
         let (l, r, id) = match fields.as_slice() {
-            [l, r] => (*l, *r, None),
-            [l, r, id] => (*l, *r, Some(id.to_string())),
+            [l, r] => (l.as_str(), r.as_str(), None),
+            [l, r, id] => (l.as_str(), r.as_str(), Some(id.clone())),
             _ => bail!(
                 "{}: line {}: expected `LEFT RIGHT [ID]`, found {line:?}",
                 list.display(),
@@ -58,6 +58,52 @@ pub fn pairs_from_list(list: &Path) -> Result<Vec<Pair>> {
     }
     check_unique(&pairs)?;
     Ok(pairs)
+}
+
+/// A list line's fields. A line with a tab is split at tabs only, so its paths may hold
+/// spaces; otherwise fields are separated by spaces, and a field in double or single quotes
+/// may hold spaces (`"my scan/left.png" "my scan/right.png"`).
+fn list_fields(line: &str) -> std::result::Result<Vec<String>, String> {
+    if line.contains('\t') {
+        return Ok(line
+            .split('\t')
+            .map(str::trim)
+            .filter(|f| !f.is_empty())
+            .map(String::from)
+            .collect());
+    }
+    let mut fields = Vec::new();
+    let mut chars = line.chars().peekable();
+    while let Some(&c) = chars.peek() {
+        if c.is_whitespace() {
+            chars.next();
+            continue;
+        }
+        let mut field = String::new();
+        if c == '"' || c == '\'' {
+            chars.next();
+            loop {
+                match chars.next() {
+                    Some(q) if q == c => break,
+                    Some(x) => field.push(x),
+                    None => return Err(format!("a field opened with {c} is not closed")),
+                }
+            }
+            if chars.peek().is_some_and(|x| !x.is_whitespace()) {
+                return Err(format!("text right after the closing {c}"));
+            }
+        } else {
+            while let Some(&x) = chars.peek() {
+                if x.is_whitespace() {
+                    break;
+                }
+                field.push(x);
+                chars.next();
+            }
+        }
+        fields.push(field);
+    }
+    Ok(fields)
 }
 
 /// Pairs from `--left/--right` globs, or from a benchmark layout.
@@ -129,5 +175,26 @@ impl PairSource {
             PairSource::List(list) => pairs_from_list(list),
             PairSource::Dataset(kind, spec) => pairs_from_dataset(*kind, spec),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::list_fields;
+
+    #[test]
+    fn list_fields_take_tabs_and_quotes() {
+        let f = |s: &str| list_fields(s).unwrap();
+        assert_eq!(f("a.png  b.png x"), ["a.png", "b.png", "x"]);
+        assert_eq!(
+            f("my scan/l.png\tmy scan/r.png"),
+            ["my scan/l.png", "my scan/r.png"]
+        );
+        assert_eq!(
+            f("\"my scan/l.png\" 'it s/r.png' id"),
+            ["my scan/l.png", "it s/r.png", "id"]
+        );
+        assert!(list_fields("\"open l.png r.png").is_err());
+        assert!(list_fields("\"a\"b r.png").is_err());
     }
 }

@@ -211,6 +211,9 @@ fn proc_kb_field(file: &str, key: &str) -> Option<u64> {
 }
 
 /// Parses `--max-memory`: bytes with an optional K, M, G or T suffix (powers of 1024), e.g. 8G.
+/// Largest --max-memory accepted.
+const MAX_BUDGET: u64 = 1 << 50;
+
 pub fn parse_size(s: &str) -> Result<u64> {
     let t = s.trim();
     let (num, mult) = match t.char_indices().last() {
@@ -232,6 +235,13 @@ pub fn parse_size(s: &str) -> Result<u64> {
     })?;
     if !(v.is_finite() && v > 0.0) {
         bail!("--max-memory {s:?}: must be positive");
+    }
+    // Beyond any machine: a typo, which must not switch the guard off unnoticed.
+    if v * mult as f64 > MAX_BUDGET as f64 {
+        bail!(
+            "--max-memory {s:?}: more than {} TiB, beyond any machine",
+            MAX_BUDGET >> 40
+        );
     }
     Ok((v * mult as f64) as u64)
 }

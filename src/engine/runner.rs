@@ -159,9 +159,7 @@ impl Engine {
     ) -> Result<Engine> {
         let (model, header) = match weights {
             WeightsSource::File(path) => {
-                if !path.is_file() {
-                    bail!("{}: weights file not found", path.display());
-                }
+                crate::io::limits::regular_file(path)?;
                 let header = crate::weights::manifest::read_safetensors_header(path)?;
                 crate::weights::manifest::check_weights_header(
                     header.clone(),
@@ -192,6 +190,7 @@ impl Engine {
         let noise = match noise {
             NoiseSource::Seed(s) => LoadedNoise::Seed(s),
             NoiseSource::File(path) => {
+                crate::io::limits::regular_file(&path)?;
                 let noise = Noise::from_file(&path, &device)
                     .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
                 LoadedNoise::Fixed { noise, path }
@@ -296,6 +295,31 @@ impl Engine {
             })
             .collect()
     }
+}
+
+/// Smallest side a pair is scaled down to: below a few cells of the 1/8-scale volume the
+/// model sees no structure and returns a near-constant map.
+pub const MIN_SCALED_SIDE: usize = 32;
+
+/// [`scaled_size`], refusing a scale that leaves a side below [`MIN_SCALED_SIDE`] (a pair
+/// already that small is run at its own size only).
+pub fn checked_scaled_size(
+    size: (usize, usize),
+    scale: f64,
+    what: &Path,
+) -> Result<(usize, usize)> {
+    let run = scaled_size(size, scale);
+    if scale < 1.0 && run.0.min(run.1) < MIN_SCALED_SIDE {
+        bail!(
+            "{}: --scale {scale} makes the {}x{} pair {}x{}, below the {MIN_SCALED_SIDE} pixels per side the model needs; use a larger --scale",
+            what.display(),
+            size.0,
+            size.1,
+            run.0,
+            run.1
+        );
+    }
+    Ok(run)
 }
 
 /// Size of a `(width, height)` pair after `--scale`: at least one pixel each way.

@@ -19,7 +19,19 @@ impl Weights {
             .map(|(k, v)| {
                 // Integer tensors (num_batches_tracked) are never read; keep floats as f32.
                 let v = if v.dtype().is_float() {
-                    v.to_dtype(DType::F32)?
+                    let v = v.to_dtype(DType::F32)?;
+                    // A NaN or infinity in any weight reaches every pixel: refused here,
+                    // named, rather than run into a map with no finite value.
+                    let bad = v
+                        .flatten_all()?
+                        .to_vec1::<f32>()?
+                        .iter()
+                        .filter(|x| !x.is_finite())
+                        .count();
+                    if bad > 0 {
+                        bail!("tensor `{k}` holds {bad} non-finite values (NaN or infinity)");
+                    }
+                    v
                 } else {
                     v
                 };

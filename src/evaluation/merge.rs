@@ -13,7 +13,7 @@
 //! (serde_json's float_roundtrip).
 
 use crate::datasets::DatasetKind;
-use crate::evaluation::metrics::{Accum, MetricSet, Protocol, ProtocolName, Region};
+use crate::evaluation::metrics::{self, Accum, MetricSet, Protocol, ProtocolName, Region};
 use crate::evaluation::report::json::FORMAT;
 use crate::evaluation::scores::{self, ImageScore, Pictures, RegionScore, Report, Skipped};
 use anyhow::{bail, Context, Result};
@@ -33,6 +33,7 @@ struct Part {
     shard: (usize, usize),
     listed: usize,
     split_factor: u32,
+    fingerprint: String,
     listing_notes: Vec<String>,
     images: Vec<ImageScore>,
     skipped: Vec<Skipped>,
@@ -87,7 +88,12 @@ fn accum_from(v: &Value, path: &Path, what: &str, thresholds: usize) -> Result<A
             .checked_add(a.fg_total)
             .is_some_and(|t| t <= a.total)
         && a.sum_abs.is_finite()
-        && a.sum_sq.is_finite();
+        && a.sum_sq.is_finite()
+        && a.sum_abs >= 0.0
+        && a.sum_sq >= 0.0
+        && (a.valid > 0 || a.sum_abs == 0.0 && a.sum_sq == 0.0)
+        // Cauchy-Schwarz: (sum |e|)^2 <= valid * sum e^2, up to rounding.
+        && a.sum_abs * a.sum_abs <= a.valid as f64 * a.sum_sq * (1.0 + 1e-9) + 1e-12;
     if !consistent {
         bail!(
             "{}: {what}: inconsistent counts (edited, or not written by eval)",
@@ -112,6 +118,52 @@ fn metrics_from(v: &Value, path: &Path, what: &str) -> Result<Option<MetricSet>>
     }
 }
 
+/// The metrics of an image region as the scorer derives them from its counts; the stored
+/// values must be exactly these. Values the counts cannot give (ETH3D's quantiles, the
+/// spread's AUSE and correlation) are taken as stored.
+fn checked_metrics(
+    stored: Option<MetricSet>,
+    acc: &Accum,
+    est: Option<&Accum>,
+    protocol: &Protocol,
+    path: &Path,
+    what: &str,
+) -> Result<Option<MetricSet>> {
+    let derived = scores::region_metrics(acc, est, &protocol.pixel_rule(), protocol);
+    let (Some(stored), Some(derived)) = (&stored, &derived) else {
+        if stored.is_some() != derived.is_some() {
+            bail!(
+                "{}: {what}: metrics do not follow from its counts (edited, or not written by eval)",
+                path.display()
+            );
+        }
+        return Ok(None);
+    };
+    let derived_keys: std::collections::HashMap<&str, f64> =
+        derived.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+    let same = |a: f64, b: f64| a == b || a.is_nan() && b.is_nan();
+    let mut out = Vec::with_capacity(stored.len());
+    for (k, v) in stored {
+        match derived_keys.get(k.as_str()) {
+            // Quantiles need the per-pixel errors, which a part does not carry.
+            Some(_) if metrics::is_quantile(k) => out.push((k.clone(), *v)),
+            Some(&d) if same(d, *v) => out.push((k.clone(), d)),
+            Some(&d) => bail!(
+                "{}: {what}: {k} = {v} does not follow from its counts ({d}; edited, or not written by eval)",
+                path.display()
+            ),
+            None => out.push((k.clone(), *v)),
+        }
+    }
+    if let Some((k, _)) = derived
+        .iter()
+        .find(|(k, _)| !stored.iter().any(|(s, _)| s == k))
+    {
+        bail!("{}: {what}: no {k}", path.display());
+    }
+    Ok(Some(out))
+}
+
 fn region_named(name: &str, path: &Path) -> Result<Region> {
     match name {
         "all" => Ok(Region::All),
@@ -121,9 +173,7 @@ fn region_named(name: &str, path: &Path) -> Result<Region> {
 }
 
 fn read_part(path: &Path) -> Result<Part> {
-    let len = std::fs::metadata(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?
-        .len();
+    let len = crate::io::limits::regular_file(path)?;
     if len > MAX_PART_BYTES {
         bail!(
             "{}: {len} bytes is larger than any result part ({} bytes at most)",
@@ -156,7 +206,17 @@ fn read_part(path: &Path) -> Result<Part> {
         .iter()
         .map(|t| as_f64(t, "protocol.thresholds", path).map(|t| t as f32))
         .collect::<Result<Vec<f32>>>()?;
-    let split_factor = as_u64(field(m, "split_factor", path)?, "merge.split_factor", path)? as u32;
+    let split_factor = u32::try_from(as_u64(
+        field(m, "split_factor", path)?,
+        "merge.split_factor",
+        path,
+    )?)
+    .ok()
+    .with_context(|| format!("{}: merge.split_factor is out of range", path.display()))?;
+    let fingerprint = field(m, "listing_fingerprint", path)?
+        .as_str()
+        .with_context(|| format!("{}: merge.listing_fingerprint is not text", path.display()))?
+        .to_string();
     let which =
         ProtocolName::parse(name).with_context(|| format!("{}: protocol", path.display()))?;
     let protocol = Protocol::new(dataset, which, split_factor)
@@ -252,8 +312,17 @@ fn read_part(path: &Path) -> Result<Part> {
                     protocol.thresholds.len(),
                 )?,
                 est,
-                metrics: metrics_from(value, path, &what)?,
+                metrics: None,
             });
+            let r = regions.last_mut().context("a region was just added")?;
+            r.metrics = checked_metrics(
+                metrics_from(value, path, &what)?,
+                &r.acc,
+                r.est.as_ref(),
+                &protocol,
+                path,
+                &what,
+            )?;
         }
         let pictures = match field(c, "pictures", path)? {
             Value::Null => None,
@@ -294,9 +363,19 @@ fn read_part(path: &Path) -> Result<Part> {
     let mut skipped = Vec::new();
     for (s, at) in skipped_shown.iter().zip(skipped_at) {
         let text = |k: &str| field(s, k, path).map(|v| v.as_str().unwrap_or_default().to_string());
+        let index = as_u64(at, "merge.skipped", path)? as usize;
+        let id = text("id")?;
+        if index >= listed || index % shard.1 != shard.0 {
+            bail!(
+                "{}: skipped sample {id} at listing position {index} is not in shard {}/{} of {listed}",
+                path.display(),
+                shard.0,
+                shard.1
+            );
+        }
         skipped.push(Skipped {
-            index: as_u64(at, "merge.skipped", path)? as usize,
-            id: text("id")?,
+            index,
+            id,
             reason: text("reason")?,
         });
     }
@@ -308,6 +387,7 @@ fn read_part(path: &Path) -> Result<Part> {
         shard,
         listed,
         split_factor,
+        fingerprint,
         listing_notes,
         images,
         skipped,
@@ -337,6 +417,41 @@ fn first_difference(a: &Value, b: &Value) -> Option<String> {
         _ if a == b => None,
         _ => Some(String::new()),
     }
+}
+
+/// Each listing position and each id is one sample of one part: scored or skipped, once.
+fn check_one_sample_each(parts: &[Part]) -> Result<()> {
+    let mut at: Vec<(usize, &str, &Path)> = parts
+        .iter()
+        .flat_map(|p| {
+            let scored = p.images.iter().map(|im| (im.index, im.id.as_str()));
+            let skipped = p.skipped.iter().map(|s| (s.index, s.id.as_str()));
+            scored
+                .chain(skipped)
+                .map(|(i, id)| (i, id, p.path.as_path()))
+        })
+        .collect();
+    at.sort_unstable_by_key(|&(i, _, _)| i);
+    if let Some(w) = at.windows(2).find(|w| w[0].0 == w[1].0) {
+        bail!(
+            "{}: samples {} ({}) and {} share listing position {} (edited, or not written by eval)",
+            w[1].2.display(),
+            w[0].1,
+            w[0].2.display(),
+            w[1].1,
+            w[0].0
+        );
+    }
+    at.sort_unstable_by_key(|&(_, id, _)| id);
+    if let Some(w) = at.windows(2).find(|w| w[0].1 == w[1].1) {
+        bail!(
+            "{}: sample {} appears twice (also in {}; edited, or not written by eval)",
+            w[1].2.display(),
+            w[0].1,
+            w[0].2.display()
+        );
+    }
+    Ok(())
 }
 
 /// Merges the parts at `paths` into the report the unsharded run gives.
@@ -370,6 +485,7 @@ pub fn merge(paths: &[PathBuf]) -> Result<Report> {
         }
         if p.listed != first.listed
             || p.split_factor != first.split_factor
+            || p.fingerprint != first.fingerprint
             || p.listing_notes != first.listing_notes
         {
             bail!("{b} and {a} were made from different listings ({} and {} samples): parts of different datasets", p.listed, first.listed);
@@ -406,6 +522,8 @@ pub fn merge(paths: &[PathBuf]) -> Result<Report> {
         first.split_factor,
         first.listing_notes.clone(),
     );
+    let first_fingerprint = first.fingerprint.clone();
+    check_one_sample_each(&parts)?;
     let mut images: Vec<ImageScore> = Vec::new();
     let mut skipped: Vec<Skipped> = Vec::new();
     for p in parts {
@@ -413,14 +531,6 @@ pub fn merge(paths: &[PathBuf]) -> Result<Report> {
         skipped.extend(p.skipped);
     }
     images.sort_by_key(|im| im.index);
-    if let Some(w) = images.windows(2).find(|w| w[0].index == w[1].index) {
-        bail!(
-            "images {} and {} share listing position {}",
-            w[0].id,
-            w[1].id,
-            w[0].index
-        );
-    }
     if images.is_empty() {
         bail!("the parts hold no scored image");
     }
@@ -433,6 +543,7 @@ pub fn merge(paths: &[PathBuf]) -> Result<Report> {
         None,
         listed,
         split_factor,
+        first_fingerprint,
     ))
 }
 

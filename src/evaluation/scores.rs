@@ -63,6 +63,8 @@ pub struct Report {
     pub listed: usize,
     /// The resolution the listing found (Middlebury: 1, 2 or 4), which the protocol depends on.
     pub split_factor: u32,
+    /// [`crate::datasets::listing_fingerprint`] of the whole listing, before sharding.
+    pub listing_fingerprint: String,
     /// The listing's own notes (the warnings about hidden invalid pixels are derived from the summary).
     pub listing_notes: Vec<String>,
 }
@@ -170,6 +172,7 @@ pub fn assemble(
     shard: Option<(usize, usize)>,
     listed: usize,
     split_factor: u32,
+    listing_fingerprint: String,
 ) -> Report {
     skipped.sort_by_key(|s| s.index);
     let summary: Vec<(Region, Option<MetricSet>)> = protocol
@@ -190,6 +193,7 @@ pub fn assemble(
         shard,
         listed,
         split_factor,
+        listing_fingerprint,
         listing_notes,
     }
 }

@@ -41,9 +41,7 @@ const MAX_EXPANSION: u64 = 2048;
 /// Checks the sizes the headers claim before any pixel is decoded, so a
 /// small file that claims a huge image is refused instead of allocated.
 fn check_claimed_size(path: &Path) -> Result<()> {
-    let file_len = std::fs::metadata(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?
-        .len();
+    let file_len = super::limits::regular_file(path)?;
     let meta = exr::meta::MetaData::read_from_file(path, false)
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("{}: not a readable OpenEXR file", path.display()))?;

@@ -14,9 +14,7 @@ pub struct RgbImage {
 
 /// Opens an image file with the tool's size limits set, the format guessed from its bytes.
 fn open_limited(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
-    if !path.exists() {
-        bail!("{}: file not found", path.display());
-    }
+    crate::io::limits::regular_file(path)?;
     let mut reader = image::ImageReader::open(path)
         .with_context(|| format!("{}: cannot open", path.display()))?
         .with_guessed_format()

@@ -48,6 +48,47 @@ pub fn checked_product(dims: &[usize]) -> Option<u64> {
         .try_fold(1u64, |acc, &d| acc.checked_mul(d as u64))
 }
 
+/// Largest pair list read (a million pairs of long paths is far below this).
+pub const MAX_LIST_BYTES: u64 = 256 << 20;
+
+/// Largest small text input read: calibration, mapping and configuration files.
+pub const MAX_SMALL_TEXT_BYTES: u64 = 16 << 20;
+
+/// Checks that `path` names a regular file (links followed) and returns its size. Readers
+/// that seek, map or size their input take nothing else: a FIFO would block them and a
+/// device such as `/dev/zero` never ends.
+pub fn regular_file(path: &Path) -> Result<u64> {
+    let meta = match std::fs::metadata(path) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            bail!("{}: file not found", path.display())
+        }
+        Err(e) => return Err(e).with_context(|| format!("{}: cannot read", path.display())),
+    };
+    if meta.is_dir() {
+        bail!("{}: is a folder; a file is expected here", path.display());
+    }
+    if !meta.is_file() {
+        bail!(
+            "{}: not a regular file (a FIFO, socket or device); a file is expected here",
+            path.display()
+        );
+    }
+    Ok(meta.len())
+}
+
+/// A regular file's bytes, refused beyond `max` before anything is read.
+pub fn read_file(path: &Path, max: u64) -> Result<Vec<u8>> {
+    let len = regular_file(path)?;
+    if len > max {
+        bail!(
+            "{}: {len} bytes, more than this tool reads ({max})",
+            path.display()
+        );
+    }
+    std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))
+}
+
 /// A text file of at most `max` bytes, refused beyond (metadata can lie for special files).
 pub fn read_text(path: &Path, max: u64) -> Result<String> {
     use std::io::Read;

@@ -39,7 +39,9 @@ pub fn write_npy(path: &Path, map: &DisparityMap) -> Result<()> {
 }
 
 pub fn read_npy(path: &Path) -> Result<DisparityMap> {
-    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    // Up to a float64 map of the largest size accepted, plus header.
+    let max = super::limits::MAX_PIXELS * 8 + (1 << 16);
+    let bytes = super::limits::read_file(path, max)?;
     parse_npy(&bytes).with_context(|| format!("{}: not a usable .npy disparity", path.display()))
 }
 

@@ -6,9 +6,12 @@ use super::map::DisparityMap;
 use anyhow::{bail, Context, Result};
 use std::path::Path;
 
+/// Largest PFM file read: a three-channel map of the largest size accepted, plus header.
+const PFM_MAX_BYTES: u64 = super::limits::MAX_PIXELS * 12 + 4096;
+
 /// Reads a PFM file. For a three-channel `PF` file the first channel is kept.
 pub fn read_pfm(path: &Path) -> Result<DisparityMap> {
-    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let bytes = super::limits::read_file(path, PFM_MAX_BYTES)?;
     parse_pfm(&bytes).with_context(|| format!("{}: not a valid PFM file", path.display()))
 }
 

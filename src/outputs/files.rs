@@ -55,6 +55,41 @@ pub fn prepare_output_dir(dir: &Path) -> Result<Option<PathBuf>> {
     Ok(top)
 }
 
+/// The folders a run is about to create for its outputs, removed again (as far as they are
+/// empty) when it is dropped before [`CreatedFolders::keep`]: a failed run leaves no empty
+/// folders behind.
+pub struct CreatedFolders(Vec<PathBuf>);
+
+impl CreatedFolders {
+    /// Notes, for each folder, its topmost ancestor that does not exist yet.
+    pub fn before<'a>(folders: impl IntoIterator<Item = &'a Path>) -> Self {
+        let mut tops = Vec::new();
+        for dir in folders {
+            let mut top = None;
+            let mut probe = dir.to_path_buf();
+            while !probe.as_os_str().is_empty() && !probe.exists() {
+                top = Some(probe.clone());
+                if !probe.pop() {
+                    break;
+                }
+            }
+            tops.extend(top);
+        }
+        CreatedFolders(tops)
+    }
+
+    /// The run succeeded: keep what it made.
+    pub fn keep(mut self) {
+        self.0.clear();
+    }
+}
+
+impl Drop for CreatedFolders {
+    fn drop(&mut self) {
+        self.0.iter().for_each(|top| remove_empty_tree(top));
+    }
+}
+
 /// Removes `dir` and the folders below it, as far as they are empty.
 pub fn remove_empty_tree(dir: &Path) {
     if let Ok(entries) = std::fs::read_dir(dir) {

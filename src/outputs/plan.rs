@@ -60,6 +60,9 @@ impl OutputPlan {
     }
 
     pub fn output(&mut self, path: &Path) -> Result<()> {
+        if path.as_os_str() == crate::io::atomic::STDOUT {
+            return Ok(()); // standard output replaces no file
+        }
         let real = resolved(path);
         if let Some(first) = self.outputs.insert(real, path.to_path_buf()) {
             bail!(
@@ -69,6 +72,24 @@ impl OutputPlan {
             );
         }
         Ok(())
+    }
+
+    /// An output that must stay inside the folder `root`: its folder, symbolic links
+    /// followed, lies inside `root` (links followed too). A link at the output's own name
+    /// is no way out: the write replaces the link (`io::atomic`).
+    pub fn output_in(&mut self, root: &Path, path: &Path) -> Result<()> {
+        let parent = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        if !resolved(parent).starts_with(resolved(root)) {
+            bail!(
+                "{}: its folder leads outside the output folder {} through a symbolic link; outputs stay inside the output folder",
+                path.display(),
+                root.display()
+            );
+        }
+        self.output(path)
     }
 
     /// Refuses the run if any output would replace an input.

@@ -37,8 +37,7 @@ pub struct Mapping {
 
 impl Mapping {
     pub fn read(path: &Path) -> Result<Mapping> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("{}: cannot read", path.display()))?;
+        let text = crate::io::limits::read_text(path, crate::io::limits::MAX_SMALL_TEXT_BYTES)?;
         toml::from_str(&text)
             .with_context(|| format!("{}: not a valid mapping file", path.display()))
     }

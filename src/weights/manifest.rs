@@ -208,6 +208,7 @@ pub struct SafetensorsHeader {
 }
 
 pub fn read_safetensors_header(path: &Path) -> Result<SafetensorsHeader> {
+    crate::io::limits::regular_file(path)?;
     let mut f =
         std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
     let file_len = f.metadata()?.len();

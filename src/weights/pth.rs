@@ -22,6 +22,7 @@ use std::path::Path;
 /// under `state_dict` or `model`, whichever holds tensors.
 pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
     let shown = path.display();
+    crate::io::limits::regular_file(path)?;
     let file = std::fs::File::open(path).with_context(|| format!("{shown}: cannot open"))?;
     let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
         .map_err(|e| anyhow::anyhow!("{shown}: not a readable zip archive: {e}"))?;

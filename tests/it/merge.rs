@@ -427,3 +427,108 @@ fn error_maps_and_report() {
         "links to the full-size map"
     );
 }
+
+#[test]
+fn forged_and_mixed_parts_are_refused_with_the_part_and_field_named() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, pred) = (d.path().join("kitti"), d.path().join("pred"));
+    make_kitti(&root, &pred);
+    let part = |name: &str, root: &Path, shard: &str| -> String {
+        let p = d.path().join(name);
+        stereoflow_ok(&[
+            "--quiet",
+            "eval",
+            "--dataset",
+            "kitti2015",
+            "--root",
+            root.to_str().unwrap(),
+            "--pred-dir",
+            pred.to_str().unwrap(),
+            "--skip-missing",
+            "--shard",
+            shard,
+            "--json",
+            p.to_str().unwrap(),
+        ]);
+        p.to_str().unwrap().to_string()
+    };
+    let (k0, k1) = (part("k0.json", &root, "0/2"), part("k1.json", &root, "1/2"));
+    // Another listing of the same size: one frame's ground truth regenerated.
+    let other = d.path().join("kitti-other");
+    assert!(std::process::Command::new("cp")
+        .args(["-r", root.to_str().unwrap(), other.to_str().unwrap()])
+        .status()
+        .unwrap()
+        .success());
+    let flat = map_from_fn(16, 6, |_, _| 20.0);
+    write_kitti(&other.join("training/disp_occ_0/000003_10.png"), &flat);
+    let k1_other = part("k1o.json", &other, "1/2");
+    let refuse = |parts: &[&str], expect: &[&str]| {
+        let mut args = vec!["eval", "--merge"];
+        args.extend(parts);
+        let out = stereoflow(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{expect:?}: {err}");
+        for e in expect {
+            assert!(err.contains(e), "expected {e:?} in: {err}");
+        }
+        assert!(!err.contains("panicked"), "{err}");
+    };
+    refuse(&[&k0, &k1_other], &["different listings"]);
+    // Hand-edited records of one part.
+    let doc: Value = read_json(Path::new(&k0));
+    let forged = d.path().join("forged.json");
+    let forged_s = forged.to_str().unwrap();
+    let edit = |f: &dyn Fn(&mut Value), expect: &[&str]| {
+        let mut doc = doc.clone();
+        f(&mut doc);
+        std::fs::write(&forged, doc.to_string()).unwrap();
+        let mut all = vec!["forged.json"];
+        all.extend_from_slice(expect);
+        refuse(&[forged_s, &k1], &all);
+    };
+    fn counts(doc: &mut Value) -> &mut Value {
+        &mut doc["merge"]["images"][0]["regions"]["all"]["counts"]
+    }
+    edit(
+        &|doc| doc["images"][0]["all"]["epe"] = 999.0.into(),
+        &["epe = 999", "does not follow"],
+    );
+    edit(
+        &|doc| counts(doc)["sum_abs"] = (-1.0).into(),
+        &["inconsistent counts"],
+    );
+    edit(
+        &|doc| counts(doc)["sum_sq"] = 0.0.into(),
+        &["inconsistent counts"],
+    );
+    let id0 = doc["images"][0]["id"].clone();
+    edit(
+        &|doc| doc["images"][1]["id"] = id0.clone(),
+        &["appears twice"],
+    );
+    let scored_at = doc["merge"]["images"][0]["index"].clone();
+    assert_eq!(
+        doc["merge"]["skipped"].as_array().unwrap().len(),
+        1,
+        "frame 4 is skipped"
+    );
+    edit(
+        &|doc| doc["merge"]["skipped"][0] = scored_at.clone(),
+        &["share listing position"],
+    );
+    edit(
+        &|doc| doc["merge"]["skipped"][0] = 100.into(),
+        &["not in shard"],
+    );
+    edit(
+        &|doc| doc["merge"]["split_factor"] = ((1u64 << 32) + 1).into(),
+        &["split_factor"],
+    );
+    edit(
+        &|doc| doc["merge"]["listing_fingerprint"] = "0".into(),
+        &["different listings"],
+    );
+    // Untouched, the parts merge.
+    stereoflow_ok(&["--quiet", "eval", "--merge", &k0, &k1]);
+}

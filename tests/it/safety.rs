@@ -322,20 +322,19 @@ fn special_files_are_written_through_never_replaced() {
         .map(|x| x.to_string())
         .collect()
     };
-    // A symbolic link stays a link; the file it points to gets the result.
+    // A symbolic link at the output's name is replaced by the result: the file it points to,
+    // which may lie anywhere, keeps its content.
     let target = d.path().join("real.json");
     std::fs::write(&target, "old").unwrap();
     let link = d.path().join("link.json");
     std::os::unix::fs::symlink(&target, &link).unwrap();
     let o = bin().args(args(s(&link))).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(std::fs::symlink_metadata(&link)
-        .unwrap()
-        .file_type()
-        .is_symlink());
-    assert!(std::fs::read_to_string(&target)
+    assert!(std::fs::symlink_metadata(&link).unwrap().is_file());
+    assert!(std::fs::read_to_string(&link)
         .unwrap()
         .contains("\"dataset\""));
+    assert_eq!(std::fs::read_to_string(&target).unwrap(), "old");
     // A FIFO is written through: a reader gets the JSON, the FIFO stays a FIFO.
     let fifo = d.path().join("fifo.json");
     assert!(Command::new("mkfifo")
@@ -926,4 +925,386 @@ fn checkpoint_claiming_a_huge_pickle_is_refused() {
     let out = d.path().join("w.safetensors");
     let e = assert_one_error(&convert(&p, &out), &["bomb.pth", "data.pkl"]);
     assert!(!e.contains("no tensors found"), "{e}");
+}
+
+// ---- outputs never over an input, never through a link ----
+
+fn eval_kitti(rootk: &Path, pred: &Path, extra: &[&str]) -> Output {
+    let mut all = vec![
+        "--quiet",
+        "eval",
+        "--dataset",
+        "kitti2015",
+        "--root",
+        s(rootk),
+        "--pred-dir",
+        s(pred),
+    ];
+    all.extend_from_slice(extra);
+    stereoflow(&all)
+}
+
+#[test]
+fn eval_results_never_replace_a_prediction() {
+    let d = tempfile::tempdir().unwrap();
+    let (rootk, pred) = (d.path().join("k"), d.path().join("p"));
+    kitti_one(&rootk, &pred);
+    let p = pred.join("training/image_2/000000_10.pfm");
+    let before = std::fs::read(&p).unwrap();
+    for flag in ["--json", "--csv"] {
+        let o = eval_kitti(&rootk, &pred, &[flag, s(&p)]);
+        assert_one_error(&o, &["000000_10.pfm", "would replace the input"]);
+        assert_eq!(std::fs::read(&p).unwrap(), before, "{flag}");
+    }
+}
+
+#[test]
+fn eval_results_on_standard_output() {
+    let d = tempfile::tempdir().unwrap();
+    let (rootk, pred) = (d.path().join("k"), d.path().join("p"));
+    kitti_one(&rootk, &pred);
+    // `-` and `/dev/stdout` both reach the pipe that output() reads; the table moves to
+    // standard error so the JSON stays parseable.
+    for name in ["-", "/dev/stdout"] {
+        let o = bin()
+            .args(["eval", "--dataset", "kitti2015", "--root", s(&rootk)])
+            .args(["--pred-dir", s(&pred), "--json", name])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(out.trim_start().starts_with('{'), "{name}: {out}");
+        assert!(out.trim_end().ends_with('}'), "{name}: {out}");
+        assert!(!Path::new("-").exists());
+    }
+}
+
+#[cfg(unix)]
+#[test]
+fn links_inside_the_output_folder_lead_nowhere_outside_it() {
+    let d = tempfile::tempdir().unwrap();
+    pair(&d.path().join("a"));
+    let (out, elsewhere) = (d.path().join("out"), d.path().join("elsewhere"));
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    let list = d.path().join("pairs.txt");
+    // A folder link: the output's folder would lie outside -o.
+    std::os::unix::fs::symlink(&elsewhere, out.join("sub")).unwrap();
+    std::fs::write(&list, "a/left.png a/right.png sub/x\n").unwrap();
+    let o = infer(&["--list", s(&list), "-o", s(&out), "--format", "pfm"]);
+    assert_one_error(&o, &["x.pfm", "outside the output folder"]);
+    assert!(files_below(&elsewhere).is_empty());
+    // A link at the output's own name is replaced; the file it pointed to is untouched.
+    let victim = elsewhere.join("file");
+    std::fs::write(&victim, "keep").unwrap();
+    std::os::unix::fs::symlink(&victim, out.join("y.pfm")).unwrap();
+    std::fs::write(&list, "a/left.png a/right.png y\n").unwrap();
+    let o = infer(&["--list", s(&list), "-o", s(&out), "--format", "pfm"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "keep");
+    let meta = std::fs::symlink_metadata(out.join("y.pfm")).unwrap();
+    assert!(meta.is_file(), "the link is replaced by the result");
+}
+
+#[test]
+fn eval_report_through_a_folder_link_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let (rootk, pred) = (d.path().join("k"), d.path().join("p"));
+    kitti_one(&rootk, &pred);
+    let (report, elsewhere) = (d.path().join("report"), d.path().join("elsewhere"));
+    std::fs::create_dir_all(&report).unwrap();
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    #[cfg(unix)]
+    {
+        std::os::unix::fs::symlink(&elsewhere, report.join("thumbs")).unwrap();
+        let o = eval_kitti(&rootk, &pred, &["--report", s(&report)]);
+        assert_one_error(&o, &["outside the output folder"]);
+        assert!(files_below(&elsewhere).is_empty());
+    }
+}
+
+/// True while another process holds an exclusive flock on `path`.
+#[cfg(target_os = "linux")]
+fn locked(path: &Path) -> bool {
+    !Command::new("flock")
+        .args(["-n", "-x", s(path), "true"])
+        .status()
+        .unwrap()
+        .success()
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn skip_existing_keeps_the_temporary_files_of_a_live_run() {
+    let d = tempfile::tempdir().unwrap();
+    pair(&d.path().join("a"));
+    let out = d.path().join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    let list = d.path().join("pairs.txt");
+    std::fs::write(&list, "a/left.png a/right.png x\n").unwrap();
+    // Another run's temporary file, its lock held as the tool holds it while writing.
+    let tmp = out.join(".x.pfm.AbC123.tmp");
+    std::fs::write(&tmp, "partial").unwrap();
+    // -o: the lock stays with flock itself, not the sleep it starts, so killing flock frees it.
+    let mut writer = Command::new("flock")
+        .args(["-o", "-x", s(&tmp), "sleep", "60"])
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !locked(&tmp) && t0.elapsed().as_secs() < 20 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let run = || {
+        infer(&[
+            "--list",
+            s(&list),
+            "-o",
+            s(&out),
+            "--format",
+            "pfm",
+            "--skip-existing",
+        ])
+    };
+    let o = run();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(tmp.exists(), "a live writer's temporary file is kept");
+    writer.kill().unwrap();
+    writer.wait().unwrap();
+    // Its writer gone, the file is stale and the next resume clears it.
+    let o = run();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!tmp.exists(), "a dead writer's temporary file is removed");
+}
+
+// ---- bounded reads and work ----
+
+/// Runs the tool, killing it (and failing) if it has not ended within `secs`.
+fn within(secs: u64, args: &[&str]) -> Output {
+    let mut child = bin()
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t0.elapsed().as_secs() >= secs {
+            child.kill().unwrap();
+            panic!("{args:?} still running after {secs} s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+#[cfg(unix)]
+#[test]
+fn special_files_and_endless_inputs_are_refused_promptly() {
+    let d = tempfile::tempdir().unwrap();
+    let (l, r) = pair(d.path());
+    let fifo = d.path().join("left.fifo");
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let w = weights();
+    let out = d.path().join("out");
+    let infer_with = |extra: &[&str]| -> Output {
+        let mut all = vec![
+            "--quiet",
+            "infer",
+            "--weights",
+            &w,
+            "--iters",
+            "1,1",
+            "-o",
+            s(&out),
+        ];
+        all.extend_from_slice(extra);
+        within(30, &all)
+    };
+    let o = infer_with(&[s(&fifo), s(&r)]);
+    assert_one_error(&o, &["left.fifo", "not a regular file"]);
+    let o = infer_with(&["--noise", "/dev/zero", s(&l), s(&r)]);
+    assert_one_error(&o, &["/dev/zero", "not a regular file"]);
+    let o = infer_with(&["--list", "/dev/zero"]);
+    assert_one_error(&o, &["/dev/zero", "larger than"]);
+    let o = within(30, &["--quiet", "eval", "--merge", "/dev/zero"]);
+    assert_one_error(&o, &["/dev/zero", "not a regular file"]);
+    let ckpt = d.path().join("c.pth");
+    std::fs::write(&ckpt, "x").unwrap();
+    let converted = d.path().join("c.safetensors");
+    let o = within(
+        30,
+        &[
+            "--quiet",
+            "convert",
+            "--config",
+            "stereoflow-s",
+            s(&ckpt),
+            s(&converted),
+            "--map",
+            "/dev/zero",
+        ],
+    );
+    assert_one_error(&o, &["/dev/zero", "larger than"]);
+    // The weights: a folder or a device is named as such.
+    let dir = d.path().to_str().unwrap().to_string();
+    let o = within(
+        30,
+        &[
+            "--quiet",
+            "infer",
+            "--weights",
+            &dir,
+            s(&l),
+            s(&r),
+            "-o",
+            s(&out),
+        ],
+    );
+    assert_one_error(&o, &["is a folder"]);
+    let o = within(
+        30,
+        &[
+            "--quiet",
+            "infer",
+            "--weights",
+            "/dev/zero",
+            s(&l),
+            s(&r),
+            "-o",
+            s(&out),
+        ],
+    );
+    assert_one_error(&o, &["/dev/zero", "not a regular file"]);
+    assert!(!out.exists(), "nothing written");
+}
+
+#[test]
+fn work_is_bounded() {
+    let d = tempfile::tempdir().unwrap();
+    let (l, r) = pair(d.path());
+    let out = d.path().join("out.pfm");
+    let w = weights();
+    let o = stereoflow(&[
+        "--quiet",
+        "infer",
+        "--weights",
+        &w,
+        "--iters",
+        "1000000,1",
+        s(&l),
+        s(&r),
+        "-o",
+        s(&out),
+    ]);
+    assert_one_error(&o, &["--iters", "at most 256"]);
+    let o = stereoflow(&[
+        "--quiet",
+        "infer",
+        "--weights",
+        &w,
+        "--steps",
+        "1000000",
+        s(&l),
+        s(&r),
+        "-o",
+        s(&out),
+    ]);
+    assert_one_error(&o, &["--steps", "at most 256"]);
+    // More threads than cores: a warning, and the run takes the cores there are.
+    let o = within(
+        60,
+        &[
+            "--threads",
+            "100000",
+            "infer",
+            "--weights",
+            &w,
+            "--iters",
+            "1,1",
+            "--steps",
+            "1",
+            s(&l),
+            s(&r),
+            "-o",
+            s(&out),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("warning: --threads 100000"));
+}
+
+#[test]
+fn option_mistakes_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let (l, r) = pair(d.path());
+    let out = d.path().join("out");
+    for (extra, names) in [
+        (
+            &["--vmin", "5", "--vmax", "1"][..],
+            &["--vmin", "--vmax"][..],
+        ),
+        (&["--z-far", "10"], &["--z-far", "ply"]),
+        (
+            &["--max-memory", "1e30"],
+            &["--max-memory", "beyond any machine"],
+        ),
+        (&["--scale", "1e-9"], &["left.png", "--scale", "32 pixels"]),
+    ] {
+        let mut args = extra.to_vec();
+        args.extend([s(&l), s(&r), "-o", s(&out)]);
+        let o = infer(&args);
+        assert_one_error(&o, names);
+    }
+    assert!(!out.exists());
+}
+
+#[test]
+fn non_finite_weights_are_refused_naming_the_tensor() {
+    let d = tempfile::tempdir().unwrap();
+    let (l, r) = pair(d.path());
+    let mut bytes = std::fs::read(weights()).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let (name, offsets) = header
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(k, v)| *k != "__metadata__" && v["dtype"] == "F32")
+        .map(|(k, v)| (k.clone(), v["data_offsets"].clone()))
+        .unwrap();
+    let start = 8 + n + offsets[0].as_u64().unwrap() as usize;
+    bytes[start..start + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let nan = d.path().join("nan.safetensors");
+    std::fs::write(&nan, bytes).unwrap();
+    let out = d.path().join("out.pfm");
+    let o = stereoflow(&[
+        "--quiet",
+        "infer",
+        "--weights",
+        s(&nan),
+        s(&l),
+        s(&r),
+        "-o",
+        s(&out),
+    ]);
+    assert_one_error(&o, &["nan.safetensors", &format!("`{name}`"), "non-finite"]);
+    assert!(!out.exists());
+}
+
+#[test]
+fn failed_eval_removes_the_folders_it_made() {
+    let d = tempfile::tempdir().unwrap();
+    let (rootk, pred) = (d.path().join("k"), d.path().join("p"));
+    kitti_one(&rootk, &pred);
+    let blocker = d.path().join("file");
+    std::fs::write(&blocker, "x").unwrap();
+    let json = d.path().join("new/deeper/r.json");
+    let csv = blocker.join("r.csv");
+    let o = eval_kitti(&rootk, &pred, &["--json", s(&json), "--csv", s(&csv)]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(!d.path().join("new").exists(), "no empty folders left");
 }

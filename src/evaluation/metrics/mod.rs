@@ -234,6 +234,12 @@ pub fn is_error_metric(key: &str) -> bool {
         || key.starts_with('a') && key[1..].chars().all(|c| c.is_ascii_digit())
 }
 
+/// Whether a metric is one of ETH3D's accuracy quantiles (a50 ... a99), which need each
+/// pixel's error rather than the counts.
+pub fn is_quantile(key: &str) -> bool {
+    key.len() > 1 && key.starts_with('a') && key[1..].chars().all(|c| c.is_ascii_digit())
+}
+
 /// Mean of each metric over the images that have it (a NaN value, e.g. D1-fg
 /// of an image without foreground, is left out of that metric's mean).
 pub fn mean_over_images<'a>(sets: impl Iterator<Item = &'a MetricSet>) -> Option<MetricSet> {

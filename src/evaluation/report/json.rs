@@ -5,7 +5,7 @@ use crate::evaluation::scores::Report;
 use serde_json::{json, Map, Value};
 
 /// Version of the `merge` data; parts of another version are refused.
-pub const FORMAT: u64 = 1;
+pub const FORMAT: u64 = 2;
 
 fn number(v: f64) -> Value {
     // JSON has no NaN or infinity: an undefined metric is null.
@@ -101,6 +101,7 @@ pub fn merge_data(report: &Report) -> Value {
         "shard": report.shard.map(|(k, n)| json!([k, n])).unwrap_or(Value::Null),
         "listed": report.listed,
         "split_factor": report.split_factor,
+        "listing_fingerprint": report.listing_fingerprint,
         "listing_notes": report.listing_notes,
         "images": images,
         "skipped": report.skipped.iter().map(|s| s.index).collect::<Vec<_>>(),
