@@ -150,4 +150,49 @@ os.makedirs(os.path.join(SEEDS, "mapping"), exist_ok=True)
 for f in sorted(os.listdir(os.path.join(ROOT, "weights-spec", "mappings"))):
     shutil.copy(os.path.join(ROOT, "weights-spec", "mappings", f), os.path.join(SEEDS, "mapping", f))
 out("mapping", "all-keys.toml", 'drop = ["*", "a*b*c", ""]\n[exact]\n"x.y" = "z"\n[prefix]\n"module." = ""\n"m" = "n."\n')
+# ---- eval --merge parts: the tool's own parts of a 3-pair folder dataset -----------
+def merge_part_seeds():
+    """Runs target/debug/stereoflow (or $STEREOFLOW) on a 3-pair folder dataset with PFM
+    ground truth and writes shard 0/2 and 1/2 of its eval as seeds."""
+    import subprocess, tempfile, zlib
+
+    exe = os.environ.get("STEREOFLOW", os.path.join(ROOT, "target", "debug", "stereoflow"))
+    if not os.path.exists(exe):
+        print("no", exe, "(cargo build): merge_part seeds left as they are")
+        return
+
+    def png_gray(path, w, h):
+        rows = b"".join(b"\0" + bytes((x * 40 + y * 20) % 256 for x in range(w)) for y in range(h))
+        chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))
+        ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+        with open(path, "wb") as f:
+            f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
+
+    def pfm(path, w, h, values):
+        with open(path, "wb") as f:
+            f.write(b"Pf\n%d %d\n-1.0\n" % (w, h) + struct.pack("<%df" % (w * h), *values))
+
+    with tempfile.TemporaryDirectory() as d:
+        w, h = 6, 4
+        for name in ("l", "r", "gt", "pred"):
+            os.makedirs(os.path.join(d, name))
+        for i in range(3):
+            png_gray(os.path.join(d, "l", f"s{i}.png"), w, h)
+            png_gray(os.path.join(d, "r", f"s{i}.png"), w, h)
+            gt = [10.0 + x + i if (x + y) % 5 else float("inf") for y in range(h) for x in range(w)]
+            pfm(os.path.join(d, "gt", f"s{i}.pfm"), w, h, gt)
+            pred = [v + ((x * 7 + y * 3 + i) % 5) * 0.8 - 1.0 for (x, y), v in
+                    zip(((x, y) for y in range(h) for x in range(w)), gt)]
+            pfm(os.path.join(d, "pred", f"s{i}.pfm"), w, h, [v if v == v else 0.0 for v in pred])
+        for k in range(2):
+            part = os.path.join(d, f"part{k}.json")
+            subprocess.run([exe, "--quiet", "eval", "--dataset", "folder", "--root", os.path.join(d, "l"),
+                            "--left", os.path.join(d, "l", "*.png"), "--right", os.path.join(d, "r", "*.png"),
+                            "--gt", os.path.join(d, "gt", "*.pfm"), "--pred-dir", os.path.join(d, "pred"),
+                            "--shard", f"{k}/2", "--json", part], check=True)
+            with open(part, "rb") as f:
+                out("merge_part", f"folder-part{k}of2.json", f.read())
+
+
+merge_part_seeds()
 print("python seeds written under", SEEDS)

@@ -22,7 +22,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROOT=$PWD
 FUZZ=$ROOT/fuzz
-TARGETS=(image pfm exr npy kitti_png safetensors pth calib list config mapping)
+TARGETS=(image pfm exr npy kitti_png safetensors pth calib list config mapping merge_part)
 EXECS=${FUZZ_EXECS:-1000000}
 MEM=${FUZZ_MEM_MB:-2048}
 TMO=${FUZZ_TIMEOUT_MS:-2000}
@@ -46,7 +46,7 @@ dict_args() {
         image) names=(png jpeg) ;;
         kitti_png) names=(png) ;;
         exr) names=(openexr) ;;
-        safetensors | config) names=(json) ;;
+        safetensors | config | merge_part) names=(json) ;;
         mapping) names=(toml) ;;
         pth) names=(zip); own=(pickle) ;;
         pfm | npy | calib | list) own=("$t") ;;
@@ -132,7 +132,7 @@ case $cmd in
         [[ $# -eq 4 ]] || { echo "usage: scripts/tools/fuzz.sh tmin TARGET FILE OUT" >&2; exit 2; }
         nice -n 19 cargo afl tmin -m "$MEM" -t "$TMO" -i "$3" -o "$4" -- "$BIN/$2"
         ;;
-    all | image | pfm | exr | npy | kitti_png | safetensors | pth | calib | list | config | mapping)
+    all | image | pfm | exr | npy | kitti_png | safetensors | pth | calib | list | config | mapping | merge_part)
         secs=${2:-1800}
         build
         if [[ $cmd == all ]]; then list=("${TARGETS[@]}"); else list=("$cmd"); fi

@@ -25,7 +25,7 @@ use stereoflow::datasets::{DatasetKind, DatasetSpec, Sample};
 use stereoflow::evaluation::metrics::Protocol;
 use stereoflow::io::DisparityMap;
 
-const TARGETS: [&str; 11] = [
+const TARGETS: [&str; 12] = [
     "image",
     "pfm",
     "exr",
@@ -37,6 +37,7 @@ const TARGETS: [&str; 11] = [
     "list",
     "config",
     "mapping",
+    "merge_part",
 ];
 const CHILD_ENV: &str = "STEREOFLOW_FUZZ_REGRESSION_CHILD";
 const TIME_LIMIT: Duration = Duration::from_secs(120);
@@ -79,6 +80,7 @@ fn input_name(target: &str) -> &'static str {
         "list" => "pairs.txt",
         "config" => "config.json",
         "mapping" => "mapping.toml",
+        "merge_part" => "part.json",
         _ => unreachable!("unknown target {target}"),
     }
 }
@@ -167,6 +169,11 @@ fn entry(target: &str, data: &[u8], dir: &Path) {
         }
         "list" => {
             let _ = stereoflow::datasets::pairs::pairs_from_list(&input());
+        }
+        "merge_part" => {
+            let part = input();
+            let _ = stereoflow::evaluation::merge::merge(std::slice::from_ref(&part));
+            let _ = stereoflow::evaluation::merge::merge(&[part.clone(), part]);
         }
         "config" => {
             let text = String::from_utf8_lossy(data);
@@ -412,6 +419,15 @@ fn cli_commands(target: &str, file: &Path, dir: &Path) -> Vec<Command> {
                 .arg(&root)
                 .arg("--pred-dir")
                 .arg(&pred);
+            cmds.push(c);
+        }
+        "merge_part" => {
+            let mut c = stereoflow();
+            c.arg("eval")
+                .arg("--merge")
+                .arg(staged(target, file, dir))
+                .arg("--json")
+                .arg(out.join("merged.json"));
             cmds.push(c);
         }
         "list" => {
