@@ -1,6 +1,7 @@
 //! Scoring stored predictions against a dataset's ground truth.
 
 use crate::datasets::{self, middlebury::Calib, DatasetKind, DatasetSpec, Sample};
+use crate::engine::runner::StageTimes;
 use crate::evaluation::error_map::{self, Rgb};
 use crate::evaluation::metrics::protocol::Validity;
 use crate::evaluation::metrics::{
@@ -293,6 +294,10 @@ pub struct ModelRun {
     pub engine: crate::engine::runner::EngineSpec,
     /// Memory a pair may use, in bytes (None: what the machine has available).
     pub max_memory: Option<u64>,
+    /// The pair is run resized by this factor (0 < S <= 1), the disparity brought back.
+    pub scale: f64,
+    /// Sampler runs per pair: their mean is scored, their spread ranks the pixels (AUSE).
+    pub samples: usize,
 }
 
 /// Everything `eval` needs besides the dataset listing.
@@ -392,6 +397,11 @@ pub fn write_outputs(
 
 /// Lists the dataset, scores every prediction in parallel and summarises.
 pub fn run(job: &EvalJob) -> Result<Report> {
+    run_timed(job).map(|(report, _)| report)
+}
+
+/// [`run`], with the model's stage times (all zero for stored predictions).
+pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
     // The listing takes the protocol's default subset; the protocol itself needs the split
     // the listing found.
     let mut spec = job.spec.clone();
@@ -489,10 +499,40 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     if let (Some(_), Some(dir)) = (&engine, &job.save_dir) {
         crate::outputs::files::prepare_output_dir(dir)?;
     }
-    let predict = |s: &Sample, engine: &crate::engine::runner::Engine| -> Result<DisparityMap> {
-        budget.check(engine, image_size(&s.left)?, &s.left)?;
+    let times = std::sync::Mutex::new(StageTimes::default());
+    // The model's disparity of a sample and, with several samples, their spread.
+    let predict = |s: &Sample,
+                   engine: &crate::engine::runner::Engine,
+                   run: &ModelRun|
+     -> Result<(DisparityMap, Option<DisparityMap>)> {
+        let size = image_size(&s.left)?;
+        let run_size = crate::engine::runner::checked_scaled_size(size, run.scale, &s.left)?;
+        budget.check(engine, run_size, &s.left)?;
+        let t = std::time::Instant::now();
         let (l, r) = io::read_pair(&s.left, &s.right)?;
-        engine.predict(&l, &r, &mut crate::engine::runner::StageTimes::default())
+        let mut t_run = StageTimes {
+            read: t.elapsed().as_secs_f64(),
+            pairs: 1,
+            ..Default::default()
+        };
+        let maps = crate::engine::runner::predict_scaled_samples(
+            engine,
+            &l,
+            &r,
+            run.scale,
+            run.samples,
+            &mut t_run,
+        )?;
+        times
+            .lock()
+            .map_err(|_| anyhow::anyhow!("timing lock poisoned"))?
+            .add(&t_run);
+        if maps.len() == 1 {
+            return Ok((maps.into_iter().next().context("no sample")?, None));
+        }
+        let (value, std) =
+            crate::engine::samples::reduce(&maps, crate::engine::samples::Reduce::Mean);
+        Ok((value, Some(std)))
     };
     crate::interrupt::counting(if engine.is_some() {
         "prediction(s)"
@@ -510,9 +550,9 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     );
     let stale_spreads = std::sync::atomic::AtomicUsize::new(0);
     let one = |index: usize, s: &Sample| -> Result<ImageScore> {
-        let (map, path) = match &engine {
-            Some(engine) => {
-                let map = predict(s, engine)?;
+        let (map, path, model_std) = match (&engine, &job.model) {
+            (Some(engine), Some(run)) => {
+                let (map, std) = predict(s, engine, run)?;
                 let path = match &job.save_dir {
                     Some(dir) => {
                         let p = crate::outputs::plan::output_path(dir, &s.id, ".pfm")?;
@@ -522,11 +562,11 @@ pub fn run(job: &EvalJob) -> Result<Report> {
                     }
                     None => PathBuf::from(format!("<prediction of {}>", s.id)),
                 };
-                (map, path)
+                (map, path, std)
             }
-            None => {
+            _ => {
                 let p = find_prediction(&job.pred_dir, s)?;
-                (io::read_disparity(&p)?, p)
+                (io::read_disparity(&p)?, p, None)
             }
         };
         // A spread belongs to stored predictions written with it (infer --samples writes it
@@ -542,10 +582,14 @@ pub fn run(job: &EvalJob) -> Result<Report> {
                 fresh
             }),
         };
-        let std = std_file
-            .as_ref()
-            .map(|p| io::read_disparity(p).map(|m| (m, p.as_path())))
-            .transpose()?;
+        let spread_name = PathBuf::from(format!("<spread of {}>", s.id));
+        let std = match model_std {
+            Some(m) => Some((m, spread_name.as_path())),
+            None => std_file
+                .as_ref()
+                .map(|p| io::read_disparity(p).map(|m| (m, p.as_path())))
+                .transpose()?,
+        };
         let (mut score, drawn) = score_sample(s, map, &path, &protocol, maps_dir.is_some(), std)?;
         score.index = index;
         if let (Some(dir), Some((error, color))) = (&maps_dir, drawn) {
@@ -596,7 +640,7 @@ pub fn run(job: &EvalJob) -> Result<Report> {
     if images.is_empty() && shard.is_none() {
         bail!("no sample could be scored ({} skipped)", skipped.len());
     }
-    Ok(assemble(
+    let report = assemble(
         job.kind,
         protocol,
         listing.notes,
@@ -606,7 +650,11 @@ pub fn run(job: &EvalJob) -> Result<Report> {
         listed,
         listing.split_factor,
         fingerprint,
-    ))
+    );
+    let times = times
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("timing lock poisoned"))?;
+    Ok((report, times))
 }
 
 fn absolute(p: &Path) -> PathBuf {

@@ -149,7 +149,17 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
         plan.input(&p.left);
         plan.input(&p.right);
         if let Some(c) = job.calib_of(p, &formats)? {
-            Camera::read(c)?; // a bad calibration fails now, not after the model ran
+            let camera = Camera::read(c)?; // a bad calibration fails now, not after the model ran
+                                           // Middlebury's principal points differ between the views (doffs, tens of pixels
+                                           // at full size): without it depth comes out several times too far.
+            let middlebury = p.left.file_name().is_some_and(|n| n == "im0.png");
+            if middlebury && camera.doffs == 0.0 {
+                eprintln!(
+                    "warning: {}: no doffs for the Middlebury pair {}; depths assume doffs = 0 (give its calib.txt)",
+                    c.display(),
+                    p.left.display()
+                );
+            }
             plan.input(c);
         }
         for t in targets(p)? {

@@ -7,13 +7,17 @@ use std::path::PathBuf;
 use crate::io::stdout::print as stdout;
 
 pub const CONVERT_EXAMPLES: &str = "Examples:
-  stereoflow convert stereoflow_s.pth weights/stereoflow-s.safetensors --config stereoflow-s
-  # a DEFOM-Stereo checkpoint fills the shared modules (the rest is reported missing)
-  stereoflow convert defom.pth out.safetensors --config stereoflow-l --map weights-spec/mappings/defom.toml
-  stereoflow convert ckpt.pth weights/s-f16.safetensors --config stereoflow-s --dtype f16
-  # published weights plus the new modules: later checkpoints fill what earlier ones lack
-  stereoflow convert dav2_vitl.pth defom.pth new_modules.pth sf-l.safetensors --config stereoflow-l \
-      --map weights-spec/mappings/dav2.toml --map weights-spec/mappings/defom.toml --map -
+  stereoflow convert stereoflow_s.pth weights/stereoflow-s.safetensors \\
+      --config stereoflow-s
+  # a DEFOM-Stereo checkpoint fills the shared modules (the rest is missing)
+  stereoflow convert defom.pth out.safetensors --config stereoflow-l \\
+      --map weights-spec/mappings/defom.toml
+  stereoflow convert ckpt.pth weights/s-f16.safetensors --config stereoflow-s \\
+      --dtype f16
+  # published weights plus the new modules: later checkpoints fill the gaps
+  stereoflow convert dav2_vitl.pth defom.pth new_modules.pth sf-l.safetensors \\
+      --config stereoflow-l --map weights-spec/mappings/dav2.toml \\
+      --map weights-spec/mappings/defom.toml --map -
 
 The checkpoint may be a bare state_dict or nested under \"state_dict\" or \"model\";
 DataParallel's \"module.\" prefix is stripped. Every tensor is checked against the
@@ -32,7 +36,7 @@ pub enum StoredDType {
 pub struct ConvertArgs {
     /// Checkpoints (.pth/.pt, zip format, or .safetensors), then the output .safetensors
     /// file (written atomically). A later checkpoint fills only what earlier ones lack.
-    #[arg(value_name = "CHECKPOINT... OUT", num_args = 2.., required = true)]
+    #[arg(value_name = "FILE", num_args = 2.., required = true)]
     pub files: Vec<PathBuf>,
     /// Config name: stereoflow-l, stereoflow-b, stereoflow-s, stereoflow-cpu, stereoflow-tiny,
     /// stereoflow-tiny-vit, stereoflow-tiny-lk.
@@ -111,6 +115,9 @@ pub fn run(args: &ConvertArgs, quiet: bool) -> Result<()> {
             spec.name,
             done.check.report(20)
         );
+        for kept in &done.kept_settings {
+            text += &format!("kept from the source's stored config: {kept}\n");
+        }
         if sources.len() > 1 {
             text += &done.provenance_report();
         } else if done.dropped_by_map > 0 {

@@ -15,7 +15,7 @@ pub struct DatasetArgs {
     pub root: Option<PathBuf>,
     /// Which part: Middlebury F, H, Q (training; default: the only one present) or testF,
     /// testH, testQ; KITTI training (default) or testing; ETH3D training (default) or test.
-    #[arg(long, value_name = "F|H|Q")]
+    #[arg(long, value_name = "SPLIT")]
     pub split: Option<String>,
     /// Scene Flow TEST subset: full or raft400 (default: raft400 for the raft
     /// and defom protocols, full otherwise).

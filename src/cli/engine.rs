@@ -22,8 +22,10 @@ pub struct EngineArgs {
     /// Seed of the sampler noise (the PyTorch reference draws the same noise for it).
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub seed: u32,
-    /// Read the sampler noise (noise.stage1, noise.stage2 at padded size) from a safetensors file.
-    #[arg(long, value_name = "FILE")]
+    /// Read the sampler noise from a safetensors file instead of drawing it: tensors
+    /// noise.stage1 and noise.stage2, f32, each 1x1xHpxWp, the pair's size padded up to the
+    /// config's pad_multiple (32 for every shipped config). Not with --seed.
+    #[arg(long, value_name = "FILE", conflicts_with = "seed")]
     pub noise: Option<PathBuf>,
     /// Largest disparity of the stage-1 volume, a multiple of 64 (default: the config's max_disp).
     #[arg(long, value_name = "D")]

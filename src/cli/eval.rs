@@ -17,24 +17,32 @@ use crate::io::stdout::print as stdout;
 use crate::outputs::files::CreatedFolders;
 
 pub const EVAL_EXAMPLES: &str = "Examples:
-  # KITTI 2015 as the official devkit scores it (D1-bg/fg/all, noc and all, pooled)
-  stereoflow eval --dataset kitti2015 --root data/kitti2015 --pred-dir out/kitti2015 --json k15.json
+  # KITTI 2015 as the official devkit scores it (D1-bg/fg/all, noc and all)
+  stereoflow eval --dataset kitti2015 --root data/kitti2015 \\
+      --pred-dir out/kitti2015 --json k15.json
   # the same predictions as IGEV-Stereo's script scores them (>3 px, gt < 192)
-  stereoflow eval --dataset kitti2015 --root data/kitti2015 --pred-dir out/kitti2015 --protocol igev
-  # Middlebury half resolution; predictions at H or Q are upsampled as the SDK does
-  stereoflow eval --dataset middlebury --root data/MiddEval3 --split H --pred-dir out/mb
+  stereoflow eval --dataset kitti2015 --root data/kitti2015 \\
+      --pred-dir out/kitti2015 --protocol igev
+  # Middlebury half resolution; predictions at H or Q upsampled as the SDK does
+  stereoflow eval --dataset middlebury --root data/MiddEval3 --split H \\
+      --pred-dir out/mb
   # Scene Flow, RAFT-Stereo's 400-image subset
-  stereoflow eval --dataset sceneflow --root data/sceneflow --pred-dir out/sf --protocol raft
+  stereoflow eval --dataset sceneflow --root data/sceneflow --pred-dir out/sf \\
+      --protocol raft
   # any folder of pairs, by glob patterns
-  stereoflow eval --dataset folder --root data/mine --left 'data/mine/*/left.png' \\
-      --right 'data/mine/*/right.png' --gt 'data/mine/*/disp.pfm' --pred-dir out/mine --csv mine.csv
+  stereoflow eval --dataset folder --root data/mine \\
+      --left 'data/mine/*/left.png' --right 'data/mine/*/right.png' \\
+      --gt 'data/mine/*/disp.pfm' --pred-dir out/mine --csv mine.csv
   # run the model (built-in, or --weights FILE) and score it in one pass
-  stereoflow eval --dataset middlebury --root data/MiddEval3 --split Q --save-dir out/mbq
-  # split a run over two machines, then merge the parts into the unsharded result
-  stereoflow eval --dataset eth3d --root data/eth3d --pred-dir out/eth3d --shard 0/2 --json part0.json
+  stereoflow eval --dataset middlebury --root data/MiddEval3 --split Q \\
+      --save-dir out/mbq
+  # split a run over two machines, then merge the parts into the whole result
+  stereoflow eval --dataset eth3d --root data/eth3d --pred-dir out/eth3d \\
+      --shard 0/2 --json part0.json
   stereoflow eval --merge part0.json part1.json --json eth3d.json
   # KITTI devkit error maps and an HTML report, worst images first
-  stereoflow eval --dataset kitti2015 --root data/kitti2015 --pred-dir out/kitti --report report/
+  stereoflow eval --dataset kitti2015 --root data/kitti2015 \\
+      --pred-dir out/kitti --report report/
 
 Predictions are read from PRED_DIR/<sample id>.{pfm,exr,png,npy}, where the
 sample id is the left image's path relative to --root without extension;
@@ -50,7 +58,18 @@ pub struct EvalArgs {
     pub pred_dir: Option<PathBuf>,
     #[command(flatten)]
     pub engine: EngineArgs,
-    /// With --weights: keep the predictions as PRED/<sample id>.pfm.
+    /// When the model runs: the pair resized by S (0 < S <= 1), as `infer --scale`; the
+    /// disparity is brought back to the ground truth's size and pixels.
+    #[arg(long, default_value_t = 1.0, value_name = "S")]
+    pub scale: f64,
+    /// When the model runs: N sampler runs per pair; their mean is scored and their spread
+    /// gives the uncertainty metrics (AUSE, as for `infer --samples` spread files).
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    pub samples: usize,
+    /// When the model runs: print wall time per stage after the run.
+    #[arg(long)]
+    pub timings: bool,
+    /// When the model runs (no --pred-dir): keep its predictions as DIR/<sample id>.pfm.
     #[arg(long, value_name = "DIR")]
     pub save_dir: Option<PathBuf>,
     /// official (the benchmark's own evaluator), or a paper's script: igev, raft, defom.
@@ -81,7 +100,7 @@ pub struct EvalArgs {
     pub report: Option<PathBuf>,
     /// Merge the --json results of the shards of one run (every K of N) into the result
     /// the unsharded run gives; takes no dataset or predictions.
-    #[arg(long, value_name = "PART.json", num_args = 1.., conflicts_with_all = ["dataset", "root", "pred_dir", "weights", "shard", "error_maps", "save_dir", "protocol", "thresholds", "split", "subset", "pass", "left", "right", "gt", "mask", "skip_missing"])]
+    #[arg(long, value_name = "PART.json", num_args = 1.., conflicts_with_all = ["dataset", "root", "pred_dir", "weights", "shard", "error_maps", "save_dir", "protocol", "thresholds", "split", "subset", "pass", "left", "right", "gt", "mask", "skip_missing", "scale", "samples", "timings"])]
     pub merge: Vec<PathBuf>,
 }
 
@@ -134,8 +153,20 @@ fn run_and_write(args: &EvalArgs, quiet: bool) -> Result<()> {
     if args.save_dir.is_some() && args.pred_dir.is_some() {
         bail!("--save-dir keeps the model's predictions: it needs a model run, not --pred-dir");
     }
+    let model_only = args.scale != 1.0 || args.samples != 1 || args.timings;
+    if args.pred_dir.is_some() && model_only {
+        bail!("--scale, --samples and --timings apply to a model run, not to --pred-dir");
+    }
+    if !(args.scale > 0.0 && args.scale <= 1.0) {
+        bail!("--scale {}: expected a factor with 0 < S <= 1", args.scale);
+    }
+    if args.samples == 0 || args.samples > 1024 {
+        bail!("--samples {}: expected 1 to 1024", args.samples);
+    }
     let model = match &args.pred_dir {
         None => Some(eval::ModelRun {
+            scale: args.scale,
+            samples: args.samples,
             engine: engine_spec(&args.engine)?,
             max_memory: args
                 .engine
@@ -165,7 +196,10 @@ fn run_and_write(args: &EvalArgs, quiet: bool) -> Result<()> {
         report_dir: args.report.clone(),
         progress: !quiet,
     };
-    let result = eval::run(&job)?;
+    let (result, times) = eval::run_timed(&job)?;
+    if args.timings {
+        eprint!("{}", times.summary());
+    }
     for s in &result.skipped {
         if !quiet {
             eprintln!("warning: skipped {}: {}", s.id, s.reason);

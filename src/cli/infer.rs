@@ -13,26 +13,30 @@ use crate::infer::InferJob;
 use crate::io::DispFormat;
 
 pub const INFER_EXAMPLES: &str = "Examples:
-  # one pair with the built-in model: writes im0.pfm and im0.exr in the current folder
+  # one pair with the built-in model: writes im0.pfm and im0.exr here
   stereoflow infer scene/im0.png scene/im1.png
   # converted weights of another config
-  stereoflow infer scene/im0.png scene/im1.png --weights weights/stereoflow-s.safetensors
+  stereoflow infer scene/im0.png scene/im1.png \\
+      --weights weights/stereoflow-s.safetensors
   # one pair to an exact file
   stereoflow infer im0.png im1.png -o disp.pfm --weights w.safetensors
   # a folder of pairs by globs, every format, with a stage timing summary
-  stereoflow infer --left 'scenes/*/im0.png' --right 'scenes/*/im1.png' -o out \\
-      --format pfm,exr,png16,npy,color --weights w.safetensors --timings
+  stereoflow infer --left 'scenes/*/im0.png' --right 'scenes/*/im1.png' \\
+      -o out --format pfm,exr,png16,npy,color --weights w.safetensors --timings
   # a benchmark, split over two machines, resumable
-  stereoflow infer --dataset kitti2015 --root data/kitti2015 -o out/kitti --shard 0/2 --skip-existing
+  stereoflow infer --dataset kitti2015 --root data/kitti2015 -o out/kitti \\
+      --shard 0/2 --skip-existing
   # the paper's ablations
   stereoflow infer im0.png im1.png --no-dit            # matcher priors only
   stereoflow infer im0.png im1.png --stage1-only       # stop after stage 1
   # depth and a coloured point cloud from the scene's calibration
-  stereoflow infer im0.png im1.png --calib calib.txt --format pfm,depth-pfm,ply --z-far 20
+  stereoflow infer im0.png im1.png --calib calib.txt \\
+      --format pfm,depth-pfm,ply --z-far 20
   # 8 samples: their mean, and their spread as im0.std.pfm
   stereoflow infer im0.png im1.png --samples 8 --format pfm,color
   # a test split in the layout the benchmark's server takes
-  stereoflow infer --dataset kitti2015 --root data/kitti2015 --split testing --submission kitti2015 -o sub
+  stereoflow infer --dataset kitti2015 --root data/kitti2015 \\
+      --submission kitti2015 -o sub
 
 Outputs are named by sample id (the left image's path relative to --root, or
 to the glob's folder, without extension), so nothing overwrites. --seed N draws
@@ -106,6 +110,17 @@ pub struct InferArgs {
 }
 
 pub fn run(args: &InferArgs, quiet: bool) -> Result<()> {
+    // Dataset options that mean nothing here are refused rather than ignored.
+    let d = &args.data;
+    if d.gt.is_some() || d.mask.is_some() {
+        bail!("--gt and --mask are eval options: infer reads no ground truth");
+    }
+    if (d.subset.is_some() || d.pass.is_some()) && d.dataset != Some(DatasetKind::SceneFlow) {
+        bail!("--subset and --pass apply to --dataset sceneflow");
+    }
+    if d.split.is_some() && d.dataset.is_none() {
+        bail!("--split applies to --dataset");
+    }
     let batch = args.list.is_some() || args.data.dataset.is_some() || args.data.left.is_some();
     let source = match (args.pair.as_slice(), batch) {
         ([l, r], false) => PairSource::One { left: l.clone(), right: r.clone() },

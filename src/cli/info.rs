@@ -18,3 +18,11 @@ pub struct InfoArgs {
     #[command(flatten)]
     pub data: DatasetArgs,
 }
+
+pub fn run(args: &InfoArgs) -> anyhow::Result<()> {
+    if args.data.root.is_some() {
+        anyhow::bail!("info takes the dataset folder as its PATH: drop --root");
+    }
+    let text = crate::info::describe(&args.path, args.data.dataset, &args.data.spec())?;
+    crate::io::stdout::print(&text)
+}

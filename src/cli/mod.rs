@@ -49,7 +49,10 @@ pub enum Command {
     #[command(after_help = eval::EVAL_EXAMPLES)]
     Eval(EvalArgs),
     /// Convert a PyTorch checkpoint to a checked safetensors weights file.
-    #[command(after_help = convert::CONVERT_EXAMPLES)]
+    #[command(
+        after_help = convert::CONVERT_EXAMPLES,
+        override_usage = "stereoflow convert [OPTIONS] --config <NAME> <CHECKPOINT>... <OUT>"
+    )]
     Convert(ConvertArgs),
     /// Show what a weights file, disparity map, image or dataset folder holds.
     #[command(after_help = info::INFO_EXAMPLES)]
@@ -95,16 +98,18 @@ fn dispatch(cli: &Cli) -> Result<()> {
         Command::Eval(a) => eval::run(a, cli.quiet),
         Command::Infer(a) => infer::run(a, cli.quiet),
         Command::Convert(a) => convert::run(a, cli.quiet),
-        Command::Info(a) => crate::io::stdout::print(&crate::info::describe(
-            &a.path,
-            a.data.dataset,
-            &a.data.spec(),
-        )?),
+        Command::Info(a) => info::run(a),
     }
 }
 
 /// Entry point of the binary: one-line errors and a non-zero exit.
 pub fn main() -> std::process::ExitCode {
+    // A user error is one line: candle appends a captured backtrace to its errors' text
+    // whenever RUST_BACKTRACE is set. Library backtraces stay off unless asked for by
+    // their own variable; a panic (a bug) still prints its backtrace under RUST_BACKTRACE.
+    if std::env::var_os("RUST_LIB_BACKTRACE").is_none() {
+        std::env::set_var("RUST_LIB_BACKTRACE", "0");
+    }
     let cli = Cli::parse();
     crate::interrupt::install();
     match run(cli) {
@@ -112,6 +117,43 @@ pub fn main() -> std::process::ExitCode {
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// Every example line of every command's help reaches the terminal as written, at 80 and
+    /// at 200 columns: a command copied from `--help` runs as shown.
+    #[test]
+    fn help_examples_are_never_wrapped() {
+        let examples = [
+            ("infer", infer::INFER_EXAMPLES),
+            ("eval", eval::EVAL_EXAMPLES),
+            ("convert", convert::CONVERT_EXAMPLES),
+            ("info", info::INFO_EXAMPLES),
+        ];
+        for width in [80, 200] {
+            let mut cli = Cli::command().term_width(width);
+            for (name, text) in examples {
+                let help = cli
+                    .find_subcommand_mut(name)
+                    .unwrap()
+                    .render_long_help()
+                    .to_string();
+                let shown: Vec<&str> = help.lines().map(str::trim_end).collect();
+                let lines = text.lines().skip(1).take_while(|l| !l.is_empty());
+                for line in lines {
+                    assert!(line.len() <= 79, "{name}: longer than 79 columns: {line}");
+                    assert!(
+                        shown.contains(&line),
+                        "{name} at {width} columns: {line:?} is wrapped"
+                    );
+                }
+            }
         }
     }
 }

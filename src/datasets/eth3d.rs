@@ -21,7 +21,7 @@ pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
     let scenes = scene_dirs(&images, "im0.png");
     if scenes.is_empty() {
         bail!(
-            "{}: not an ETH3D two-view folder (expected two_view_training/<scene>/im0.png)",
+            "{}: not an ETH3D two-view folder (expected {folder}/<scene>/im0.png)",
             root.display()
         );
     }

@@ -84,8 +84,17 @@ pub fn list(root: &Path, split: Option<&str>) -> Result<Listing> {
     let (dir, factor, test) = resolve(root, split)?;
     let scenes = scene_dirs(&dir, "im0.png");
     if scenes.is_empty() {
+        // Name the folder the chosen split needs; without --split, any training split.
+        let expected = match split {
+            Some(_) => format!(
+                "{}{}",
+                if test { "test" } else { "training" },
+                ["F", "H", "Q"][factor.trailing_zeros() as usize % 3]
+            ),
+            None => "trainingF|H|Q".to_string(),
+        };
         bail!(
-            "{}: not a Middlebury folder (expected trainingF|H|Q/<Scene>/im0.png)",
+            "{}: not a Middlebury folder (expected {expected}/<Scene>/im0.png)",
             root.display()
         );
     }

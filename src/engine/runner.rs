@@ -24,6 +24,16 @@ pub struct StageTimes {
 }
 
 impl StageTimes {
+    /// Adds another run's times (and pairs) to these.
+    pub fn add(&mut self, other: &StageTimes) {
+        self.read += other.read;
+        self.encoders += other.encoders;
+        self.stage1 += other.stage1;
+        self.stage2 += other.stage2;
+        self.write += other.write;
+        self.pairs += other.pairs;
+    }
+
     pub fn summary(&self) -> String {
         let n = self.pairs.max(1) as f64;
         let total = self.read + self.encoders + self.stage1 + self.stage2 + self.write;

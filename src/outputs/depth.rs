@@ -43,7 +43,8 @@ impl Camera {
     /// Middlebury `calib.txt` (cam0/cam1 matrices, doffs, baseline in mm), KITTI
     /// 2015 `calib_cam_to_cam.txt` (P_rect_02 / P_rect_03), KITTI 2012 `calib/*.txt`
     /// (P2 / P3), or a plain file: the 3x3 K row-major on the first line and the
-    /// baseline in metres on the second (FoundationStereo's demo format).
+    /// baseline in metres on the second (FoundationStereo's demo format), optionally
+    /// followed by doffs in pixels on the same line.
     pub fn parse(text: &str) -> Result<Camera> {
         let entry = |key: &str, sep: char| -> Option<&str> {
             text.lines().find_map(|l| {
@@ -109,10 +110,10 @@ impl Camera {
                     .context("no second line (baseline in metres)")?,
             )
             .context("line 2 (baseline)")?;
-            if k.len() != 9 || b.len() != 1 {
+            if k.len() != 9 || !(1..=2).contains(&b.len()) {
                 bail!(
                     "not a Middlebury calib.txt (cam0=...), a KITTI calibration (P_rect_02:/P2:) or a plain file \
-                     (9 numbers of K on line 1, the baseline in metres on line 2)"
+                     (9 numbers of K on line 1, the baseline in metres and optionally doffs on line 2)"
                 );
             }
             Camera {
@@ -121,7 +122,7 @@ impl Camera {
                 cx: k[2],
                 cy: k[5],
                 baseline_m: b[0],
-                doffs: 0.0,
+                doffs: b.get(1).copied().unwrap_or(0.0),
             }
         };
         cam.check()?;

@@ -140,6 +140,10 @@ pub struct Converted {
     pub sources: Vec<SourceUse>,
     /// Stored tensor name -> index into `sources`.
     pub provenance: BTreeMap<String, usize>,
+    /// Config settings kept from a source's own stored config where `--config` differs
+    /// (`sampler.sigma_max = 0.25 (stereoflow-tiny says 1.0)`): a conversion never changes
+    /// the model the weights were trained as.
+    pub kept_settings: Vec<String>,
 }
 
 impl Converted {
@@ -169,6 +173,46 @@ impl Converted {
             out += &format!("  {module}.*: {}\n", from.join(", "));
         }
         out
+    }
+}
+
+/// The config a converted StereoFlow weights file stores in its metadata, if `path` is one.
+fn stored_config(path: &Path) -> Option<serde_json::Value> {
+    let is_safetensors = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("safetensors"));
+    if !is_safetensors {
+        return None;
+    }
+    let header = crate::weights::manifest::read_safetensors_header(path).ok()?;
+    serde_json::from_str(header.metadata.get("config")?).ok()
+}
+
+/// Takes into `config` every setting of `stored` whose key `config` has too and whose value
+/// differs, recording each as `key = stored (config_name says value)`.
+fn keep_stored_settings(
+    config: &mut serde_json::Value,
+    stored: &serde_json::Value,
+    prefix: &str,
+    config_name: &str,
+    kept: &mut Vec<String>,
+) {
+    let (Some(ours), Some(theirs)) = (config.as_object_mut(), stored.as_object()) else {
+        return;
+    };
+    for (key, value) in ours.iter_mut() {
+        let Some(stored_value) = theirs.get(key) else {
+            continue;
+        };
+        let path = format!("{prefix}{key}");
+        if value.is_object() && stored_value.is_object() {
+            keep_stored_settings(value, stored_value, &format!("{path}."), config_name, kept);
+        } else if value != stored_value {
+            kept.push(format!(
+                "{path} = {stored_value} ({config_name} says {value})"
+            ));
+            *value = stored_value.clone();
+        }
     }
 }
 
@@ -276,7 +320,13 @@ pub fn convert_sources(
             ))
         })
         .collect::<Result<_>>()?;
-    let config: serde_json::Value = serde_json::from_str(&spec.config_json)?;
+    let mut config: serde_json::Value = serde_json::from_str(&spec.config_json)?;
+    let mut kept_settings = Vec::new();
+    for src in sources {
+        if let Some(stored) = stored_config(src.path) {
+            keep_stored_settings(&mut config, &stored, "", &spec.name, &mut kept_settings);
+        }
+    }
     let file_name = |p: &Path| {
         p.file_name()
             .map(|n| n.to_string_lossy().into_owned())
@@ -305,6 +355,7 @@ pub fn convert_sources(
     write_bytes_atomic(output, &bytes)?;
     let dropped_by_map = uses.iter().map(|u| u.dropped_by_map).sum();
     Ok(Converted {
+        kept_settings,
         check,
         stored: buffers.len(),
         dropped_by_map,

@@ -388,3 +388,157 @@ fn hidden_invalid_predictions_are_flagged() {
     assert!(!table.contains("warning"), "{table}");
     assert!(v["notes"].as_array().unwrap().is_empty(), "{}", v["notes"]);
 }
+
+/// A user error is one line even with RUST_BACKTRACE=1 set (candle attaches backtraces to
+/// its errors' text when it is).
+#[test]
+fn user_errors_are_one_line_under_rust_backtrace() {
+    let moto = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/motorcycle");
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("d.pfm");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_stereoflow"))
+        .env("RUST_BACKTRACE", "1")
+        .env_remove("RUST_LIB_BACKTRACE")
+        .args(["infer", "--max-disp", "100"])
+        .arg(moto.join("im0.png"))
+        .arg(moto.join("im1.png"))
+        .arg("-o")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line expected: {err}");
+    assert!(
+        lines[0].starts_with("error: ") && lines[0].contains("max disparity 100"),
+        "{err}"
+    );
+}
+
+#[test]
+fn options_that_mean_nothing_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let (l, r) = (d.path().join("l.png"), d.path().join("r.png"));
+    write_rgb(&l, 64, 48);
+    write_rgb(&r, 64, 48);
+    let (ls, rs) = (l.to_str().unwrap(), r.to_str().unwrap());
+    for (extra, expect) in [
+        (
+            &["--seed", "3", "--noise", "n.safetensors"][..],
+            "cannot be used with",
+        ),
+        (&["--gt", "x/*.pfm"][..], "--gt and --mask are eval options"),
+        (&["--pass", "cleanpass"][..], "apply to --dataset sceneflow"),
+        (&["--split", "testing"][..], "--split applies to --dataset"),
+    ] {
+        let mut args = vec!["infer", ls, rs];
+        args.extend_from_slice(extra);
+        let o = stereoflow(&args);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(expect), "{extra:?}: {err}");
+    }
+    let o = stereoflow(&["info", d.path().to_str().unwrap(), "--root", "x"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("drop --root"));
+}
+
+#[test]
+fn info_names_the_layout_a_folder_looks_like() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(d.path().join("training/image_2")).unwrap();
+    let o = stereoflow(&["info", d.path().to_str().unwrap(), "--split", "testing"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("looks like kitti2015") && err.contains("testing"),
+        "{err}"
+    );
+}
+
+#[test]
+fn dataset_errors_name_the_folder_of_the_chosen_split() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(d.path().join("trainingQ/Scene")).unwrap();
+    let root = d.path().to_str().unwrap();
+    let o = stereoflow(&["info", root, "--dataset", "middlebury", "--split", "testQ"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("expected testQ/<Scene>/im0.png"), "{err}");
+    let o = stereoflow(&["info", root, "--dataset", "eth3d", "--split", "test"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("expected two_view_test/<scene>/im0.png"),
+        "{err}"
+    );
+}
+
+/// eval runs the model at a scale, with samples (their spread scored) and timings.
+#[test]
+fn eval_takes_the_run_options_of_infer() {
+    let d = tempfile::tempdir().unwrap();
+    for dir in ["l", "r", "gt"] {
+        std::fs::create_dir_all(d.path().join(dir)).unwrap();
+    }
+    write_rgb(&d.path().join("l/a.png"), 64, 48);
+    write_rgb(&d.path().join("r/a.png"), 64, 48);
+    write_pfm(
+        &d.path().join("gt/a.pfm"),
+        &map_from_fn(64, 48, |x, _| 3.0 + x as f32 / 16.0),
+    );
+    let w = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/stereoflow-tiny.weights.safetensors");
+    let json = d.path().join("r.json");
+    let p = |s: &str| d.path().join(s).to_str().unwrap().to_string();
+    let o = stereoflow(&[
+        "eval",
+        "--dataset",
+        "folder",
+        "--root",
+        &p("l"),
+        "--left",
+        &p("l/*.png"),
+        "--right",
+        &p("r/*.png"),
+        "--gt",
+        &p("gt/*.pfm"),
+        "--weights",
+        w.to_str().unwrap(),
+        "--iters",
+        "1,1",
+        "--steps",
+        "1",
+        "--scale",
+        "0.75",
+        "--samples",
+        "2",
+        "--timings",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("timings over 1 pair(s)"), "{err}");
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(
+        doc["summary"]["all"]["ause"].is_number(),
+        "the spread is scored: {doc}"
+    );
+    let o = stereoflow(&[
+        "eval",
+        "--dataset",
+        "folder",
+        "--root",
+        &p("l"),
+        "--left",
+        &p("l/*.png"),
+        "--right",
+        &p("r/*.png"),
+        "--gt",
+        &p("gt/*.pfm"),
+        "--pred-dir",
+        &p("gt"),
+        "--scale",
+        "0.5",
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("apply to a model run"));
+}

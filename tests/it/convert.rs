@@ -471,3 +471,24 @@ fn published_layouts_merge_with_new_modules_and_run() {
     };
     assert_eq!(read("merged"), read("fixture"));
 }
+
+/// The sampler settings (and any other) a converted file stores are kept when it is
+/// converted again with --config: the model is the same before and after.
+#[test]
+fn reconverting_keeps_the_stored_config() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let shipped = root.join("weights/stereoflow-tiny.safetensors");
+    let d = tempfile::tempdir().unwrap();
+    let again = d.path().join("again.safetensors");
+    let o = convert(&shipped, &again, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report = String::from_utf8_lossy(&o.stdout);
+    assert!(report.contains("sampler.sigma_max = 0.25"), "{report}");
+    let config = |p: &Path| -> serde_json::Value {
+        let b = std::fs::read(p).unwrap();
+        let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+        let h: serde_json::Value = serde_json::from_slice(&b[8..8 + n]).unwrap();
+        serde_json::from_str(h["__metadata__"]["config"].as_str().unwrap()).unwrap()
+    };
+    assert_eq!(config(&again)["sampler"], config(&shipped)["sampler"]);
+}

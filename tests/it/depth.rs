@@ -326,3 +326,64 @@ fn kitti_frames_find_the_calibration_archive() {
     let cam = Camera::read(&calib).unwrap();
     assert!((cam.baseline_m - 0.55).abs() < 1e-12);
 }
+
+/// The plain calibration format takes doffs after the baseline; `info` reads what infer
+/// writes (PLY, depth maps) and a Middlebury-named pair without doffs gets a warning.
+#[test]
+fn plain_calibration_carries_doffs_and_info_reads_every_output() {
+    assert_eq!(
+        Camera::parse("500 0 15.5 0 480 9.5 0 0 1\n0.12 4\n").unwrap(),
+        CAM
+    );
+    assert_eq!(
+        Camera::parse("500 0 15.5 0 480 9.5 0 0 1\n0.12\n")
+            .unwrap()
+            .doffs,
+        0.0
+    );
+    let d = tempfile::tempdir().unwrap();
+    let (l, r) = (d.path().join("im0.png"), d.path().join("im1.png"));
+    write_rgb(&l, 64, 48);
+    write_rgb(&r, 64, 48);
+    let calib = d.path().join("k.txt");
+    std::fs::write(&calib, "500 0 31.5 0 500 23.5 0 0 1\n0.1\n").unwrap();
+    let out = d.path().join("out");
+    let w = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/stereoflow-tiny.weights.safetensors");
+    let o = stereoflow(&[
+        "infer",
+        "--weights",
+        w.to_str().unwrap(),
+        "--iters",
+        "1,1",
+        "--steps",
+        "1",
+        l.to_str().unwrap(),
+        r.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--calib",
+        calib.to_str().unwrap(),
+        "--format",
+        "pfm,depth-pfm,ply",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("no doffs"),
+        "warning expected"
+    );
+    let info = |p: &Path| {
+        String::from_utf8_lossy(&stereoflow(&["info", p.to_str().unwrap()]).stdout).into_owned()
+    };
+    assert!(info(&out.join("im0.pfm")).contains("disparity map 64x48"));
+    let depth = info(&out.join("im0.depth.pfm"));
+    assert!(
+        depth.contains("depth map 64x48") && depth.contains(" m, mean"),
+        "{depth}"
+    );
+    let ply = info(&out.join("im0.ply"));
+    assert!(
+        ply.contains("point cloud (PLY") && ply.contains("vertices:") && ply.contains("depth (z)"),
+        "{ply}"
+    );
+}

@@ -53,6 +53,13 @@ pub fn to_table(report: &Report) -> String {
         p.error_pooling.name(),
         p.rate_pooling.name()
     ));
+    if p.threshold_divisor != 1.0 {
+        // A Q-resolution bad_2.0 is a 0.5 px test at Q: say so where the figure is read.
+        out.push_str(&format!(
+            "(thresholds in full-resolution pixels: bad_T counts errors above T/{} px at this split's resolution)\n",
+            p.threshold_divisor
+        ));
+    }
     let no_gt = report.without_ground_truth();
     if !no_gt.is_empty() {
         out.push_str(&format!(
