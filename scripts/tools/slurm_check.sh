@@ -85,28 +85,32 @@ N=$TASKS K=\$SLURM_ARRAY_TASK_ID
 "$BIN" eval --dataset kitti2015 --root "$DATA" --pred-dir "$WORK/shared/pred" --shard \$K/\$N --json "$WORK/shared/parts/part\$K.json"
 EOF
 chmod +x "$WORK/job.sh"
-JOB=$(sbatch --parsable --requeue --array=0-$((TASKS - 1)) --cpus-per-task=1 \
+JOB=$(sbatch --parsable --requeue --open-mode=append --array=0-$((TASKS - 1)) --cpus-per-task=1 \
     --output="$WORK/logs/%A_%a.out" "$WORK/job.sh")
 echo "submitted array job $JOB ($TASKS tasks over $FRAMES frames)"
 
-# Requeue task 1 once it has written a prediction of its own but is not done.
+# Requeue task 1 once it has written its first pair's outputs (listing position 1: PFM and
+# EXR, the default formats) and not its last pair's (position 1 + 4 * (its count - 1)):
+# killed mid-run, it must resume and write only the pairs it lacks.
 VICTIM=1
-for _ in $(seq 600); do
+PRED=$WORK/shared/pred/training/image_2
+first=$(printf '%06d_10' "$VICTIM")
+last=$(printf '%06d_10' $((VICTIM + TASKS * ((FRAMES - 1 - VICTIM) / TASKS))))
+for _ in $(seq 1200); do
     state=$(squeue -h -j "${JOB}_$VICTIM" -o %T 2>/dev/null || true)
-    written=$(find "$WORK/shared/pred" -name "*.pfm" 2>/dev/null | wc -l)
-    if [ "$state" = RUNNING ] && [ "$written" -ge 1 ]; then break; fi
-    sleep 0.2
+    if [ "$state" = RUNNING ] && [ -f "$PRED/$first.pfm" ] && [ -f "$PRED/$first.exr" ] && [ ! -f "$PRED/$last.pfm" ]; then break; fi
+    sleep 0.1
 done
-echo "requeueing ${JOB}_$VICTIM (state $state, $written predictions written so far)"
+echo "requeueing ${JOB}_$VICTIM (state $state; it has written $first, not $last)"
 scontrol requeue "${JOB}_$VICTIM"
 for _ in $(seq 1800); do
     [ -z "$(squeue -h -j "$JOB" 2>/dev/null)" ] && break
     sleep 1
 done
 [ -z "$(squeue -h -j "$JOB")" ] || { echo "FAIL: the array did not finish"; exit 1; }
-sacct -j "$JOB" 2>/dev/null || true
 restarts=$(scontrol show job "${JOB}_$VICTIM" 2>/dev/null | grep -o 'Restarts=[0-9]*' || echo "Restarts=?")
 echo "task $VICTIM: $restarts"
+for log in "$WORK"/logs/*.out; do echo "--- $(basename "$log")"; cat "$log"; done
 
 # --- merge, compare with the unsharded run, look for temporaries ---
 "$BIN" eval --merge "$WORK"/shared/parts/part*.json --json "$WORK/merged.json" >/dev/null
