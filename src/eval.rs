@@ -73,6 +73,98 @@ fn is_valid(v: Validity, d: f32, width: usize) -> bool {
     }
 }
 
+/// One frame's ground truth and what its protocol needs besides the prediction, in memory:
+/// what [`score_frame`] scores a prediction against (the Python `metrics` builds it from
+/// arrays, `eval` from a sample's files with [`Frame::read`]).
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub gt: DisparityMap,
+    /// A separate non-occluded ground truth (KITTI's disp_noc).
+    pub gt_noc: Option<DisparityMap>,
+    /// Non-occlusion mask at the ground truth's size, 255 = non-occluded (Middlebury, ETH3D).
+    pub mask_noc: Option<Vec<u8>>,
+    /// KITTI 2015 object map at the ground truth's size: 0 background, > 0 foreground.
+    pub obj_map: Option<Vec<u8>>,
+    /// Middlebury's `ndisp` (the official protocol clamps predictions to [0, ndisp]).
+    pub ndisp: Option<f32>,
+    /// Middlebury's `isint` (the official protocol rounds predictions of such scenes).
+    pub isint: bool,
+}
+
+impl Frame {
+    /// Ground truth alone.
+    pub fn new(gt: DisparityMap) -> Frame {
+        Frame {
+            gt,
+            gt_noc: None,
+            mask_noc: None,
+            obj_map: None,
+            ndisp: None,
+            isint: false,
+        }
+    }
+
+    /// Reads what `protocol` needs of `sample`, checking that the views and every map agree
+    /// in size.
+    pub fn read(sample: &Sample, protocol: &Protocol) -> Result<Frame> {
+        let gt_path = sample
+            .gt
+            .as_ref()
+            .with_context(|| format!("sample {}: no ground truth in this dataset", sample.id))?;
+        let gt = io::read_disparity(gt_path)?;
+        let size = gt.size();
+        // The views must agree with each other and with the ground truth.
+        let left_size = image_size(&sample.left)?;
+        check_size(
+            &sample.right,
+            image_size(&sample.right)?,
+            left_size,
+            &sample.left,
+        )?;
+        check_size(gt_path, size, left_size, &sample.left)?;
+        let noc = protocol.regions.contains(&Region::Noc);
+        let gt_noc = match &sample.gt_noc {
+            Some(p) if noc => {
+                let m = io::read_disparity(p)?;
+                check_size(p, m.size(), size, gt_path)?;
+                Some(m)
+            }
+            _ => None,
+        };
+        let mask_noc = match &sample.mask_noc {
+            Some(p) if noc => Some(read_mask(p, size)?),
+            _ => None,
+        };
+        let obj_map = match &sample.obj_map {
+            Some(p) if protocol.invalid == InvalidPolicy::FillBackground => {
+                Some(read_mask(p, size)?)
+            }
+            _ => None,
+        };
+        let ndisp = if protocol.clamp_to_ndisp {
+            let calib = sample
+                .calib
+                .as_ref()
+                .with_context(|| format!("sample {}: no calib.txt for ndisp", sample.id))?;
+            let ndisp = Calib::read(calib)?
+                .ndisp()
+                .with_context(|| format!("{}: cannot use", calib.display()))?;
+            Some(ndisp as f32)
+        } else {
+            None
+        };
+        let isint = protocol.round_if_isint && scene_is_integer(sample)?;
+        Ok(Frame {
+            gt,
+            gt_noc,
+            mask_noc,
+            obj_map,
+            ndisp,
+            isint,
+        })
+    }
+}
+
 /// Scores one sample whose prediction is `pred_map` (already read). With
 /// `pictures`, also draws its error map and the colour map of the prediction.
 pub fn score_sample(
@@ -83,22 +175,28 @@ pub fn score_sample(
     pictures: bool,
     std: Option<(DisparityMap, &Path)>,
 ) -> Result<(ImageScore, Option<(Rgb, Rgb)>)> {
-    let gt_path = sample
-        .gt
-        .as_ref()
-        .with_context(|| format!("sample {}: no ground truth in this dataset", sample.id))?;
-    let gt = io::read_disparity(gt_path)?;
-    let size = gt.size();
-    // The views must agree with each other and with the ground truth.
-    let left_size = image_size(&sample.left)?;
-    check_size(
-        &sample.right,
-        image_size(&sample.right)?,
-        left_size,
-        &sample.left,
+    let frame = Frame::read(sample, protocol)?;
+    let gt_path = sample.gt.as_deref().unwrap_or(Path::new("ground truth"));
+    let (mut score, drawn) = score_frame(
+        &frame, pred_map, pred_path, gt_path, protocol, pictures, std,
     )?;
-    check_size(gt_path, size, left_size, &sample.left)?;
+    score.id = sample.id.clone();
+    Ok((score, drawn))
+}
 
+/// Scores the prediction `pred_map` of `frame` under `protocol` (the image's id is left
+/// empty). `pred_path` and `gt_path` name the maps in errors.
+pub fn score_frame(
+    frame: &Frame,
+    pred_map: DisparityMap,
+    pred_path: &Path,
+    gt_path: &Path,
+    protocol: &Protocol,
+    pictures: bool,
+    std: Option<(DisparityMap, &Path)>,
+) -> Result<(ImageScore, Option<(Rgb, Rgb)>)> {
+    let gt = &frame.gt;
+    let size = gt.size();
     let mut pred = pred_map;
     let mut std = match std {
         Some((map, path)) => {
@@ -115,27 +213,36 @@ pub fn score_sample(
     } else {
         check_size(pred_path, pred.size(), size, gt_path)?;
     }
+    for (name, m) in [("mask", &frame.mask_noc), ("object map", &frame.obj_map)] {
+        if m.as_ref().is_some_and(|m| m.len() != gt.data.len()) {
+            bail!(
+                "{}: the {name} is not at the ground truth's size",
+                gt_path.display()
+            );
+        }
+    }
+    if let Some(noc) = &frame.gt_noc {
+        check_size(gt_path, noc.size(), size, gt_path)?;
+    }
     let valid: Vec<bool> = pred
         .data
         .iter()
         .map(|&d| is_valid(protocol.validity, d, size.0))
         .collect();
     if protocol.clamp_to_ndisp {
-        let calib = sample
-            .calib
-            .as_ref()
-            .with_context(|| format!("sample {}: no calib.txt for ndisp", sample.id))?;
-        let ndisp = Calib::read(calib)?
-            .ndisp()
-            .with_context(|| format!("{}: cannot use", calib.display()))?
-            as f32;
+        let ndisp = frame.ndisp.with_context(|| {
+            format!(
+                "{}: the protocol clamps to ndisp, and none is given",
+                gt_path.display()
+            )
+        })?;
         for (d, &ok) in pred.data.iter_mut().zip(&valid) {
             if ok {
                 *d = d.clamp(0.0, ndisp);
             }
         }
     }
-    if protocol.round_if_isint && scene_is_integer(sample)? {
+    if protocol.round_if_isint && frame.isint {
         // After clamping, as runeval's rounddisp does; f32::round is C's round (half away from zero).
         for (d, &ok) in pred.data.iter_mut().zip(&valid) {
             if ok {
@@ -144,92 +251,91 @@ pub fn score_sample(
         }
     }
     let fill = protocol.invalid == InvalidPolicy::FillBackground;
-    let main = if fill {
+    let (main, original) = if fill {
         // Every pixel has a value after interpolation (or -1 if none had one).
-        Prepared {
+        let filled = Prepared {
             values: kitti::interpolate_background(&pred),
             valid: vec![true; valid.len()],
-        }
+        };
+        let made = Prepared {
+            values: pred,
+            valid,
+        };
+        (filled, Some(made))
     } else {
-        Prepared {
-            values: pred.clone(),
-            valid: valid.clone(),
-        }
+        let made = Prepared {
+            values: pred,
+            valid,
+        };
+        (made, None)
     };
-    let original = fill.then_some(Prepared {
-        values: pred,
-        valid,
-    });
 
-    let obj_map = match (&sample.obj_map, fill) {
-        (Some(p), true) => Some(read_mask(p, size)?),
-        _ => None,
-    };
-    let mask = match &sample.mask_noc {
-        Some(p) if protocol.regions.contains(&Region::Noc) => Some(read_mask(p, size)?),
-        _ => None,
-    };
-    let noc_gt = match (&sample.gt_noc, &mask) {
-        (Some(p), _) if protocol.regions.contains(&Region::Noc) => {
-            let noc = io::read_disparity(p)?;
-            check_size(p, noc.size(), size, gt_path)?;
-            Some(noc)
+    let obj_map = frame.obj_map.as_deref().filter(|_| fill);
+    let noc_gt: Option<std::borrow::Cow<DisparityMap>> = match (&frame.gt_noc, &frame.mask_noc) {
+        (Some(noc), _) if protocol.regions.contains(&Region::Noc) => {
+            Some(std::borrow::Cow::Borrowed(noc))
         }
-        (_, Some(m)) => {
+        (_, Some(m)) if protocol.regions.contains(&Region::Noc) => {
             let data = gt
                 .data
                 .iter()
                 .zip(m)
                 .map(|(&g, &mv)| if mv == 255 { g } else { f32::INFINITY })
                 .collect();
-            Some(DisparityMap::new(size.0, size.1, data))
+            Some(std::borrow::Cow::Owned(DisparityMap::new(
+                size.0, size.1, data,
+            )))
         }
         _ => None, // this dataset has no occlusion information
     };
     let drawn = pictures.then(|| {
         (
-            error_map::error_image(&gt, noc_gt.as_ref(), &main.values, &main.valid),
-            error_map::prediction_image(&main.values, &main.valid, &gt),
+            error_map::error_image(gt, noc_gt.as_deref(), &main.values, &main.valid),
+            error_map::prediction_image(&main.values, &main.valid, gt),
         )
     });
     let rule = protocol.pixel_rule();
-    let mut regions = Vec::new();
-    for &region in &protocol.regions {
-        let region_gt = match region {
-            Region::All => &gt,
-            Region::Noc => match &noc_gt {
-                Some(noc) => noc,
-                None => continue,
-            },
-        };
-        let acc = metrics::score(region_gt, &main, obj_map.as_deref(), &rule);
-        let est = original
-            .as_ref()
-            .map(|o| metrics::score(region_gt, o, obj_map.as_deref(), &rule));
-        let mut metrics = region_metrics(&acc, est.as_ref(), &rule, protocol);
-        if let (Some(m), Some(std)) = (metrics.as_mut(), &std) {
-            // Over the prediction as made (before any filling of its holes).
-            let made = original.as_ref().unwrap_or(&main);
-            m.extend(uncertainty_metrics(
-                region_gt,
-                &made.values,
-                &made.valid,
-                std,
-                &rule,
-            ));
-        }
-        let mut acc = acc;
-        acc.errors = Vec::new(); // only needed for this image's quantiles
-        regions.push(RegionScore {
-            region,
-            acc,
-            est,
-            metrics,
-        });
-    }
+    // The masks are scored side by side (a frame's all and noc: two passes over its pixels).
+    let regions: Vec<RegionScore> = protocol
+        .regions
+        .par_iter()
+        .filter_map(|&region| {
+            let region_gt = match region {
+                Region::All => gt,
+                Region::Noc => match &noc_gt {
+                    Some(noc) => noc.as_ref(),
+                    None => return None,
+                },
+            };
+            let acc = metrics::score(region_gt, &main, obj_map, &rule);
+            let est = original
+                .as_ref()
+                .map(|o| metrics::score(region_gt, o, obj_map, &rule));
+            let mut metrics = region_metrics(&acc, est.as_ref(), &rule, protocol);
+            if let (Some(m), Some(std)) = (metrics.as_mut(), &std) {
+                // Over the prediction as made (before any filling of its holes).
+                let made = original.as_ref().unwrap_or(&main);
+                m.extend(uncertainty_metrics(
+                    region_gt,
+                    &made.values,
+                    &made.valid,
+                    std,
+                    &rule,
+                ));
+            }
+            let mut acc = acc;
+            acc.errors = Vec::new(); // only needed for this image's quantiles
+            Some(RegionScore {
+                region,
+                acc,
+                est,
+                metrics,
+            })
+        })
+        .collect();
     Ok((
         ImageScore {
-            id: sample.id.clone(),
+            id: String::new(),
             index: 0,
             regions,
             pictures: None,

@@ -60,8 +60,9 @@ pub struct InferArgs {
     #[arg(long, value_name = "LIST", value_delimiter = ',')]
     pub format: Option<Vec<DispFormat>>,
     /// Camera for depth and ply: Middlebury calib.txt, KITTI calib_cam_to_cam.txt (or
-    /// 2012 calib/*.txt), or a file with K (9 numbers) on line 1 and the baseline in metres
-    /// on line 2. Middlebury and KITTI datasets find their own.
+    /// 2012 calib/*.txt), or a file with K (9 numbers) on line 1 and the baseline in metres,
+    /// optionally followed by doffs in pixels, on line 2. Middlebury and KITTI datasets find
+    /// their own (eval's Middlebury protocol also reads ndisp from calib.txt).
     #[arg(long, value_name = "FILE")]
     pub calib: Option<PathBuf>,
     /// ply: leave out points farther than Z metres.

@@ -216,6 +216,12 @@ impl Engine {
         })
     }
 
+    /// Draws the sampler noise of later pairs from `seed` (as `--seed`), in place of the
+    /// seed or noise file the engine was loaded with.
+    pub fn set_seed(&mut self, seed: u32) {
+        self.noise = LoadedNoise::Seed(seed);
+    }
+
     /// Estimated peak memory in bytes of a pair of `size` (width, height): see `memory`.
     pub fn memory_estimate(&self, size: (usize, usize)) -> u64 {
         let padded = self.model.padded_size(size.1, size.0);

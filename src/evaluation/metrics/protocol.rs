@@ -145,6 +145,14 @@ pub enum ProtocolName {
 }
 
 impl ProtocolName {
+    /// Every protocol's name, as `--protocol` takes them.
+    pub fn names() -> Vec<&'static str> {
+        <Self as clap::ValueEnum>::value_variants()
+            .iter()
+            .map(|p| p.name())
+            .collect()
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             ProtocolName::Official => "official",
