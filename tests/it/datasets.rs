@@ -342,6 +342,12 @@ fn middlebury_isint_rounds_predictions() {
         let (root, pred) = (d.path().join("MiddEval3"), d.path().join("pred"));
         make_integer_scene(&root, &pred, isint);
         let r = eval::run(&job(DatasetKind::Middlebury, &root, &pred, "official")).unwrap();
+        // The printed table says how its thresholds compare at Q.
+        let table = stereoflow::evaluation::report::table::to_table(&r);
+        assert!(
+            table.contains("bad_T counts errors above T/4 px"),
+            "{table}"
+        );
         let all = summary(&r, Region::All);
         // Rounded: 2, 3, 2, 4 (errors 0, 1, 0, 2). At Q the 2 px threshold compares at 0.5.
         assert_close(metric(all, "epe"), epe, 1e-6, &format!("epe isint={isint}"));
