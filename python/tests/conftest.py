@@ -21,7 +21,7 @@ def cli_binary() -> Path:
     return path
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def cli():
     binary = cli_binary()
 
