@@ -1,5 +1,6 @@
 """Texture library for the synthetic scenes: photographs that ship inside packages
-(scikit-image's data folder, Debian's OpenCV sample images) plus procedural textures.
+(scikit-image's data folder, Debian's OpenCV sample images, Debian's desktop wallpapers and
+backgrounds) plus procedural textures.
 
 The library is built once per process and cached. Its content is deterministic for a given
 set of installed photographs; `library().source` says which photographs were found, and the
@@ -8,6 +9,7 @@ writer records it in every dataset's `synth.json`.
 import glob
 import importlib.util
 import os
+import re
 
 import numpy as np
 
@@ -22,6 +24,16 @@ _SKIMAGE_PHOTOS = [
 _OPENCV_DIRS = ["/usr/share/opencv4/samples/data", "/usr/share/opencv/samples/data",
                 "/usr/share/doc/opencv-doc/examples/data"]
 _OPENCV_EXCLUDE = ("aloe", "tsukuba", "left", "right")  # stereo pairs: keep them out of training
+# Debian's wallpaper packages (gnome-backgrounds, mate-backgrounds, plasma-workspace-wallpapers,
+# ukui-wallpapers): photographs of landscapes, plants, objects, and some renders. A Plasma
+# wallpaper is a folder of one picture at several sizes (contents/images/WxH.jpg, and
+# images_dark/ variants): one file per wallpaper, the largest at most _WALLPAPER_MAX_WIDTH wide.
+_WALLPAPER_DIRS = ["/usr/share/backgrounds", "/usr/share/wallpapers"]
+_WALLPAPER_MAX_WIDTH = 2560
+_IMAGE_EXT = (".jpg", ".jpeg", ".png", ".webp")
+# Photographs are reduced to this longest side when loaded: the scenes sample them at 0.5..2.5
+# texels per pixel over 320x256 crops, and 60 full-size wallpapers would hold gigabytes.
+_MAX_SIDE = 768
 
 
 def _skimage_data_dir():
@@ -33,12 +45,20 @@ def _skimage_data_dir():
 
 
 def _load_image(path):
-    """(H, W, 3) float32 0..255, or None if no image library can read it."""
+    """(H, W, 3) float32 0..255, longest side at most _MAX_SIDE, or None if no image library
+    can read it."""
     try:
         from PIL import Image
-        with Image.open(path) as im:
-            a = np.asarray(im.convert("RGB"), dtype=np.float32)
-        return a
+        try:
+            with Image.open(path) as im:
+                im = im.convert("RGB")
+                if max(im.size) > _MAX_SIDE:
+                    f = _MAX_SIDE / max(im.size)
+                    im = im.resize((max(1, round(im.size[0] * f)), max(1, round(im.size[1] * f))),
+                                   Image.LANCZOS)
+                return np.asarray(im, dtype=np.float32)
+        except OSError:  # a format this pillow was built without (webp)
+            return None
     except ImportError:
         pass
     try:
@@ -51,6 +71,38 @@ def _load_image(path):
     return a[:, :, :3]
 
 
+def _wallpaper_paths():
+    """One picture per wallpaper under _WALLPAPER_DIRS, in a fixed order."""
+    out = []
+    for root in _WALLPAPER_DIRS:
+        for d, dirs, files in sorted(os.walk(root)):
+            dirs.sort()
+            if os.path.basename(d) == "images_dark":
+                continue
+            pics = [f for f in sorted(files) if f.lower().endswith(_IMAGE_EXT)
+                    and not f.startswith("screenshot.")]  # Plasma's preview of its picture
+            if os.path.basename(d) == "images":  # Plasma: the same picture at several sizes
+                sized = []
+                for f in pics:
+                    m = re.match(r"(\d+)x(\d+)\.", f)
+                    if m and int(m.group(1)) <= _WALLPAPER_MAX_WIDTH:
+                        sized.append((int(m.group(1)), f))
+                pics = [max(sized)[1]] if sized else pics[:1]
+            else:  # MATE: Elephants.jpg beside Elephants_3840x2160.jpg
+                pics = [f for f in pics if not re.search(r"_\d+x\d+\.", f)]
+            out += [os.path.join(d, f) for f in pics]
+    return out
+
+
+def _photo_name(path):
+    """A photograph's name in `source`: the file name, or the wallpaper's folder for Plasma's
+    contents/images/WxH.* files."""
+    parts = path.split(os.sep)
+    if len(parts) >= 4 and parts[-2] == "images" and parts[-3] == "contents":
+        return parts[-4]
+    return os.path.basename(path)
+
+
 def photo_paths():
     out = []
     d = _skimage_data_dir()
@@ -60,7 +112,7 @@ def photo_paths():
         for p in sorted(glob.glob(os.path.join(od, "*.jpg")) + glob.glob(os.path.join(od, "*.png"))):
             if not any(x in os.path.basename(p).lower() for x in _OPENCV_EXCLUDE):
                 out.append(p)
-    return out
+    return out + _wallpaper_paths()
 
 
 def _upsample(a, H, W):
@@ -146,7 +198,7 @@ class TextureLibrary:
                 a = _load_image(p)
                 if a is not None and min(a.shape[:2]) >= 64:
                     self.photos.append(mip_pyramid(a))
-                    self.names.append(os.path.basename(p))
+                    self.names.append(_photo_name(p))
         rng = np.random.Generator(np.random.PCG64(seed))
         self.procedural = [mip_pyramid(procedural_texture(rng)) for _ in range(n_procedural)]
         self.source = ("photos:" + ",".join(self.names)) if self.names else "procedural-only"
