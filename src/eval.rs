@@ -165,6 +165,43 @@ impl Frame {
     }
 }
 
+/// What a per-pixel map beside a prediction says about its errors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RankingKind {
+    /// Larger is less sure: the samples' spread (`<id>.std.<ext>`).
+    Spread,
+    /// Larger is surer: a confidence (`<id>.conf.<ext>`).
+    Confidence,
+}
+
+impl RankingKind {
+    /// The tag in the file name beside a prediction (X.std.EXT, X.conf.EXT).
+    pub fn tag(self) -> &'static str {
+        match self {
+            RankingKind::Spread => "std",
+            RankingKind::Confidence => "conf",
+        }
+    }
+
+    /// Prefix of its metric keys: `ause`, `auroc`, ... for the spread, `conf_ause`, ... for
+    /// the confidence.
+    fn key_prefix(self) -> &'static str {
+        match self {
+            RankingKind::Spread => "",
+            RankingKind::Confidence => "conf_",
+        }
+    }
+}
+
+/// A map that ranks a prediction's pixels from surest to least sure, scored by AUSE and
+/// AUROC against the true errors.
+pub struct Ranking<'a> {
+    pub kind: RankingKind,
+    pub map: DisparityMap,
+    /// Names the map in errors.
+    pub path: &'a Path,
+}
+
 /// Scores one sample whose prediction is `pred_map` (already read). With
 /// `pictures`, also draws its error map and the colour map of the prediction.
 pub fn score_sample(
@@ -173,12 +210,12 @@ pub fn score_sample(
     pred_path: &Path,
     protocol: &Protocol,
     pictures: bool,
-    std: Option<(DisparityMap, &Path)>,
+    rankings: Vec<Ranking>,
 ) -> Result<(ImageScore, Option<(Rgb, Rgb)>)> {
     let frame = Frame::read(sample, protocol)?;
     let gt_path = sample.gt.as_deref().unwrap_or(Path::new("ground truth"));
     let (mut score, drawn) = score_frame(
-        &frame, pred_map, pred_path, gt_path, protocol, pictures, std,
+        &frame, pred_map, pred_path, gt_path, protocol, pictures, rankings,
     )?;
     score.id = sample.id.clone();
     Ok((score, drawn))
@@ -193,23 +230,22 @@ pub fn score_frame(
     gt_path: &Path,
     protocol: &Protocol,
     pictures: bool,
-    std: Option<(DisparityMap, &Path)>,
+    rankings: Vec<Ranking>,
 ) -> Result<(ImageScore, Option<(Rgb, Rgb)>)> {
     let gt = &frame.gt;
     let size = gt.size();
     let mut pred = pred_map;
-    let mut std = match std {
-        Some((map, path)) => {
-            check_size(path, map.size(), pred.size(), pred_path)?;
-            Some(map)
-        }
-        None => None,
-    };
+    let mut rankings = rankings;
+    for r in &rankings {
+        check_size(r.path, r.map.size(), pred.size(), pred_path)?;
+    }
     if protocol.upsample_lower_res {
         let k = mb::resolution_factor(pred.size(), size)
             .with_context(|| format!("{}: wrong size", pred_path.display()))?;
         pred = mb::upsample_nearest(&pred, k);
-        std = std.map(|s| mb::upsample_nearest(&s, k)); // a spread scales with the disparity
+        for r in &mut rankings {
+            r.map = mb::upsample_nearest(&r.map, k); // each pixel's rank goes with its disparity
+        }
     } else {
         check_size(pred_path, pred.size(), size, gt_path)?;
     }
@@ -312,16 +348,18 @@ pub fn score_frame(
                 .as_ref()
                 .map(|o| metrics::score(region_gt, o, obj_map, &rule));
             let mut metrics = region_metrics(&acc, est.as_ref(), &rule, protocol);
-            if let (Some(m), Some(std)) = (metrics.as_mut(), &std) {
+            if let Some(m) = metrics.as_mut() {
                 // Over the prediction as made (before any filling of its holes).
                 let made = original.as_ref().unwrap_or(&main);
-                m.extend(uncertainty_metrics(
-                    region_gt,
-                    &made.values,
-                    &made.valid,
-                    std,
-                    &rule,
-                ));
+                for r in &rankings {
+                    m.extend(uncertainty_metrics(
+                        region_gt,
+                        &made.values,
+                        &made.valid,
+                        r,
+                        &rule,
+                    ));
+                }
             }
             let mut acc = acc;
             acc.errors = Vec::new(); // only needed for this image's quantiles
@@ -344,44 +382,51 @@ pub fn score_frame(
     ))
 }
 
-/// AUSE (against the oracle and a random ranking) and Spearman's correlation of the
-/// spread `std` with the error, over the pixels with ground truth (under the rule's
-/// filter), a valid prediction and a finite spread.
+/// How well `ranking` orders the errors, over the pixels with ground truth (under the
+/// rule's filter), a valid prediction and a finite ranking value: AUSE (against the oracle
+/// and a random ranking), AUROC for "error > 2 px" and Spearman's correlation with the
+/// error (negative for a confidence that informs). Keys carry the kind's prefix.
 fn uncertainty_metrics(
     gt: &DisparityMap,
     pred: &DisparityMap,
     valid: &[bool],
-    std: &DisparityMap,
+    ranking: &Ranking,
     rule: &PixelRule,
 ) -> MetricSet {
-    let (mut errors, mut spread) = (Vec::new(), Vec::new());
+    let (mut errors, mut values) = (Vec::new(), Vec::new());
     for i in 0..gt.data.len() {
-        let g = gt.data[i];
-        if g.is_finite()
-            && rule.gt_max.is_none_or(|m| g.abs() < m)
-            && valid[i]
-            && std.data[i].is_finite()
-        {
+        let (g, v) = (gt.data[i], ranking.map.data[i]);
+        if g.is_finite() && rule.gt_max.is_none_or(|m| g.abs() < m) && valid[i] && v.is_finite() {
             errors.push((pred.data[i] - g).abs());
-            spread.push(std.data[i]);
+            values.push(v);
         }
     }
     if errors.is_empty() {
         return Vec::new();
     }
-    let (ause, ause_random) = uncertainty::ause(&errors, &spread);
-    vec![
-        ("ause".into(), ause),
-        ("ause_random".into(), ause_random),
-        ("spearman".into(), uncertainty::spearman(&spread, &errors)),
-    ]
+    // AUSE and AUROC rank by doubt: a confidence's order reversed.
+    let doubt: Vec<f32> = match ranking.kind {
+        RankingKind::Spread => values.clone(),
+        RankingKind::Confidence => values.iter().map(|c| -c).collect(),
+    };
+    let (ause, ause_random) = uncertainty::ause(&errors, &doubt);
+    let key = |k: &str| format!("{}{k}", ranking.kind.key_prefix());
+    let mut out = vec![
+        (key("ause"), ause),
+        (key("ause_random"), ause_random),
+        (key("spearman"), uncertainty::spearman(&values, &errors)),
+    ];
+    if let Some(auroc) = uncertainty::auroc(&errors, &doubt, uncertainty::AUROC_ERROR_PX) {
+        out.push((key("auroc"), auroc));
+    }
+    out
 }
 
-/// The spread file beside a prediction: X.std.EXT for X.EXT.
-pub fn std_path(pred: &Path) -> Option<PathBuf> {
+/// The map of `kind` beside a prediction: X.std.EXT or X.conf.EXT for X.EXT.
+pub fn ranking_path(pred: &Path, kind: RankingKind) -> Option<PathBuf> {
     let name = pred.file_name()?.to_str()?;
     let (stem, ext) = name.rsplit_once('.')?;
-    Some(pred.with_file_name(format!("{stem}.std.{ext}")))
+    Some(pred.with_file_name(format!("{stem}.{}.{ext}", kind.tag())))
 }
 
 /// Whether the scene's calib.txt says its disparities are integers (isint=1).
@@ -400,10 +445,9 @@ pub struct ModelRun {
     pub engine: crate::engine::runner::EngineSpec,
     /// Memory a pair may use, in bytes (None: what the machine has available).
     pub max_memory: Option<u64>,
-    /// The pair is run resized by this factor (0 < S <= 1), the disparity brought back.
-    pub scale: f64,
-    /// Sampler runs per pair: their mean is scored, their spread ranks the pixels (AUSE).
-    pub samples: usize,
+    /// The model's work per pair: the scale; the samples (their mean is scored, their
+    /// spread ranks the pixels); the confidence (it ranks them too).
+    pub run: crate::engine::runner::PairRun,
 }
 
 /// Everything `eval` needs besides the dataset listing.
@@ -565,7 +609,9 @@ pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
         s.files().for_each(|f| plan.input(f));
         if job.model.is_none() {
             if let Ok(pred) = find_prediction(&job.pred_dir, s) {
-                std_path(&pred).iter().for_each(|p| plan.input(p));
+                for kind in [RankingKind::Spread, RankingKind::Confidence] {
+                    ranking_path(&pred, kind).iter().for_each(|p| plan.input(p));
+                }
                 plan.input(&pred);
             }
         }
@@ -606,14 +652,13 @@ pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
         crate::outputs::files::prepare_output_dir(dir)?;
     }
     let times = std::sync::Mutex::new(StageTimes::default());
-    // The model's disparity of a sample and, with several samples, their spread.
+    // The model's maps of a sample: the disparity, and the spread and confidence if asked.
     let predict = |s: &Sample,
                    engine: &crate::engine::runner::Engine,
-                   run: &ModelRun|
-     -> Result<(DisparityMap, Option<DisparityMap>)> {
+                   model: &ModelRun|
+     -> Result<crate::engine::runner::PairMaps> {
         let size = image_size(&s.left)?;
-        let run_size = crate::engine::runner::checked_scaled_size(size, run.scale, &s.left)?;
-        budget.check(engine, run_size, &s.left)?;
+        model.run.check(&budget, engine, size, &s.left)?;
         let t = std::time::Instant::now();
         let (l, r) = io::read_pair(&s.left, &s.right)?;
         let mut t_run = StageTimes {
@@ -621,24 +666,12 @@ pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
             pairs: 1,
             ..Default::default()
         };
-        let maps = crate::engine::runner::predict_scaled_samples(
-            engine,
-            &l,
-            &r,
-            run.scale,
-            run.samples,
-            &mut t_run,
-        )?;
+        let maps = crate::engine::runner::run_pair(engine, &l, &r, &model.run, &mut t_run)?;
         times
             .lock()
             .map_err(|_| anyhow::anyhow!("timing lock poisoned"))?
             .add(&t_run);
-        if maps.len() == 1 {
-            return Ok((maps.into_iter().next().context("no sample")?, None));
-        }
-        let (value, std) =
-            crate::engine::samples::reduce(&maps, crate::engine::samples::Reduce::Mean);
-        Ok((value, Some(std)))
+        Ok(maps)
     };
     crate::interrupt::counting(if engine.is_some() {
         "prediction(s)"
@@ -654,49 +687,69 @@ pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
         },
         job.progress,
     );
-    let stale_spreads = std::sync::atomic::AtomicUsize::new(0);
+    let stale_rankings = std::sync::atomic::AtomicUsize::new(0);
     let one = |index: usize, s: &Sample| -> Result<ImageScore> {
-        let (map, path, model_std) = match (&engine, &job.model) {
+        let (map, path, made) = match (&engine, &job.model) {
             (Some(engine), Some(run)) => {
-                let (map, std) = predict(s, engine, run)?;
+                let maps = predict(s, engine, run)?;
                 let path = match &job.save_dir {
                     Some(dir) => {
                         let p = crate::outputs::plan::output_path(dir, &s.id, ".pfm")?;
-                        io::pfm::write_pfm(&p, &map)?;
+                        io::pfm::write_pfm(&p, &maps.disparity)?;
                         crate::interrupt::done_one();
                         p
                     }
                     None => PathBuf::from(format!("<prediction of {}>", s.id)),
                 };
-                (map, path, std)
+                let made = [
+                    (RankingKind::Spread, maps.std),
+                    (RankingKind::Confidence, maps.confidence),
+                ];
+                (maps.disparity, path, Some(made))
             }
             _ => {
                 let p = find_prediction(&job.pred_dir, s)?;
                 (io::read_disparity(&p)?, p, None)
             }
         };
-        // A spread belongs to stored predictions written with it (infer --samples writes it
-        // after the disparity): none for the model run here, none older than the prediction.
-        let std_file = match &engine {
-            Some(_) => None,
-            None => std_path(&path).filter(|p| p.is_file()).filter(|sp| {
-                let modified = |f: &Path| std::fs::metadata(f).and_then(|m| m.modified()).ok();
-                let fresh = matches!((modified(sp), modified(&path)), (Some(a), Some(b)) if a >= b);
-                if !fresh {
-                    stale_spreads.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        // The model run here ranks with what it made. Stored predictions with the maps written
+        // beside them (infer writes those after the disparity), none older than the prediction.
+        let (mut rankings, mut names) = (Vec::new(), Vec::new());
+        match made {
+            Some(made) => {
+                for (kind, map) in made {
+                    if let Some(map) = map {
+                        names.push(PathBuf::from(format!("<{} of {}>", kind.tag(), s.id)));
+                        rankings.push((kind, map));
+                    }
                 }
-                fresh
-            }),
-        };
-        let spread_name = PathBuf::from(format!("<spread of {}>", s.id));
-        let std = match model_std {
-            Some(m) => Some((m, spread_name.as_path())),
-            None => std_file
-                .as_ref()
-                .map(|p| io::read_disparity(p).map(|m| (m, p.as_path())))
-                .transpose()?,
-        };
-        let (mut score, drawn) = score_sample(s, map, &path, &protocol, maps_dir.is_some(), std)?;
+            }
+            None => {
+                let modified = |f: &Path| std::fs::metadata(f).and_then(|m| m.modified()).ok();
+                for kind in [RankingKind::Spread, RankingKind::Confidence] {
+                    let Some(side) = ranking_path(&path, kind).filter(|p| p.is_file()) else {
+                        continue;
+                    };
+                    if !matches!((modified(&side), modified(&path)), (Some(a), Some(b)) if a >= b) {
+                        stale_rankings.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        continue;
+                    }
+                    rankings.push((kind, io::read_disparity(&side)?));
+                    names.push(side);
+                }
+            }
+        }
+        let rankings = rankings
+            .into_iter()
+            .zip(&names)
+            .map(|((kind, map), path)| Ranking {
+                kind,
+                map,
+                path: path.as_path(),
+            })
+            .collect();
+        let (mut score, drawn) =
+            score_sample(s, map, &path, &protocol, maps_dir.is_some(), rankings)?;
         score.index = index;
         if let (Some(dir), Some((error, color))) = (&maps_dir, drawn) {
             let (error_path, color_path) = picture_paths(dir, &s.id)?;
@@ -725,9 +778,9 @@ pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
             .collect()
     };
     bar.finish_and_clear();
-    let stale = stale_spreads.into_inner();
+    let stale = stale_rankings.into_inner();
     if stale > 0 && job.progress {
-        eprintln!("warning: {stale} spread file(s) (<id>.std.<ext>) older than their prediction were ignored");
+        eprintln!("warning: {stale} spread or confidence file(s) (<id>.std.<ext>, <id>.conf.<ext>) older than their prediction were ignored");
     }
     let mut images = Vec::with_capacity(results.len());
     for (index, id, r) in results {

@@ -5,9 +5,7 @@ use crate::datasets::{
     self,
     pairs::{Pair, PairSource},
 };
-use crate::engine::runner::{
-    checked_scaled_size, predict_scaled_samples, Budget, EngineSpec, StageTimes,
-};
+use crate::engine::runner::{run_pair, Budget, EngineSpec, PairRun, StageTimes};
 use crate::io::{self, ColorRange, DispFormat};
 use crate::outputs::depth::{Camera, CloudOptions};
 use crate::outputs::files::{
@@ -15,7 +13,7 @@ use crate::outputs::files::{
 };
 use crate::outputs::plan::OutputPlan;
 use crate::outputs::submission::Submission;
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -31,18 +29,19 @@ pub struct InferJob {
     pub skip_existing: bool,
     pub shard: Option<(usize, usize)>,
     pub color: ColorRange,
-    /// Run the model on the pair resized by this factor (0 < S <= 1); the disparity is
-    /// divided by S and resized back, so outputs still align with the input.
-    pub scale: f64,
+    /// The model's work per pair: `--scale` (the disparity is divided by S and resized
+    /// back, so outputs still align with the input), `--samples` (with more than one, the
+    /// disparity is their `reduce` and `<id>.std.<ext>` their spread) and `--confidence`
+    /// (`<id>.conf.<ext>`).
+    pub run: PairRun,
+    /// Disparity outputs (and depth, the point cloud) leave out the pixels whose
+    /// confidence is below this; needs `run.confidence`.
+    pub min_confidence: Option<f32>,
     /// Memory the run may use, in bytes (None: what the machine has available).
     pub max_memory: Option<u64>,
     /// Calibration for the depth and point-cloud formats, for every pair (else each pair's own).
     pub calib: Option<PathBuf>,
     pub cloud: CloudOptions,
-    /// Sampler runs per pair (seeds seed .. seed+N-1); with more than one, the disparity
-    /// is their `reduce` and `<id>.std.<ext>` their spread.
-    pub samples: usize,
-    pub reduce: crate::engine::samples::Reduce,
     /// Write the layout a benchmark server accepts instead of files named by id.
     pub submission: Option<Submission>,
     /// The method name Middlebury's file names carry (disp0NAME.pfm).
@@ -94,9 +93,13 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
                 sub.dataset().name()
             ),
         }
-        if job.formats.is_some() || exact_file.is_some() || job.samples > 1 {
+        if job.formats.is_some()
+            || exact_file.is_some()
+            || job.run.samples > 1
+            || job.run.confidence
+        {
             bail!(
-                "--submission {} fixes the files it writes: drop --format, -o FILE and --samples",
+                "--submission {} fixes the files it writes: drop --format, -o FILE, --samples and --confidence",
                 sub.name()
             );
         }
@@ -123,25 +126,27 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
                 })
                 .collect::<Result<_>>()?,
         };
-        if job.samples > 1 {
-            // The spread beside each disparity file: <id>.std.<ext> (disp.std.pfm for -o disp.pfm).
-            let std: Vec<Target> = all
-                .iter()
-                .filter(|t| !t.format.needs_camera())
-                .map(|t| {
-                    let name = t.path.file_name().unwrap_or_default().to_string_lossy();
-                    let stem = name.strip_suffix(t.format.suffix()).unwrap_or(&name);
-                    Target {
-                        format: t.format,
-                        path: t
-                            .path
-                            .with_file_name(format!("{stem}.std{}", t.format.suffix())),
-                        layer: Layer::Std,
-                    }
-                })
-                .collect();
-            all.extend(std);
+        // The spread and the confidence beside each disparity file: <id>.std.<ext> and
+        // <id>.conf.<ext> (disp.std.pfm for -o disp.pfm).
+        let side_maps = [
+            (job.run.samples > 1, "std", Layer::Std),
+            (job.run.confidence, "conf", Layer::Confidence),
+        ];
+        let mut side = Vec::new();
+        for (_, tag, layer) in side_maps.into_iter().filter(|(on, ..)| *on) {
+            side.extend(all.iter().filter(|t| !t.format.needs_camera()).map(|t| {
+                let name = t.path.file_name().unwrap_or_default().to_string_lossy();
+                let stem = name.strip_suffix(t.format.suffix()).unwrap_or(&name);
+                Target {
+                    format: t.format,
+                    path: t
+                        .path
+                        .with_file_name(format!("{stem}.{tag}{}", t.format.suffix())),
+                    layer,
+                }
+            }));
         }
+        all.extend(side);
         Ok(all)
     };
     let mut plan = OutputPlan::new();
@@ -310,39 +315,33 @@ fn run_pairs(
     let mut largest_estimate = 0;
     for p in pairs.iter() {
         let size = io::image_file::image_size(&p.left)?;
-        let run_size = checked_scaled_size(size, job.scale, &p.left)?;
-        // Several samples keep their noises (two maps at padded size) and outputs.
-        let (hp, wp) = engine.model.padded_size(run_size.1, run_size.0);
-        let per_sample = (2 * hp * wp + size.0 * size.1) as u64 * 4;
-        let extra = if job.samples > 1 {
-            per_sample.saturating_mul(job.samples as u64)
-        } else {
-            0
-        };
-        budget.check_with(&engine, run_size, extra, &p.left)?;
+        let run_size = job.run.check(&budget, &engine, size, &p.left)?;
         largest_estimate = largest_estimate.max(engine.memory_estimate(run_size));
         let t = Instant::now();
         let (l, r) = io::read_pair(&p.left, &p.right)?;
         times.read += t.elapsed().as_secs_f64();
         let model_s = times.encoders + times.stage1 + times.stage2;
-        let maps = predict_scaled_samples(&engine, &l, &r, job.scale, job.samples, &mut times)?;
+        let maps = run_pair(&engine, &l, &r, &job.run, &mut times)?;
         let model_s = times.encoders + times.stage1 + times.stage2 - model_s;
-        let (map, std) = if maps.len() == 1 {
-            (maps.into_iter().next().context("no sample")?, None)
-        } else {
-            let (value, std) = crate::engine::samples::reduce(&maps, job.reduce);
-            (value, Some(std))
-        };
-        let bad = map.data.iter().filter(|v| !v.is_finite()).count();
+        let bad = maps
+            .disparity
+            .data
+            .iter()
+            .filter(|v| !v.is_finite())
+            .count();
         if bad > 0 {
             bar.suspend(|| {
                 eprintln!(
                     "warning: {}: {bad} of {} output pixels are not finite (NaN or infinity)",
                     p.left.display(),
-                    map.data.len()
+                    maps.disparity.data.len()
                 )
             });
         }
+        let map = match (job.min_confidence, &maps.confidence) {
+            (Some(min), Some(c)) => crate::engine::confidence::drop_below(&maps.disparity, c, min),
+            _ => maps.disparity,
+        };
         let t = Instant::now();
         let camera = job.calib_of(p, formats)?.map(Camera::read).transpose()?;
         let scene = camera.as_ref().map(|camera| Scene {
@@ -352,7 +351,8 @@ fn run_pairs(
         });
         let made = Made {
             disparity: &map,
-            std: std.as_ref(),
+            std: maps.std.as_ref(),
+            confidence: maps.confidence.as_ref(),
             model_s,
         };
         write_outputs(&targets(p)?, &made, job.color, scene.as_ref())?;

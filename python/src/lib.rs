@@ -12,11 +12,10 @@ use std::sync::Mutex;
 
 use stereoflow::datasets::{middlebury, DatasetKind, DatasetSpec};
 use stereoflow::engine::runner::{
-    checked_scaled_size, predict_scaled_samples, Budget, Engine, EngineSpec, NoiseSource,
-    StageTimes, WeightsSource,
+    run_pair, Budget, Engine, EngineSpec, NoiseSource, PairMaps, PairRun, StageTimes, WeightsSource,
 };
-use stereoflow::engine::samples::{reduce, Reduce};
-use stereoflow::eval::{score_frame, EvalJob, Frame};
+use stereoflow::engine::samples::Reduce;
+use stereoflow::eval::{score_frame, EvalJob, Frame, Ranking, RankingKind};
 use stereoflow::evaluation::metrics::{Protocol, ProtocolName};
 use stereoflow::evaluation::report::json::to_json;
 use stereoflow::evaluation::scores::{assemble, ImageScore};
@@ -287,8 +286,10 @@ impl Model {
     }
 
     /// The disparity of a rectified pair (H x W float32, in pixels of the left image); with
-    /// samples > 1 the tuple (mean, std) over that many sampler runs.
-    #[pyo3(signature = (left, right, *, iters=None, steps=None, seed=0, scale=1.0, samples=1))]
+    /// samples > 1 the tuple (mean, std) over that many sampler runs; with confidence=True
+    /// the left-right confidence (H x W, 0..1) is appended: (disparity, confidence) or
+    /// (mean, std, confidence).
+    #[pyo3(signature = (left, right, *, iters=None, steps=None, seed=0, scale=1.0, samples=1, confidence=false))]
     #[allow(clippy::too_many_arguments)]
     fn infer<'py>(
         &self,
@@ -300,6 +301,7 @@ impl Model {
         seed: u32,
         scale: f64,
         samples: usize,
+        confidence: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
         let l = image_arg(left, "left")?;
         let r = image_arg(right, "right")?;
@@ -322,8 +324,14 @@ impl Model {
                 "iters {iters:?}, steps {steps}: each from 1 to 256"
             )));
         }
+        let run = PairRun {
+            scale,
+            samples,
+            reduce: Reduce::Mean,
+            confidence,
+        };
         let maps = py
-            .detach(|| -> anyhow::Result<Vec<DisparityMap>> {
+            .detach(|| -> anyhow::Result<PairMaps> {
                 let mut engine = self
                     .engine
                     .lock()
@@ -331,29 +339,23 @@ impl Model {
                 engine.opts.iters = iters;
                 engine.opts.steps = steps;
                 engine.set_seed(seed);
-                let run = checked_scaled_size((l.width, l.height), scale, Path::new("left"))?;
-                self.budget.check(&engine, run, Path::new("left"))?;
-                self.pool.install(|| {
-                    predict_scaled_samples(
-                        &engine,
-                        &l,
-                        &r,
-                        scale,
-                        samples,
-                        &mut StageTimes::default(),
-                    )
-                })
+                run.check(
+                    &self.budget,
+                    &engine,
+                    (l.width, l.height),
+                    Path::new("left"),
+                )?;
+                self.pool
+                    .install(|| run_pair(&engine, &l, &r, &run, &mut StageTimes::default()))
             })
             .map_err(py_err)?;
-        if maps.len() == 1 {
-            let m = maps
-                .into_iter()
-                .next()
-                .ok_or_else(|| value_err("no sample".into()))?;
-            return to_numpy(py, m);
+        let mut items = vec![to_numpy(py, maps.disparity)?];
+        for m in [maps.std, maps.confidence].into_iter().flatten() {
+            items.push(to_numpy(py, m)?);
         }
-        let (mean, std) = py.detach(|| reduce(&maps, Reduce::Mean));
-        let items = [to_numpy(py, mean)?, to_numpy(py, std)?];
+        if items.len() == 1 {
+            return Ok(items.remove(0));
+        }
         Ok(PyTuple::new(py, items)?.into_any())
     }
 
@@ -428,7 +430,7 @@ impl Evaluator {
 
     /// Scores one frame and keeps it for `result()`; returns its metrics per mask
     /// (`{"all": {...}, "noc": {...}}`, the frame's entry of `eval --json`'s images).
-    #[pyo3(signature = (pred, gt, *, gt_noc=None, mask=None, obj_map=None, ndisp=None, isint=false, std=None, id=None))]
+    #[pyo3(signature = (pred, gt, *, gt_noc=None, mask=None, obj_map=None, ndisp=None, isint=false, std=None, confidence=None, id=None))]
     #[allow(clippy::too_many_arguments)]
     fn add<'py>(
         &self,
@@ -441,6 +443,7 @@ impl Evaluator {
         ndisp: Option<f32>,
         isint: bool,
         std: Option<&Bound<'py, PyAny>>,
+        confidence: Option<&Bound<'py, PyAny>>,
         id: Option<String>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let pred = map_arg(pred, "pred")?;
@@ -451,7 +454,19 @@ impl Evaluator {
         frame.obj_map = obj_map.map(|m| mask_arg(m, "obj_map", size)).transpose()?;
         frame.ndisp = ndisp;
         frame.isint = isint;
-        let std = std.map(|m| map_arg(m, "std")).transpose()?;
+        let mut rankings = Vec::new();
+        for (kind, map, name) in [
+            (RankingKind::Spread, std, "std"),
+            (RankingKind::Confidence, confidence, "confidence"),
+        ] {
+            if let Some(m) = map {
+                rankings.push(Ranking {
+                    kind,
+                    map: map_arg(m, name)?,
+                    path: Path::new(name),
+                });
+            }
+        }
         let mut images = self
             .images
             .lock()
@@ -468,7 +483,7 @@ impl Evaluator {
                     Path::new("gt"),
                     protocol,
                     false,
-                    std.map(|s| (s, Path::new("std"))),
+                    rankings,
                 )
             })
             .map_err(py_err)?;
@@ -525,7 +540,7 @@ fn report_of(
 /// One frame's metrics per mask under a benchmark's protocol, as `eval --json` reports
 /// the frame.
 #[pyfunction]
-#[pyo3(signature = (pred, gt, *, dataset="kitti2015", protocol="official", split="F", thresholds=None, gt_noc=None, mask=None, obj_map=None, ndisp=None, isint=false, std=None))]
+#[pyo3(signature = (pred, gt, *, dataset="kitti2015", protocol="official", split="F", thresholds=None, gt_noc=None, mask=None, obj_map=None, ndisp=None, isint=false, std=None, confidence=None))]
 #[allow(clippy::too_many_arguments)]
 fn metrics<'py>(
     py: Python<'py>,
@@ -541,9 +556,12 @@ fn metrics<'py>(
     ndisp: Option<f32>,
     isint: bool,
     std: Option<&Bound<'py, PyAny>>,
+    confidence: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let e = Evaluator::new(dataset, protocol, split, thresholds)?;
-    e.add(py, pred, gt, gt_noc, mask, obj_map, ndisp, isint, std, None)
+    e.add(
+        py, pred, gt, gt_noc, mask, obj_map, ndisp, isint, std, confidence, None,
+    )
 }
 
 /// `stereoflow eval` on a benchmark folder and stored predictions: the `eval --json`

@@ -37,10 +37,13 @@ class Model:
         seed: int = 0,
         scale: float = 1.0,
         samples: int = 1,
-    ) -> Union[npt.NDArray[np.float32], Tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]]:
+        confidence: bool = False,
+    ) -> Union[npt.NDArray[np.float32], Tuple[npt.NDArray[np.float32], ...]]:
         """Disparity (H x W float32, pixels) of a rectified pair given as paths or arrays
         (H x W or H x W x 3/4; uint8, uint16 / 257, floats in 0..255). With samples > 1,
-        (mean, std) over the sampler runs of seeds seed .. seed + samples - 1."""
+        (mean, std) over the sampler runs of seeds seed .. seed + samples - 1. With
+        confidence=True the left-right confidence (H x W, 0..1, as `infer --confidence`)
+        comes last: (disparity, confidence) or (mean, std, confidence)."""
 
 class Evaluator:
     """Accumulates frames as `stereoflow eval` pools them. dataset: kitti2015, kitti2012,
@@ -66,6 +69,7 @@ class Evaluator:
         ndisp: Optional[float] = None,
         isint: bool = False,
         std: Optional[Map] = None,
+        confidence: Optional[Map] = None,
         id: Optional[str] = None,
     ) -> Metrics:
         """Scores one frame (invalid ground truth: inf or nan) and returns its metrics per
@@ -88,6 +92,7 @@ def metrics(
     ndisp: Optional[float] = None,
     isint: bool = False,
     std: Optional[Map] = None,
+    confidence: Optional[Map] = None,
 ) -> Metrics:
     """One frame's metrics per mask ({"all": {...}, "noc": {...}}) as `eval --json` reports it."""
 

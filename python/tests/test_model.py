@@ -37,6 +37,20 @@ def test_samples_scale_and_options_match_the_cli(model, cli, tmp_path):
     assert model.config == "stereoflow-cpu"
 
 
+def test_confidence_matches_the_cli_and_scores(model, cli, tmp_path):
+    out = tmp_path / "c"
+    cli("--quiet", "infer", MOTO / "im0.png", MOTO / "im1.png", "-o", out, "--format", "pfm",
+        "--confidence", "--scale", "0.5", "--iters", "2,2", "--steps", "1")
+    disp, conf = model.infer(MOTO / "im0.png", MOTO / "im1.png", scale=0.5, iters=(2, 2),
+                             steps=1, confidence=True)
+    assert np.array_equal(disp, stereoflow.read_disparity(out / "im0.pfm"))
+    assert np.array_equal(conf, stereoflow.read_disparity(out / "im0.conf.pfm"))
+    assert ((conf >= 0) & (conf <= 1)).all()
+    gt = stereoflow.read_disparity(MOTO / "disp0GT.pfm")
+    m = stereoflow.metrics(disp, gt, dataset="folder", confidence=conf)["all"]
+    assert m["conf_ause"] < m["conf_ause_random"] and m["conf_auroc"] > 0.5
+
+
 def test_bad_input_raises_and_the_model_stays_usable(model):
     small = np.zeros((40, 48, 3), np.uint8)
     with pytest.raises(ValueError, match="does not match left"):

@@ -66,6 +66,10 @@ pub struct EvalArgs {
     /// gives the uncertainty metrics (AUSE, as for `infer --samples` spread files).
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub samples: usize,
+    /// When the model runs: also run the mirrored pair and score the left-right confidence
+    /// (conf_ause, conf_auroc, ..., as for `infer --confidence` files).
+    #[arg(long)]
+    pub confidence: bool,
     /// When the model runs: print wall time per stage after the run.
     #[arg(long)]
     pub timings: bool,
@@ -153,9 +157,9 @@ fn run_and_write(args: &EvalArgs, quiet: bool) -> Result<()> {
     if args.save_dir.is_some() && args.pred_dir.is_some() {
         bail!("--save-dir keeps the model's predictions: it needs a model run, not --pred-dir");
     }
-    let model_only = args.scale != 1.0 || args.samples != 1 || args.timings;
+    let model_only = args.scale != 1.0 || args.samples != 1 || args.timings || args.confidence;
     if args.pred_dir.is_some() && model_only {
-        bail!("--scale, --samples and --timings apply to a model run, not to --pred-dir");
+        bail!("--scale, --samples, --confidence and --timings apply to a model run, not to --pred-dir (which scores the <id>.std.<ext> and <id>.conf.<ext> files beside the predictions)");
     }
     if !(args.scale > 0.0 && args.scale <= 1.0) {
         bail!("--scale {}: expected a factor with 0 < S <= 1", args.scale);
@@ -165,8 +169,12 @@ fn run_and_write(args: &EvalArgs, quiet: bool) -> Result<()> {
     }
     let model = match &args.pred_dir {
         None => Some(eval::ModelRun {
-            scale: args.scale,
-            samples: args.samples,
+            run: crate::engine::runner::PairRun {
+                scale: args.scale,
+                samples: args.samples,
+                reduce: crate::engine::samples::Reduce::Mean,
+                confidence: args.confidence,
+            },
             engine: engine_spec(&args.engine)?,
             max_memory: args
                 .engine

@@ -34,6 +34,10 @@ pub const INFER_EXAMPLES: &str = "Examples:
       --format pfm,depth-pfm,ply --z-far 20
   # 8 samples: their mean, and their spread as im0.std.pfm
   stereoflow infer im0.png im1.png --samples 8 --format pfm,color
+  # a confidence map (im0.conf.pfm); a cloud without the doubtful pixels
+  stereoflow infer im0.png im1.png --confidence
+  stereoflow infer im0.png im1.png --calib calib.txt --format ply \\
+      --min-confidence 0.5
   # a test split in the layout the benchmark's server takes
   stereoflow infer --dataset kitti2015 --root data/kitti2015 \\
       --submission kitti2015 -o sub
@@ -80,6 +84,15 @@ pub struct InferArgs {
     /// How samples combine.
     #[arg(long, value_enum, default_value_t = crate::engine::samples::Reduce::Mean, value_name = "HOW")]
     pub reduce: crate::engine::samples::Reduce,
+    /// Also run the mirrored pair and write a per-pixel confidence (0..1, from left-right
+    /// consistency) as <id>.conf.<ext> for each disparity format; doubles the model time.
+    #[arg(long)]
+    pub confidence: bool,
+    /// Leave out of the disparity (and depth, ply) the pixels whose confidence is below C
+    /// (0..1): unknown (+inf) in PFM, EXR, NPY, 0 in PNG16, no point in the cloud.
+    /// Implies --confidence.
+    #[arg(long, value_name = "C")]
+    pub min_confidence: Option<f32>,
     /// Write the layout a benchmark server takes: kitti2015, kitti2012 (disp_0/ and
     /// submission.zip), middlebury (<split>/<scene>/disp0METHOD.pfm, timeMETHOD.txt) or
     /// eth3d (low_res_two_view/<scene>.pfm, <scene>.txt); with --dataset and its test split.
@@ -173,7 +186,28 @@ pub fn run(args: &InferArgs, quiet: bool) -> Result<()> {
             vmin: args.vmin,
             vmax: args.vmax,
         },
-        scale: parse_scale(args.scale)?,
+        run: crate::engine::runner::PairRun {
+            scale: parse_scale(args.scale)?,
+            samples: match args.samples {
+                0 => bail!("--samples 0: at least one sample is needed"),
+                n if n > 1024 => bail!("--samples {n}: at most 1024"),
+                n => n,
+            },
+            reduce: args.reduce,
+            confidence: args.confidence || args.min_confidence.is_some(),
+        },
+        min_confidence: args
+            .min_confidence
+            .map(|c| {
+                if (0.0..=1.0).contains(&c) {
+                    Ok(c)
+                } else {
+                    Err(anyhow::anyhow!(
+                        "--min-confidence {c}: expected a confidence from 0 to 1"
+                    ))
+                }
+            })
+            .transpose()?,
         max_memory: args
             .engine
             .max_memory
@@ -182,12 +216,6 @@ pub fn run(args: &InferArgs, quiet: bool) -> Result<()> {
             .transpose()?,
         calib: args.calib.clone(),
         cloud: parse_cloud(args.z_far, args.flying_pixels)?,
-        samples: match args.samples {
-            0 => bail!("--samples 0: at least one sample is needed"),
-            n if n > 1024 => bail!("--samples {n}: at most 1024"),
-            n => n,
-        },
-        reduce: args.reduce,
         submission: args.submission,
         method: args.method.clone(),
         progress: !quiet,

@@ -13,6 +13,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod confidence;
 pub mod config;
 pub mod dit;
 pub mod dpt;

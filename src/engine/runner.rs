@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 
+use super::confidence;
 use super::memory::{self, available};
+use super::samples::{reduce, Reduce};
 use super::{Noise, RunOptions, StereoFlow, Taps};
 use crate::io::{self, DisparityMap, RgbImage};
 use crate::kernels::Precision;
@@ -388,6 +390,92 @@ pub fn predict_scaled_samples(
             DisparityMap::new(w, h, data)
         })
         .collect())
+}
+
+/// What a run makes of each pair: the model at a scale, its samples and how they combine,
+/// and whether the mirrored pair runs too for a confidence map.
+#[derive(Clone, Copy, Debug)]
+pub struct PairRun {
+    /// The pair is run resized by this factor (0 < S <= 1), the disparity brought back.
+    pub scale: f64,
+    /// Sampler runs per pair; with more than one, the disparity is their `reduce` and their
+    /// spread is kept.
+    pub samples: usize,
+    pub reduce: Reduce,
+    /// Also run the mirrored pair and keep the left-right confidence (`confidence`).
+    pub confidence: bool,
+}
+
+/// The maps a [`PairRun`] makes of one pair, at the input's size.
+pub struct PairMaps {
+    pub disparity: DisparityMap,
+    /// The samples' per-pixel standard deviation (more than one sample).
+    pub std: Option<DisparityMap>,
+    /// The left-right confidence, 0..1 (`confidence`).
+    pub confidence: Option<DisparityMap>,
+}
+
+impl PairRun {
+    /// The size the model runs at for a pair of `size` (width, height) read from `left`,
+    /// after checking that it fits `budget` with everything this run holds beside the
+    /// engine's own peak (the samples' noises and maps, the mirrored pass's maps).
+    pub fn check(
+        &self,
+        budget: &Budget,
+        engine: &Engine,
+        size: (usize, usize),
+        left: &Path,
+    ) -> Result<(usize, usize)> {
+        let run_size = checked_scaled_size(size, self.scale, left)?;
+        let (hp, wp) = engine.model.padded_size(run_size.1, run_size.0);
+        let map = (size.0 * size.1) as u64 * 4;
+        let per_sample = (2 * hp * wp) as u64 * 4 + map;
+        let mut extra = if self.samples > 1 {
+            per_sample.saturating_mul(self.samples as u64)
+        } else {
+            0
+        };
+        if self.confidence {
+            extra = extra.saturating_add(4 * map); // mirrored images, right disparity, confidence
+        }
+        budget.check_with(engine, run_size, extra, left)?;
+        Ok(run_size)
+    }
+}
+
+/// Runs `run` on one pair; `times` accumulates the stage times (the mirrored pass included).
+pub fn run_pair(
+    engine: &Engine,
+    left: &RgbImage,
+    right: &RgbImage,
+    run: &PairRun,
+    times: &mut StageTimes,
+) -> Result<PairMaps> {
+    let maps = predict_scaled_samples(engine, left, right, run.scale, run.samples, times)?;
+    let (disparity, std) = if maps.len() == 1 {
+        (maps.into_iter().next().context("no sample")?, None)
+    } else {
+        let (value, std) = reduce(&maps, run.reduce);
+        (value, Some(std))
+    };
+    let confidence = if run.confidence {
+        // The mirrored right view is a left view whose match lies to its right: the model's
+        // disparity of it, mirrored back, is the right view's.
+        let (ml, mr) = (
+            confidence::mirror_image(right),
+            confidence::mirror_image(left),
+        );
+        let mirrored = predict_scaled(engine, &ml, &mr, run.scale, times)?;
+        let right_disparity = confidence::mirror_map(&mirrored);
+        Some(confidence::left_right(&disparity, &right_disparity))
+    } else {
+        None
+    };
+    Ok(PairMaps {
+        disparity,
+        std,
+        confidence,
+    })
 }
 
 /// What a run may use, checked per pair before its model work.

@@ -14,6 +14,8 @@ pub enum Layer {
     Disparity,
     /// The samples' per-pixel standard deviation (--samples N > 1).
     Std,
+    /// The left-right confidence, 0..1 (--confidence).
+    Confidence,
     /// A submission's run-time file: the pair's model time in seconds after `prefix`
     /// (the layout's words), one line.
     Runtime { prefix: &'static str },
@@ -115,12 +117,14 @@ pub struct Made<'a> {
     pub disparity: &'a DisparityMap,
     /// The samples' spread (--samples N > 1).
     pub std: Option<&'a DisparityMap>,
+    /// The left-right confidence (--confidence).
+    pub confidence: Option<&'a DisparityMap>,
     /// Seconds the model took for the pair.
     pub model_s: f64,
 }
 
-/// Writes one pair's disparity (and its spread, with samples) in every format, each
-/// atomically; depth is computed once.
+/// Writes one pair's disparity (and its spread, with samples, and its confidence) in every
+/// format, each atomically; depth is computed once.
 pub fn write_outputs(
     targets: &[Target],
     made: &Made,
@@ -147,6 +151,18 @@ pub fn write_outputs(
                 vmax: range.vmax,
             };
             io::write_disparity(path, std, format, range)?;
+            continue;
+        }
+        if t.layer == Layer::Confidence {
+            let confidence = made
+                .confidence
+                .with_context(|| format!("{}: no confidence was computed", path.display()))?;
+            // Its colour map spans the whole 0..1 scale, so maps of different pairs compare.
+            let range = ColorRange {
+                vmin: Some(0.0),
+                vmax: Some(1.0),
+            };
+            io::write_disparity(path, confidence, format, range)?;
             continue;
         }
         if !format.needs_camera() {

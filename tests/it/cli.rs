@@ -510,6 +510,7 @@ fn eval_takes_the_run_options_of_infer() {
         "0.75",
         "--samples",
         "2",
+        "--confidence",
         "--timings",
         "--json",
         json.to_str().unwrap(),
@@ -519,10 +520,13 @@ fn eval_takes_the_run_options_of_infer() {
     assert!(err.contains("timings over 1 pair(s)"), "{err}");
     let doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    assert!(
-        doc["summary"]["all"]["ause"].is_number(),
-        "the spread is scored: {doc}"
-    );
+    // Every pixel of this untrained run is wrong, so there is no AUROC to take.
+    for key in ["ause", "conf_ause", "conf_ause_random", "conf_spearman"] {
+        assert!(
+            doc["summary"]["all"][key].is_number(),
+            "the spread and the confidence are scored ({key}): {doc}"
+        );
+    }
     let o = stereoflow(&[
         "eval",
         "--dataset",

@@ -90,6 +90,7 @@ fn write_all(dir: &Path, map: &DisparityMap, cloud: CloudOptions) -> (DisparityM
     let made = Made {
         disparity: map,
         std: None,
+        confidence: None,
         model_s: 0.0,
     };
     write_outputs(&targets, &made, ColorRange::default(), Some(&scene)).unwrap();

@@ -164,7 +164,11 @@ fn entry(target: &str, data: &[u8], dir: &Path) {
                 &dir.join("pred.pfm"),
                 &protocol,
                 true,
-                Some((pred, &dir.join("pred.std.pfm"))),
+                vec![stereoflow::eval::Ranking {
+                    kind: stereoflow::eval::RankingKind::Spread,
+                    map: pred,
+                    path: &dir.join("pred.std.pfm"),
+                }],
             );
         }
         "list" => {

@@ -691,6 +691,99 @@ fn samples_share_work_and_match_separate_runs() {
     assert_eq!(o.status.code(), Some(1));
 }
 
+/// `--confidence`: `<id>.conf.<ext>` beside each disparity file is the left-right check of
+/// the pair's disparity against the mirrored pair's, computed by the library; the disparity
+/// itself is the plain run's. `--min-confidence C` makes exactly the pixels below C unknown.
+#[test]
+fn confidence_beside_each_disparity_and_min_confidence_drops_pixels() {
+    use stereoflow::engine::confidence;
+    use stereoflow::engine::runner::{Engine, NoiseSource, StageTimes, WeightsSource};
+    let d = tempfile::tempdir().unwrap();
+    let (l, r) = small_pair(d.path(), "p", 96, 64);
+    let (li, ri) = io::read_pair(&l, &r).unwrap();
+    let engine = Engine::load(
+        &WeightsSource::File(weights().into()),
+        candle_core::Device::Cpu,
+        NoiseSource::Seed(0),
+        None,
+    )
+    .unwrap();
+    let mut times = StageTimes::default();
+    let disparity = engine.predict(&li, &ri, &mut times).unwrap();
+    let (ml, mr) = (confidence::mirror_image(&ri), confidence::mirror_image(&li));
+    let right = confidence::mirror_map(&engine.predict(&ml, &mr, &mut times).unwrap());
+    let want = confidence::left_right(&disparity, &right);
+    let w = weights();
+    let run = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "--quiet",
+            "infer",
+            s(&l),
+            s(&r),
+            "-o",
+            s(out),
+            "--weights",
+            &w,
+            "--format",
+            "pfm,npy,color",
+        ];
+        args.extend_from_slice(extra);
+        let o = stereoflow(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let out = d.path().join("out");
+    run(&out, &["--confidence"]);
+    let worst = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max)
+    };
+    let conf = io::read_disparity(&out.join("left.conf.npy")).unwrap();
+    assert!(worst(&conf.data, &want.data) <= 1e-5, "confidence differs");
+    assert!(conf.data.iter().all(|c| (0.0..=1.0).contains(c)));
+    let written = io::read_disparity(&out.join("left.pfm")).unwrap();
+    assert!(
+        worst(&written.data, &disparity.data) <= 1e-4,
+        "disparity changed"
+    );
+    assert!(out.join("left.conf.pfm").is_file() && out.join("left.conf.color.png").is_file());
+    assert!(!out.join("left.std.pfm").exists(), "one sample: no spread");
+    // A threshold inside the map's range, so both kinds of pixel occur.
+    let mut sorted = want.data.clone();
+    sorted.sort_by(f32::total_cmp);
+    let min = sorted[sorted.len() / 3];
+    let masked_dir = d.path().join("masked");
+    run(&masked_dir, &["--min-confidence", &min.to_string()]);
+    let masked = io::read_disparity(&masked_dir.join("left.pfm")).unwrap();
+    let mut dropped = 0;
+    for ((m, d), c) in masked.data.iter().zip(&disparity.data).zip(&want.data) {
+        if *c < min {
+            assert_eq!(*m, f32::INFINITY);
+            dropped += 1;
+        } else {
+            assert!((m - d).abs() <= 1e-4);
+        }
+    }
+    assert!(dropped > 0 && dropped < masked.data.len(), "{dropped}");
+    for bad in ["-0.1", "1.5", "nan"] {
+        let arg = format!("--min-confidence={bad}");
+        let o = stereoflow(&[
+            "--quiet",
+            "infer",
+            s(&l),
+            s(&r),
+            "-o",
+            s(&d.path().join("bad")),
+            "--weights",
+            &weights(),
+            &arg,
+        ]);
+        assert_eq!(o.status.code(), Some(1), "--min-confidence {bad} accepted");
+        assert!(!d.path().join("bad").exists());
+    }
+}
+
 /// `--precision bf16` (AMX): the built-in model's disparity on Motorcycle stays within a few
 /// hundredths of a pixel of f32 (measured: EPE 2.9363 -> 2.9369 px). On a CPU without AMX the
 /// flag is one clear error and nothing is written.

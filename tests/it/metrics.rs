@@ -331,4 +331,26 @@ fn uncertainty_beside_predictions_is_scored() {
         metric(&m, "spearman").is_nan(),
         "a constant spread has no rank correlation"
     );
+    assert_eq!(metric(&m, "auroc"), 0.5, "a constant spread is chance");
+    // The errors are 0.25 px steps (0 .. 7.75): 9 of 32 pixels are within 2 px (2.0 itself
+    // is right). A confidence falling with the error ranks perfectly: AUSE 0, AUROC 1,
+    // Spearman -1; the spread's keys stay as they were.
+    write_pfm(
+        &pred.join("im0.conf.pfm"),
+        &map_from_fn(8, 4, |x, y| 1.0 / (1.0 + (x + 8 * y) as f32)),
+    );
+    let m = run();
+    assert_eq!(metric(&m, "conf_ause"), 0.0);
+    assert_eq!(metric(&m, "conf_auroc"), 1.0);
+    assert!((metric(&m, "conf_spearman") + 1.0).abs() < 1e-12);
+    assert_eq!(metric(&m, "conf_ause_random"), metric(&m, "ause_random"));
+    assert_eq!(metric(&m, "auroc"), 0.5);
+    // Reversed: the surest pixels are the wrong ones.
+    write_pfm(
+        &pred.join("im0.conf.pfm"),
+        &map_from_fn(8, 4, |x, y| (x + 8 * y) as f32),
+    );
+    let m = run();
+    assert_eq!(metric(&m, "conf_auroc"), 0.0);
+    assert!(metric(&m, "conf_ause") > metric(&m, "conf_ause_random"));
 }

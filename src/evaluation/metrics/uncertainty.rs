@@ -9,6 +9,10 @@
 //! of (curve - oracle), in pixels: 0 is a perfect ranking. `ause_random` is the
 //! same for an uninformative ranking (its expected curve is flat at the EPE), so
 //! an uncertainty helps only where `ause` < `ause_random`.
+//!
+//! AUROC: how well the uncertainty separates the pixels with an error above
+//! [`AUROC_ERROR_PX`] from the rest, the probability that a random wrong pixel is
+//! ranked less sure than a random right one (ties count half): 0.5 is chance, 1 perfect.
 
 /// Removal fractions, in steps of 1 %.
 const STEPS: usize = 100;
@@ -62,6 +66,28 @@ pub fn ause(errors: &[f32], std: &[f32]) -> (f64, f64) {
     let epe = oracle[0];
     let area = |c: &[f64]| c.iter().zip(&oracle).map(|(a, o)| a - o).sum::<f64>() / STEPS as f64;
     (area(&by_std), area(&vec![epe; STEPS]))
+}
+
+/// The error, in pixels, above which a pixel counts as wrong for the AUROC.
+pub const AUROC_ERROR_PX: f32 = 2.0;
+
+/// AUROC of `uncertainty` for "error > `threshold`" (Mann-Whitney U over the ranks, ties
+/// sharing theirs); None when every pixel is on one side.
+pub fn auroc(errors: &[f32], uncertainty: &[f32], threshold: f32) -> Option<f64> {
+    let r = ranks(uncertainty);
+    let wrong: Vec<bool> = errors.iter().map(|&e| e > threshold).collect();
+    let n_wrong = wrong.iter().filter(|&&w| w).count() as f64;
+    let n_right = errors.len() as f64 - n_wrong;
+    if n_wrong == 0.0 || n_right == 0.0 {
+        return None;
+    }
+    let rank_sum: f64 = r
+        .iter()
+        .zip(&wrong)
+        .filter(|(_, &w)| w)
+        .map(|(r, _)| r)
+        .sum();
+    Some((rank_sum - n_wrong * (n_wrong + 1.0) / 2.0) / (n_wrong * n_right))
 }
 
 /// Ranks 1..n, ties sharing their mean rank.
@@ -131,6 +157,21 @@ mod tests {
             (ause(&reversed, &[1.0; 100]).0 - ause_flat).abs() < 1e-12,
             "no dependence on pixel order"
         );
+    }
+
+    #[test]
+    fn auroc_of_perfect_reversed_tied_and_one_sided_rankings() {
+        let errors = [0.5, 1.0, 3.0, 4.0, 0.0];
+        assert_eq!(auroc(&errors, &errors, 2.0), Some(1.0));
+        let reversed: Vec<f32> = errors.iter().map(|e| -e).collect();
+        assert_eq!(auroc(&errors, &reversed, 2.0), Some(0.0));
+        assert_eq!(auroc(&errors, &[1.0; 5], 2.0), Some(0.5), "ties count half");
+        // Wrong pixels 3.0, 4.0 ranked by u = [0.1, 0.9, 0.5, 0.8, 0.2]: of the 6 (wrong,
+        // right) pairs, 0.5 beats 0.1 and 0.2, 0.8 beats 0.1 and 0.2 -> 4 of 6.
+        let u = [0.1, 0.9, 0.5, 0.8, 0.2];
+        assert!((auroc(&errors, &u, 2.0).unwrap() - 4.0 / 6.0).abs() < 1e-12);
+        assert_eq!(auroc(&errors, &u, 10.0), None, "nothing wrong");
+        assert_eq!(auroc(&errors, &u, -1.0), None, "nothing right");
     }
 
     #[test]
