@@ -14,8 +14,8 @@
 //!
 //! Measured on Middlebury Motorcycle (quarter size) with the built-in model: ranking pixels
 //! by it gives an AUSE of 0.18x a random ranking's and an AUROC of 0.90 for "error > 2 px",
-//! against 0.30x / 0.86 for the bare discrepancy and 0.44x / 0.77 for the gradient alone
-//! (docs/uncertainty.md).
+//! against 0.44x / 0.77 for the gradient alone and 0.72x / 0.62 for the spread of 8 samples
+//! (scripts/bench/bench_confidence.sh, docs/uncertainty.md).
 
 use crate::io::{DisparityMap, RgbImage};
 
