@@ -9,7 +9,9 @@ Per size it prints the time of each stage (encoders = padding, normalisation, Vi
 cnet, fnet; stage 1 = volume, hourglass, GRU, upsampling and StereoDiT_1/8 sampling;
 stage 2 = the 1/4 GRU and StereoDiT_1/4 sampling), the total, the Rust/PyTorch ratio and
 each side's peak resident memory (PyTorch: ru_maxrss of its own process; Rust:
-/usr/bin/time -v). The two sides take turns: PyTorch runs in one process per size
+/usr/bin/time -v), and per stage its FLOPs (torch's flop counter on one extra, untimed pass),
+the Rust side's GFLOP/s and their share of this CPU's f32 FMA peak at the same thread count
+(examples/fma_peak.rs, measured first). The two sides take turns: PyTorch runs in one process per size
 (weights loaded once) and times one pass whenever asked, then each listed Rust precision
 runs once in a fresh process, and so on `--repeats` times, so a drift in the machine's
 speed (this VM's varies by 10-30 % over minutes) reaches both sides alike. With
@@ -92,14 +94,29 @@ def run():
         model(l, r, seed=0, tap=Clock())
     return {"encoders": marks["fnet.fmap_r"] - t0, "stage1": marks["dit1.out"] - marks["fnet.fmap_r"],
             "stage2": marks["final"] - marks["dit1.out"], "total": marks["final"] - t0}
+def count():
+    # FLOPs per stage as torch's counter counts them (matmuls, convolutions, attention; two
+    # per multiply-add), read off its running total at the same taps.
+    from torch.utils.flop_counter import FlopCounterMode
+    fc = FlopCounterMode(display=False)
+    at = {}
+    class Count:
+        def __call__(self, name, t):
+            if name in ("fnet.fmap_r", "dit1.out", "final"):
+                at[name] = fc.get_total_flops()
+    with torch.no_grad(), fc:
+        model(l, r, seed=0, tap=Count())
+    return {"encoders": at["fnet.fmap_r"], "stage1": at["dit1.out"] - at["fnet.fmap_r"],
+            "stage2": at["final"] - at["dit1.out"], "total": at["final"]}
 for _ in range(WARMUP):
     run()
-# One timed pass per line on stdin; "peak" ends it with the process's peak memory.
+# One timed pass per line on stdin ("flops": one counted pass, untimed); "peak" ends it with
+# the process's peak memory.
 for line in sys.stdin:
     if line.strip() == "peak":
         print(json.dumps({"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}), flush=True)
         break
-    print(json.dumps(run()), flush=True)
+    print(json.dumps(count() if line.strip() == "flops" else run()), flush=True)
 """
 
 
@@ -121,6 +138,9 @@ class TorchSide:
 
     def run(self):
         return self.ask("run")
+
+    def flops(self):
+        return self.ask("flops")
 
     def close(self):
         """The process's peak resident memory in MB; ends it."""
@@ -179,8 +199,16 @@ def main():
     ap.add_argument("--precision", default="f32", help="Rust --precision values to run, e.g. f32,bf16")
     a = ap.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in a.sizes.split(",")]
-    subprocess.run(["cargo", "build", "--release", "--quiet", "--bin", "stereoflow"], cwd=ROOT, check=True)
-    binary = os.path.join(ROOT, "target", "release", "stereoflow")
+    subprocess.run(["cargo", "build", "--release", "--quiet", "--bin", "stereoflow", "--example", "fma_peak"],
+                   cwd=ROOT, check=True)
+    target = os.environ.get("CARGO_TARGET_DIR", os.path.join(ROOT, "target"))
+    binary = os.path.join(target, "release", "stereoflow")
+    peak_bin = os.path.join(target, "release", "examples", "fma_peak")
+
+    def fma_peak(threads):
+        """GFLOP/s of this CPU's f32 FMA at `threads` threads (examples/fma_peak.rs)."""
+        out = subprocess.run([peak_bin, str(threads), "2"], capture_output=True, text=True, check=True).stdout
+        return float(re.search(r"([0-9.]+) GFLOP/s", out).group(1)), out.strip()
     weights, pairs = prepare(a.config, sizes)
     import platform
     cpu = next((l.split(":")[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
@@ -188,29 +216,40 @@ def main():
     print(f"{a.config}, random weights, iters and steps of the config; "
           f"{a.warmup} warm-up and {a.repeats} timed run(s) per side, taking turns, medians; "
           f"{os.cpu_count()} cores ({cpu}); torch {torch.__version__}")
-    print(f"{'threads':>7} {'size':>9} {'rust':>5} {'stage':>9} {'torch s':>9} {'rust s':>9} {'rust/torch':>10}", flush=True)
+    print("GFLOP: matmuls, convolutions and attention as torch's flop counter counts them (2 per "
+          "multiply-add; Winograd convolutions at the direct convolution's count, element-wise ops "
+          "and lookups not counted); % peak: Rust's GFLOP/s against examples/fma_peak at the same "
+          "threads")
+    print(f"{'threads':>7} {'size':>9} {'rust':>5} {'stage':>9} {'torch s':>9} {'rust s':>9} {'rust/torch':>10}"
+          f" {'GFLOP':>8} {'rust GF/s':>9} {'% peak':>6}", flush=True)
     results = {}
     for threads in [int(t) for t in str(a.threads).split(",")]:
+        peak, peak_line = fma_peak(threads)
+        print(f"{threads:>7} fma peak {peak:.1f} GFLOP/s ({peak_line})", flush=True)
         for size in sizes:
             l, r = pairs[size]
             precisions = a.precision.split(",")
             torch_side = TorchSide(weights, l, r, threads, a.warmup)
             rust_sides = {p: RustSide(binary, weights, l, r, threads, a.warmup, p) for p in precisions}
             torch_runs, rust_runs = [], {p: [] for p in precisions}
+            flops = torch_side.flops()
             for _ in range(a.repeats):  # taking turns
                 torch_runs.append(torch_side.run())
                 for p in precisions:
                     rust_runs[p].append(rust_sides[p].run())
             t = median(torch_runs)
             t["peak_mb"] = torch_side.close()
-            results[f"{threads}t-{size[0]}x{size[1]}"] = {"torch": t, "torch_runs": torch_runs}
+            results[f"{threads}t-{size[0]}x{size[1]}"] = {"torch": t, "torch_runs": torch_runs, "flops": flops,
+                                                         "fma_peak_gflops": peak}
             for precision in precisions:
                 rs = median(rust_runs[precision])
                 rs["peak_mb"] = rust_sides[precision].peak_kb / 1024
                 results[f"{threads}t-{size[0]}x{size[1]}"][f"rust-{precision}"] = rs
                 results[f"{threads}t-{size[0]}x{size[1]}"][f"rust-{precision}_runs"] = rust_runs[precision]
                 for k in ("encoders", "stage1", "stage2", "total"):
-                    print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {k:>9} {t[k]:9.2f} {rs[k]:9.2f} {rs[k] / t[k]:10.2f}")
+                    rate = flops[k] / 1e9 / rs[k]
+                    print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {k:>9} {t[k]:9.2f} {rs[k]:9.2f} {rs[k] / t[k]:10.2f}"
+                          f" {flops[k] / 1e9:8.1f} {rate:9.1f} {100 * rate / peak:6.1f}")
                 print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {'peak MB':>9} {t['peak_mb']:9.0f} {rs['peak_mb']:9.0f} "
                       f"{rs['peak_mb'] / t['peak_mb']:10.2f}", flush=True)
     with open(os.path.join(OUT, "results.json"), "w") as f:
