@@ -11,7 +11,10 @@ stage 2 = the 1/4 GRU and StereoDiT_1/4 sampling), the total, the Rust/PyTorch r
 each side's peak resident memory (PyTorch: ru_maxrss of its own process; Rust:
 /usr/bin/time -v), and per stage its FLOPs (torch's flop counter on one extra, untimed pass),
 the Rust side's GFLOP/s and their share of this CPU's f32 FMA peak at the same thread count
-(examples/fma_peak.rs, measured first). The two sides take turns: PyTorch runs in one process per size
+(examples/fma_peak.rs, measured first). With --ort, ONNX Runtime's CPU provider on the
+reference's ONNX export (same weights, pair and noise; exported once per size, cached in
+bench-out/engine) takes its turn too, at the same thread count (intra-op threads, sequential
+execution), whole passes only. The two sides take turns: PyTorch runs in one process per size
 (weights loaded once) and times one pass whenever asked, then each listed Rust precision
 runs once in a fresh process, and so on `--repeats` times, so a drift in the machine's
 speed (this VM's varies by 10-30 % over minutes) reaches both sides alike. With
@@ -108,15 +111,39 @@ def count():
         model(l, r, seed=0, tap=Count())
     return {"encoders": at["fnet.fmap_r"], "stage1": at["dit1.out"] - at["fnet.fmap_r"],
             "stage2": at["final"] - at["dit1.out"], "total": at["final"]}
+commands = {"run": run, "flops": count}
+"""
+
+# The loop of a side's process: WARMUP passes, then one command per line on stdin ("run":
+# a timed pass, "flops": one counted pass, untimed), each answered by a JSON line; "peak"
+# ends it with the process's peak memory.
+SERVE = r"""
 for _ in range(WARMUP):
     run()
-# One timed pass per line on stdin ("flops": one counted pass, untimed); "peak" ends it with
-# the process's peak memory.
 for line in sys.stdin:
     if line.strip() == "peak":
         print(json.dumps({"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}), flush=True)
         break
-    print(json.dumps(count() if line.strip() == "flops" else run()), flush=True)
+    print(json.dumps(commands[line.strip()]()), flush=True)
+"""
+
+
+ORT_CHILD = r"""
+import json, resource, sys, time
+import numpy as np
+import onnxruntime as ort
+so = ort.SessionOptions()
+so.intra_op_num_threads = THREADS
+so.inter_op_num_threads = 1
+so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+session = ort.InferenceSession(ONNX, so, providers=["CPUExecutionProvider"])
+data = np.load(NPZ)
+feed = {k: data[k] for k in ("left", "right", "noise1", "noise2")}
+def run():
+    t0 = time.perf_counter()
+    out = session.run(None, feed)[0]
+    return {"total": time.perf_counter() - t0, "max_abs_diff_px": float(np.abs(out - data["reference"]).max())}
+commands = {"run": run}
 """
 
 
@@ -124,7 +151,7 @@ class TorchSide:
     """The PyTorch reference in a process of its own, timing one pass per `run()`."""
 
     def __init__(self, weights, left, right, threads, warmup):
-        code = (TORCH_CHILD.replace("ROOT", repr(ROOT)).replace("THREADS", str(threads)).replace("WARMUP", str(warmup))
+        code = ((TORCH_CHILD + SERVE).replace("ROOT", repr(ROOT)).replace("THREADS", str(threads)).replace("WARMUP", str(warmup))
                 .replace("WEIGHTS", repr(weights)).replace("LEFT", repr(left)).replace("RIGHT", repr(right)))
         self.p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
@@ -148,6 +175,29 @@ class TorchSide:
         self.p.stdin.close()
         self.p.wait()
         return peak
+
+
+class OrtSide(TorchSide):
+    """ONNX Runtime's CPU provider on the reference's export, in a process of its own: whole
+    passes only (its graph has no stage taps), the output checked against the reference's."""
+
+    def __init__(self, onnx_path, threads, warmup):
+        code = ((ORT_CHILD + SERVE).replace("THREADS", str(threads)).replace("WARMUP", str(warmup))
+                .replace("ONNX", repr(onnx_path)).replace("NPZ", repr(os.path.splitext(onnx_path)[0] + ".npz")))
+        self.p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
+def onnx_export(config, weights, size, left, right):
+    """The reference exported for `size` with the bench's pair and seed 0 (cached)."""
+    path = os.path.join(OUT, f"{config}_{size[0]}x{size[1]}.onnx")
+    if not os.path.exists(path):
+        p = subprocess.run([sys.executable, "-m", "scripts.reference.export_onnx", weights, path, "--size",
+                            f"{size[0]}x{size[1]}", "--left", left, "--right", right, "--seed", "0"],
+                           cwd=ROOT, capture_output=True, text=True)
+        if p.returncode != 0:
+            raise SystemExit(f"ONNX export failed:\n{p.stderr[-3000:]}")
+        print(f"exported {path}: {p.stdout.strip().splitlines()[-1]}", flush=True)
+    return path
 
 
 def median(runs):
@@ -197,6 +247,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per side; medians are reported")
     ap.add_argument("--warmup", type=int, default=0)
     ap.add_argument("--precision", default="f32", help="Rust --precision values to run, e.g. f32,bf16")
+    ap.add_argument("--ort", action="store_true",
+                    help="also time ONNX Runtime (CPU provider) on the reference's ONNX export "
+                         "(scripts/reference/export_onnx.py; needs onnx, onnxscript, onnxruntime)")
     a = ap.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in a.sizes.split(",")]
     subprocess.run(["cargo", "build", "--release", "--quiet", "--bin", "stereoflow", "--example", "fma_peak"],
@@ -233,14 +286,23 @@ def main():
             rust_sides = {p: RustSide(binary, weights, l, r, threads, a.warmup, p) for p in precisions}
             torch_runs, rust_runs = [], {p: [] for p in precisions}
             flops = torch_side.flops()
+            ort_side = OrtSide(onnx_export(a.config, weights, size, l, r), threads, a.warmup) if a.ort else None
+            ort_runs = []
             for _ in range(a.repeats):  # taking turns
                 torch_runs.append(torch_side.run())
+                if ort_side:
+                    ort_runs.append(ort_side.run())
                 for p in precisions:
                     rust_runs[p].append(rust_sides[p].run())
             t = median(torch_runs)
             t["peak_mb"] = torch_side.close()
             results[f"{threads}t-{size[0]}x{size[1]}"] = {"torch": t, "torch_runs": torch_runs, "flops": flops,
                                                          "fma_peak_gflops": peak}
+            if ort_side:
+                o = median(ort_runs)
+                o["peak_mb"] = ort_side.close()
+                results[f"{threads}t-{size[0]}x{size[1]}"]["ort"] = o
+                results[f"{threads}t-{size[0]}x{size[1]}"]["ort_runs"] = ort_runs
             for precision in precisions:
                 rs = median(rust_runs[precision])
                 rs["peak_mb"] = rust_sides[precision].peak_kb / 1024
@@ -252,6 +314,10 @@ def main():
                           f" {flops[k] / 1e9:8.1f} {rate:9.1f} {100 * rate / peak:6.1f}")
                 print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {'peak MB':>9} {t['peak_mb']:9.0f} {rs['peak_mb']:9.0f} "
                       f"{rs['peak_mb'] / t['peak_mb']:10.2f}", flush=True)
+                if ort_side:
+                    print(f"{threads:>7} {size[0]}x{size[1]:<5} {precision:>5} {'ORT':>9} {o['total']:9.2f} {rs['total']:9.2f}"
+                          f" {rs['total'] / o['total']:10.2f}  (rust/ORT, whole pass; ORT peak {o['peak_mb']:.0f} MB,"
+                          f" ORT - reference max |diff| {o['max_abs_diff_px']:.2g} px)", flush=True)
     with open(os.path.join(OUT, "results.json"), "w") as f:
         json.dump(results, f, indent=1)
 

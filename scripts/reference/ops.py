@@ -81,8 +81,18 @@ def warp_uncertainty(img_l, img_r, disp):
 
 def box_mean(x, k):
     """Mean over the k x k window centred on each pixel (k odd), over the pixels inside the
-    image only (zero padding, divided by the in-bounds count)."""
-    return F.avg_pool2d(x, k, 1, k // 2, count_include_pad=False)
+    image only (zero padding, divided by the in-bounds count). A summed-area table (cumsum)
+    rather than avg_pool2d: the lk features call it in float64, which ONNX Runtime's
+    AveragePool does not take and its CumSum does, so the graph exports as it runs."""
+    r = k // 2
+    H, W = x.shape[-2], x.shape[-1]
+    s = F.pad(x, (r + 1, r, r + 1, r)).cumsum(-2).cumsum(-1)
+    win = s[..., k:, k:] - s[..., :-k, k:] - s[..., k:, :-k] + s[..., :-k, :-k]
+
+    def count(n):  # in-bounds window length at each position along a side of n
+        i = torch.arange(n, device=x.device)
+        return ((i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1).to(x.dtype)
+    return win / (count(H)[:, None] * count(W)[None, :])
 
 
 def local_normalize(img, k, floor):
