@@ -11,7 +11,7 @@ threads=${2:-$(nproc)}
 out=bench-out/synth_kitti_$n
 cargo build --release --quiet --bin stereoflow --example synth_kitti
 if [ ! -d "$out/kitti" ]; then
-  ./target/release/examples/synth_kitti "$out" "$n"
+  "${CARGO_TARGET_DIR:-target}"/release/examples/synth_kitti "$out" "$n"
 fi
 echo "machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs); $n frames, $threads threads"
 run() {  # label, extra eval arguments...
@@ -19,7 +19,7 @@ run() {  # label, extra eval arguments...
   local times=() rss=0
   for i in 1 2 3; do
     rm -rf "$out/maps" "$out/report"
-    /usr/bin/time -v ./target/release/stereoflow --threads "$threads" --quiet eval \
+    /usr/bin/time -v "${CARGO_TARGET_DIR:-target}"/release/stereoflow --threads "$threads" --quiet eval \
       --dataset kitti2015 --root "$out/kitti" --pred-dir "$out/pred" --json "$out/result.json" "$@" \
       > /dev/null 2> "$out/time.txt"
     times+=("$(awk -F': ' '/Elapsed \(wall/ {n=split($2,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$out/time.txt")")

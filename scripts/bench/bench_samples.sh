@@ -15,7 +15,7 @@ moto=${MOTO:-../shared/data/middlebury2014-motorcycle-quarter}
 out=bench-out/samples
 py=${PYTHON:-.venv-ref/bin/python}
 cargo build --release --quiet --bin stereoflow
-bin=target/release/stereoflow
+bin=${CARGO_TARGET_DIR:-target}/release/stereoflow
 wflag=(); [ "$weights" = builtin ] || wflag=(--weights "$weights")
 [ -d "$held" ] || "$py" -m scripts.train.synth.write --out "$held" --count "$count" --seed 1000003 --size 256x192 >/dev/null
 rm -rf "$out" && mkdir -p "$out"

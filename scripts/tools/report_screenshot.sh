@@ -12,7 +12,7 @@ work=bench-out/report-shot
 command -v chromium >/dev/null || { echo "needs chromium (apt-get install chromium)" >&2; exit 1; }
 cargo build --release --quiet --bin stereoflow
 rm -rf "$work" && mkdir -p "$work"
-./target/release/stereoflow --quiet eval --dataset folder --root "$data" \
+"${CARGO_TARGET_DIR:-target}"/release/stereoflow --quiet eval --dataset folder --root "$data" \
   --left "$data/im0.png" --right "$data/im1.png" --gt "$data/disp0GT.pfm" \
   --save-dir "$work/pred" --report "$work/report" --json "$work/result.json" > "$work/table.txt"
 mkdir -p "$(dirname "$shot")"

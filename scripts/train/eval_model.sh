@@ -14,7 +14,7 @@ out=bench-out/eval_model
 py=${PYTHON:-.venv-ref/bin/python}
 mkdir -p "$out"
 cargo build --release --quiet --bin stereoflow
-bin=target/release/stereoflow
+bin=${CARGO_TARGET_DIR:-target}/release/stereoflow
 [ -d "$held" ] || "$py" -m scripts.train.synth.write --out "$held" --count "$count" --seed 1000003 --size 256x192 >/dev/null
 rows=("stage-1 prior|--stage1-only --no-dit" "stage 1 + StereoDiT_1/8|--stage1-only" "stage-2 prior|--no-final-dit" "full model|")
 for data in heldout motorcycle; do
