@@ -55,17 +55,32 @@ fn run_avx512(rounds: u64) -> f32 {
     _mm512_reduce_add_ps(sum)
 }
 
-/// The widest FMA this CPU has: (lanes, name, kernel).
-fn kernel() -> Option<(usize, &'static str, fn(u64) -> f32)> {
+/// One FMA loop: f32 lanes per vector, the instruction set's name, `rounds` -> a sum to keep.
+struct Kernel {
+    lanes: usize,
+    name: &'static str,
+    run: fn(u64) -> f32,
+}
+
+/// The widest FMA this CPU has.
+fn kernel() -> Option<Kernel> {
     #[cfg(target_arch = "x86_64")]
     {
         if is_x86_feature_detected!("avx512f") {
-            // SAFETY: the feature was detected at run time.
-            return Some((16, "AVX-512", |n| unsafe { run_avx512(n) }));
+            return Some(Kernel {
+                lanes: 16,
+                name: "AVX-512",
+                // SAFETY: the feature was detected at run time.
+                run: |n| unsafe { run_avx512(n) },
+            });
         }
         if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-            // SAFETY: the features were detected at run time.
-            return Some((8, "AVX2", |n| unsafe { run_avx2(n) }));
+            return Some(Kernel {
+                lanes: 8,
+                name: "AVX2",
+                // SAFETY: the features were detected at run time.
+                run: |n| unsafe { run_avx2(n) },
+            });
         }
     }
     None
@@ -95,7 +110,12 @@ fn main() {
         None => (1..=cores).collect(),
     };
     let seconds: f64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(2.0);
-    let Some((lanes, name, f)) = kernel() else {
+    let Some(Kernel {
+        lanes,
+        name,
+        run: f,
+    }) = kernel()
+    else {
         eprintln!("fma_peak: this CPU has neither AVX2+FMA nor AVX-512; nothing to measure");
         std::process::exit(1);
     };
@@ -108,6 +128,8 @@ fn main() {
         let best = (0..5)
             .map(|_| measure(threads, rounds, lanes, f))
             .fold(0f64, f64::max);
-        println!("threads {threads}: {best:.1} GFLOP/s ({name}, {lanes} f32 lanes, {CHAINS} chains)");
+        println!(
+            "threads {threads}: {best:.1} GFLOP/s ({name}, {lanes} f32 lanes, {CHAINS} chains)"
+        );
     }
 }
