@@ -99,11 +99,23 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
             || job.run.confidence
         {
             bail!(
-                "--submission {} fixes the files it writes: drop --format, -o FILE, --samples and --confidence",
+                "--submission {} fixes the files it writes: drop --format, -o FILE, --samples, --confidence and --min-confidence",
                 sub.name()
             );
         }
         sub.check_method(job.method.as_deref())?;
+    }
+    if job.min_confidence.is_some() && !job.run.confidence {
+        bail!("a minimum confidence needs the confidence computed (PairRun::confidence)");
+    }
+    if job.run.confidence
+        && job.min_confidence.is_none()
+        && formats.iter().all(|f| f.needs_camera())
+    {
+        bail!(
+            "--confidence writes <id>.conf.<ext> beside a disparity format, and --format {} has none: add one (pfm, exr, npy, png16, color), or use --min-confidence C to drop the doubtful pixels from depth and the point cloud",
+            formats.iter().map(|f| f.name()).collect::<Vec<_>>().join(",")
+        );
     }
     let targets = |p: &Pair| -> Result<Vec<Target>> {
         if let Some(sub) = job.submission {

@@ -2,8 +2,9 @@
 # How well each per-pixel ranking tells where a model is wrong, all scored by `stereoflow
 # eval` (AUSE against a random ranking's, AUROC for "error > 2 px"), on Motorcycle and on a
 # held-out synthetic set (seed 1000003, never trained on), with the time each costs:
-#   - the left-right confidence (`--confidence`),
-#   - the samples' standard deviation (`--samples N`),
+#   - the left-right confidence (`--confidence`) of a plain run,
+#   - the samples' standard deviation (`--samples N`) of a run with N samples (scored
+#     against their mean, the disparity that run writes),
 #   - the magnitude of the disparity's own gradient (a heuristic needing no extra run; written
 #     as a spread file beside the prediction, so eval scores it the same way).
 #   scripts/bench/bench_confidence.sh [WEIGHTS] [COUNT] [SAMPLES] [THREADS]
@@ -33,13 +34,13 @@ for data in motorcycle heldout; do
   if [ $data = heldout ]; then root=$held; pat="$held/trainingF/*"; else root=$moto; pat=$moto; fi
   sel=(--dataset folder --root "$root" --left "$pat/im0.png" --right "$pat/im1.png"
        --gt "$pat/disp0GT.pfm")
-  # The model's confidence and spread, scored on the model run itself.
-  "$bin" --threads "$threads" --quiet eval "${sel[@]}" "${wflag[@]}" --confidence \
-      --samples "$samples" --json "$out/$data.model.json"
-  # The gradient heuristic beside a plain run's prediction.
-  rm -rf "$out/$data.pred"
+  # The spread of the samples, scored on that run itself (its mean is the prediction).
   "$bin" --threads "$threads" --quiet eval "${sel[@]}" "${wflag[@]}" \
-      --save-dir "$out/$data.pred" --json "$out/$data.plain.json"
+      --samples "$samples" --json "$out/$data.samples.json" >/dev/null
+  # The confidence of a plain run, and its prediction kept for the gradient heuristic.
+  rm -rf "$out/$data.pred"
+  "$bin" --threads "$threads" --quiet eval "${sel[@]}" "${wflag[@]}" --confidence \
+      --save-dir "$out/$data.pred" --json "$out/$data.plain.json" >/dev/null
   "$py" - "$out/$data.pred" <<'PY'
 import glob, os, sys
 import numpy as np
@@ -52,7 +53,7 @@ for p in glob.glob(os.path.join(sys.argv[1], "**", "*.pfm"), recursive=True):
     write_pfm(p[:-4] + ".std.pfm", np.hypot(gx, gy).astype(np.float32))
 PY
   "$bin" --threads "$threads" --quiet eval "${sel[@]}" --pred-dir "$out/$data.pred" \
-      --json "$out/$data.grad.json"
+      --json "$out/$data.grad.json" >/dev/null
 done
 time_of() {  # median over 3 runs of the model's stages (encoders + stage 1 + stage 2), s
   for _ in 1 2 3; do
@@ -73,8 +74,8 @@ print("threads %s; time = model stages on Motorcycle, median of 3 (s)" % threads
 print("| ranking | Motorcycle AUSE / random | Motorcycle AUROC (err > 2 px) "
       "| held-out AUSE / random | held-out AUROC | time on Motorcycle |")
 print("|---|---|---|---|---|---|")
-rows = [("left-right confidence (--confidence)", "model", "conf_", "%s s (plain %s s)" % (t_conf, t_plain)),
-        ("samples' std (--samples %s)" % n, "model", "", "%s s" % t_samples),
+rows = [("left-right confidence (--confidence)", "plain", "conf_", "%s s (plain %s s)" % (t_conf, t_plain)),
+        ("samples' std (--samples %s)" % n, "samples", "", "%s s" % t_samples),
         ("disparity gradient magnitude", "grad", "", "0 (no extra run)")]
 for label, run, prefix, cost in rows:
     cells = []
@@ -83,6 +84,7 @@ for label, run, prefix, cost in rows:
         cells += ["%.3fx" % (s[prefix + "ause"] / s[prefix + "ause_random"]), "%.3f" % s[prefix + "auroc"]]
     print("| %s | %s | %s |" % (label, " | ".join(cells), cost))
 for data in ("motorcycle", "heldout"):
-    s = summ("%s.plain" % data)
-    print("%s: EPE %.3f px, bad-2 %.2f %% (one sample)" % (data, s["epe"], s["bad_2.0"]))
+    s, m = summ("%s.plain" % data), summ("%s.samples" % data)
+    print("%s: EPE %.3f px, bad-2 %.2f %% (one sample); the mean of %s: %.3f px, %.2f %%"
+          % (data, s["epe"], s["bad_2.0"], n, m["epe"], m["bad_2.0"]))
 PY

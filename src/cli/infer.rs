@@ -85,7 +85,7 @@ pub struct InferArgs {
     #[arg(long, value_enum, default_value_t = crate::engine::samples::Reduce::Mean, value_name = "HOW")]
     pub reduce: crate::engine::samples::Reduce,
     /// Also run the mirrored pair and write a per-pixel confidence (0..1, from left-right
-    /// consistency) as <id>.conf.<ext> for each disparity format; doubles the model time.
+    /// consistency) as <id>.conf.<ext> for each disparity format; one more model run per pair.
     #[arg(long)]
     pub confidence: bool,
     /// Leave out of the disparity (and depth, ply) the pixels whose confidence is below C

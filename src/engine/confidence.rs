@@ -32,7 +32,7 @@ pub const GRADIENT_WEIGHT: f32 = 0.5;
 /// The image mirrored left to right.
 pub fn mirror_image(img: &RgbImage) -> RgbImage {
     let mut data = Vec::with_capacity(img.data.len());
-    for row in img.data.chunks_exact(img.width * 3) {
+    for row in img.data.chunks_exact((img.width * 3).max(1)) {
         for px in row.chunks_exact(3).rev() {
             data.extend_from_slice(px);
         }
@@ -69,8 +69,9 @@ pub fn discrepancy(left: &DisparityMap, right: &DisparityMap) -> Vec<f32> {
             }
             let x0 = (xr.floor() as usize).min(w.saturating_sub(2));
             let f = xr - x0 as f32;
-            let back = if w == 1 {
-                r[0]
+            // A whole-pixel match reads one value, so an unknown neighbour cannot spoil it.
+            let back = if w == 1 || f == 0.0 {
+                r[x0]
             } else {
                 r[x0] * (1.0 - f) + r[x0 + 1] * f
             };
@@ -143,7 +144,8 @@ fn box_mean(v: &[f32], w: usize, h: usize, window: usize) -> Vec<f32> {
 }
 
 /// The confidence (0..1) of each pixel of `left` (the left view's disparity) given `right`
-/// (the right view's, same size); 0 where the left disparity is not finite.
+/// (the right view's, same size); 0 where the left disparity is not finite (such a pixel
+/// counts as a full discrepancy in its neighbours' windows too).
 pub fn left_right(left: &DisparityMap, right: &DisparityMap) -> DisparityMap {
     let (w, h) = left.size();
     let e = box_mean(&discrepancy(left, right), w, h, WINDOW);
@@ -263,7 +265,7 @@ mod tests {
     }
 
     #[test]
-    fn non_finite_disparities_get_no_confidence_and_spread_nothing() {
+    fn non_finite_disparities_get_no_confidence_and_no_nan() {
         let (w, h) = (16, 4);
         let mut left = map(w, h, |_, _| 2.0);
         left.data[w + 8] = f32::NAN;

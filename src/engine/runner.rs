@@ -436,7 +436,9 @@ impl PairRun {
             0
         };
         if self.confidence {
-            extra = extra.saturating_add(4 * map); // mirrored images, right disparity, confidence
+            // During the mirrored pass: the two mirrored images (3 maps each) and the left
+            // disparity it will be checked against.
+            extra = extra.saturating_add(7 * map);
         }
         budget.check_with(engine, run_size, extra, left)?;
         Ok(run_size)

@@ -782,6 +782,23 @@ fn confidence_beside_each_disparity_and_min_confidence_drops_pixels() {
         assert_eq!(o.status.code(), Some(1), "--min-confidence {bad} accepted");
         assert!(!d.path().join("bad").exists());
     }
+    // Nothing to put a confidence beside: refused before the model runs.
+    let o = stereoflow(&[
+        "--quiet",
+        "infer",
+        s(&l),
+        s(&r),
+        "-o",
+        s(&d.path().join("bad")),
+        "--weights",
+        &weights(),
+        "--confidence",
+        "--format",
+        "ply",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("beside a disparity format"));
+    assert!(!d.path().join("bad").exists());
 }
 
 /// `--precision bf16` (AMX): the built-in model's disparity on Motorcycle stays within a few
