@@ -175,11 +175,14 @@ pub enum RankingKind {
 }
 
 impl RankingKind {
-    /// The tag in the file name beside a prediction (X.std.EXT, X.conf.EXT).
+    pub const ALL: [RankingKind; 2] = [RankingKind::Spread, RankingKind::Confidence];
+
+    /// The tag in the file name beside a prediction (X.std.EXT, X.conf.EXT), as infer
+    /// names those files.
     pub fn tag(self) -> &'static str {
         match self {
-            RankingKind::Spread => "std",
-            RankingKind::Confidence => "conf",
+            RankingKind::Spread => crate::outputs::files::SPREAD_TAG,
+            RankingKind::Confidence => crate::outputs::files::CONFIDENCE_TAG,
         }
     }
 
@@ -195,11 +198,11 @@ impl RankingKind {
 
 /// A map that ranks a prediction's pixels from surest to least sure, scored by AUSE and
 /// AUROC against the true errors.
-pub struct Ranking<'a> {
+pub struct Ranking {
     pub kind: RankingKind,
     pub map: DisparityMap,
     /// Names the map in errors.
-    pub path: &'a Path,
+    pub path: PathBuf,
 }
 
 /// Scores one sample whose prediction is `pred_map` (already read). With
@@ -237,7 +240,7 @@ pub fn score_frame(
     let mut pred = pred_map;
     let mut rankings = rankings;
     for r in &rankings {
-        check_size(r.path, r.map.size(), pred.size(), pred_path)?;
+        check_size(&r.path, r.map.size(), pred.size(), pred_path)?;
     }
     if protocol.upsample_lower_res {
         let k = mb::resolution_factor(pred.size(), size)
@@ -405,9 +408,9 @@ fn uncertainty_metrics(
         return Vec::new();
     }
     // AUSE and AUROC rank by doubt: a confidence's order reversed.
-    let doubt: Vec<f32> = match ranking.kind {
-        RankingKind::Spread => values.clone(),
-        RankingKind::Confidence => values.iter().map(|c| -c).collect(),
+    let doubt: std::borrow::Cow<[f32]> = match ranking.kind {
+        RankingKind::Spread => values.as_slice().into(),
+        RankingKind::Confidence => values.iter().map(|c| -c).collect::<Vec<_>>().into(),
     };
     let (ause, ause_random) = uncertainty::ause(&errors, &doubt);
     let key = |k: &str| format!("{}{k}", ranking.kind.key_prefix());
@@ -424,9 +427,12 @@ fn uncertainty_metrics(
 
 /// The map of `kind` beside a prediction: X.std.EXT or X.conf.EXT for X.EXT.
 pub fn ranking_path(pred: &Path, kind: RankingKind) -> Option<PathBuf> {
-    let name = pred.file_name()?.to_str()?;
-    let (stem, ext) = name.rsplit_once('.')?;
-    Some(pred.with_file_name(format!("{stem}.{}.{ext}", kind.tag())))
+    let ext = pred.extension()?.to_str()?;
+    Some(crate::outputs::plan::side_path(
+        pred,
+        &format!(".{ext}"),
+        kind.tag(),
+    ))
 }
 
 /// Whether the scene's calib.txt says its disparities are integers (isint=1).
@@ -609,7 +615,7 @@ pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
         s.files().for_each(|f| plan.input(f));
         if job.model.is_none() {
             if let Ok(pred) = find_prediction(&job.pred_dir, s) {
-                for kind in [RankingKind::Spread, RankingKind::Confidence] {
+                for kind in RankingKind::ALL {
                     ranking_path(&pred, kind).iter().for_each(|p| plan.input(p));
                 }
                 plan.input(&pred);
@@ -714,19 +720,19 @@ pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
         };
         // The model run here ranks with what it made. Stored predictions with the maps written
         // beside them (infer writes those after the disparity), none older than the prediction.
-        let (mut rankings, mut names) = (Vec::new(), Vec::new());
+        let mut rankings = Vec::new();
         match made {
             Some(made) => {
                 for (kind, map) in made {
                     if let Some(map) = map {
-                        names.push(PathBuf::from(format!("<{} of {}>", kind.tag(), s.id)));
-                        rankings.push((kind, map));
+                        let path = PathBuf::from(format!("<{} of {}>", kind.tag(), s.id));
+                        rankings.push(Ranking { kind, map, path });
                     }
                 }
             }
             None => {
                 let modified = |f: &Path| std::fs::metadata(f).and_then(|m| m.modified()).ok();
-                for kind in [RankingKind::Spread, RankingKind::Confidence] {
+                for kind in RankingKind::ALL {
                     let Some(side) = ranking_path(&path, kind).filter(|p| p.is_file()) else {
                         continue;
                     };
@@ -734,20 +740,15 @@ pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
                         stale_rankings.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                         continue;
                     }
-                    rankings.push((kind, io::read_disparity(&side)?));
-                    names.push(side);
+                    let map = io::read_disparity(&side)?;
+                    rankings.push(Ranking {
+                        kind,
+                        map,
+                        path: side,
+                    });
                 }
             }
         }
-        let rankings = rankings
-            .into_iter()
-            .zip(&names)
-            .map(|((kind, map), path)| Ranking {
-                kind,
-                map,
-                path: path.as_path(),
-            })
-            .collect();
         let (mut score, drawn) =
             score_sample(s, map, &path, &protocol, maps_dir.is_some(), rankings)?;
         score.index = index;

@@ -141,22 +141,21 @@ pub fn run(job: &InferJob) -> Result<InferSummary> {
         // The spread and the confidence beside each disparity file: <id>.std.<ext> and
         // <id>.conf.<ext> (disp.std.pfm for -o disp.pfm).
         let side_maps = [
-            (job.run.samples > 1, "std", Layer::Std),
-            (job.run.confidence, "conf", Layer::Confidence),
+            (job.run.samples > 1, Layer::Std),
+            (job.run.confidence, Layer::Confidence),
         ];
         let mut side = Vec::new();
-        for (_, tag, layer) in side_maps.into_iter().filter(|(on, ..)| *on) {
-            side.extend(all.iter().filter(|t| !t.format.needs_camera()).map(|t| {
-                let name = t.path.file_name().unwrap_or_default().to_string_lossy();
-                let stem = name.strip_suffix(t.format.suffix()).unwrap_or(&name);
-                Target {
-                    format: t.format,
-                    path: t
-                        .path
-                        .with_file_name(format!("{stem}.{tag}{}", t.format.suffix())),
-                    layer,
-                }
-            }));
+        let wanted = side_maps.into_iter().filter(|(on, _)| *on);
+        for (layer, tag) in wanted.filter_map(|(_, layer)| Some((layer, layer.side_tag()?))) {
+            side.extend(
+                all.iter()
+                    .filter(|t| !t.format.needs_camera())
+                    .map(|t| Target {
+                        format: t.format,
+                        path: crate::outputs::plan::side_path(&t.path, t.format.suffix(), tag),
+                        layer,
+                    }),
+            );
         }
         all.extend(side);
         Ok(all)

@@ -463,7 +463,7 @@ impl Evaluator {
                 rankings.push(Ranking {
                     kind,
                     map: map_arg(m, name)?,
-                    path: Path::new(name),
+                    path: PathBuf::from(name),
                 });
             }
         }

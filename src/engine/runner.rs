@@ -440,7 +440,7 @@ impl PairRun {
             // disparity it will be checked against.
             extra = extra.saturating_add(7 * map);
         }
-        budget.check_with(engine, run_size, extra, left)?;
+        budget.check(engine, run_size, extra, left)?;
         Ok(run_size)
     }
 }
@@ -501,14 +501,10 @@ impl Budget {
         })
     }
 
-    /// Refuses the pair of `left` (of `size` = width x height) if its estimate exceeds the limit.
-    pub fn check(&self, engine: &Engine, size: (usize, usize), left: &Path) -> Result<()> {
-        self.check_with(engine, size, 0, left)
-    }
-
-    /// [`Budget::check`] with `extra` bytes the run holds beside the engine's own peak
-    /// (e.g. the noises and maps of several samples).
-    pub fn check_with(
+    /// Refuses the pair of `left` (of `size` = width x height) if the engine's estimate plus
+    /// `extra` bytes the run holds beside it (the noises and maps of several samples, the
+    /// mirrored pass's maps: [`PairRun::check`]) exceed the limit.
+    pub fn check(
         &self,
         engine: &Engine,
         size: (usize, usize),

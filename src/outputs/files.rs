@@ -21,6 +21,22 @@ pub enum Layer {
     Runtime { prefix: &'static str },
 }
 
+/// The tags of the side maps' file names ([`super::plan::side_path`]), which `eval` finds
+/// beside a prediction by the same names.
+pub const SPREAD_TAG: &str = "std";
+pub const CONFIDENCE_TAG: &str = "conf";
+
+impl Layer {
+    /// The tag of a side map's file name; None for the disparity and the run-time file.
+    pub fn side_tag(self) -> Option<&'static str> {
+        match self {
+            Layer::Std => Some(SPREAD_TAG),
+            Layer::Confidence => Some(CONFIDENCE_TAG),
+            Layer::Disparity | Layer::Runtime { .. } => None,
+        }
+    }
+}
+
 /// One output file of a pair.
 #[derive(Clone, Debug)]
 pub struct Target {

@@ -43,6 +43,14 @@ pub fn output_path(dir: &Path, id: &str, suffix: &str) -> Result<PathBuf> {
     Ok(dir.join(format!("{clean}{suffix}")))
 }
 
+/// The file of a side map beside the output `path` whose format suffix is `suffix`
+/// (".pfm", ".color.png"): X.TAG.SUFFIX for X.SUFFIX, e.g. im0.std.pfm, im0.conf.color.png.
+pub fn side_path(path: &Path, suffix: &str, tag: &str) -> PathBuf {
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    let stem = name.strip_suffix(suffix).unwrap_or(&name);
+    path.with_file_name(format!("{stem}.{tag}{suffix}"))
+}
+
 /// Every file a run reads and writes, checked together before it starts.
 #[derive(Default)]
 pub struct OutputPlan {

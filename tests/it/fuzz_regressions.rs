@@ -167,7 +167,7 @@ fn entry(target: &str, data: &[u8], dir: &Path) {
                 vec![stereoflow::eval::Ranking {
                     kind: stereoflow::eval::RankingKind::Spread,
                     map: pred,
-                    path: &dir.join("pred.std.pfm"),
+                    path: dir.join("pred.std.pfm"),
                 }],
             );
         }

@@ -766,39 +766,31 @@ fn confidence_beside_each_disparity_and_min_confidence_drops_pixels() {
         }
     }
     assert!(dropped > 0 && dropped < masked.data.len(), "{dropped}");
-    for bad in ["-0.1", "1.5", "nan"] {
-        let arg = format!("--min-confidence={bad}");
-        let o = stereoflow(&[
+    // Refused before the model runs: nothing is written.
+    let refused = |extra: &[&str]| {
+        let bad = d.path().join("bad");
+        let mut args = vec![
             "--quiet",
             "infer",
             s(&l),
             s(&r),
             "-o",
-            s(&d.path().join("bad")),
+            s(&bad),
             "--weights",
-            &weights(),
-            &arg,
-        ]);
-        assert_eq!(o.status.code(), Some(1), "--min-confidence {bad} accepted");
-        assert!(!d.path().join("bad").exists());
+            &w,
+        ];
+        args.extend_from_slice(extra);
+        let o = stereoflow(&args);
+        assert_eq!(o.status.code(), Some(1), "{extra:?} accepted");
+        assert!(!bad.exists());
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    for bad in ["-0.1", "1.5", "nan"] {
+        refused(&[&format!("--min-confidence={bad}")]);
     }
-    // Nothing to put a confidence beside: refused before the model runs.
-    let o = stereoflow(&[
-        "--quiet",
-        "infer",
-        s(&l),
-        s(&r),
-        "-o",
-        s(&d.path().join("bad")),
-        "--weights",
-        &weights(),
-        "--confidence",
-        "--format",
-        "ply",
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("beside a disparity format"));
-    assert!(!d.path().join("bad").exists());
+    // Nothing to put a confidence beside.
+    let err = refused(&["--confidence", "--format", "ply"]);
+    assert!(err.contains("beside a disparity format"), "{err}");
 }
 
 /// `--precision bf16` (AMX): the built-in model's disparity on Motorcycle stays within a few
