@@ -136,12 +136,12 @@ so = ort.SessionOptions()
 so.intra_op_num_threads = THREADS
 so.inter_op_num_threads = 1
 so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-session = ort.InferenceSession(ONNX, so, providers=["CPUExecutionProvider"])
+graph = ort.InferenceSession(ONNX, so, providers=["CPUExecutionProvider"])
 data = np.load(NPZ)
 feed = {k: data[k] for k in ("left", "right", "noise1", "noise2")}
 def run():
     t0 = time.perf_counter()
-    out = session.run(None, feed)[0]
+    out = graph.run(None, feed)[0]
     return {"total": time.perf_counter() - t0, "max_abs_diff_px": float(np.abs(out - data["reference"]).max())}
 commands = {"run": run}
 """

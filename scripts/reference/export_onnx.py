@@ -87,9 +87,9 @@ def main():
     os.replace(tmp, a.out)
     export_s = time.time() - t
     import onnxruntime as ort
-    session = ort.InferenceSession(a.out, providers=["CPUExecutionProvider"])
+    graph = ort.InferenceSession(a.out, providers=["CPUExecutionProvider"])
     feed = dict(zip(["left", "right", "noise1", "noise2"], (x.numpy() for x in args)))
-    out = session.run(None, feed)[0]
+    out = graph.run(None, feed)[0]
     np.savez(os.path.splitext(a.out)[0] + ".npz", reference=ref.numpy(), **feed)
     diff = float(np.abs(out - ref.numpy()).max())
     print(json.dumps({"onnx": a.out, "export_s": round(export_s, 1), "max_abs_diff_px": diff,
