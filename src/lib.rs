@@ -8,11 +8,12 @@
 //!   (weights, noise, memory guard); `evaluation`: metrics, protocols, scores, merge,
 //!   reports; `outputs`: where files may go and what a pair writes; `weights`: the
 //!   contract, checkpoints and `convert`; `datasets`: benchmark layouts and pair lists;
-//! - `kernels`: CPU compute behind candle CustomOps, and the binary's allocator;
+//! - `kernels`: the `stereoflow-kernels` crate (crates/kernels): CPU compute behind candle
+//!   CustomOps, and the binary's allocator;
 //! - `io`: image and disparity formats, atomic writes, limits, sample ids.
 
-// Numeric loops index several parallel buffers by one counter, and the kernels' entry
-// points take shapes as plain scalars: both read better as they are.
+// Numeric loops index several parallel buffers by one counter, and some entry points
+// take shapes as plain scalars: both read better as they are.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 pub mod cli;
@@ -24,7 +25,7 @@ pub mod infer;
 pub mod info;
 pub mod interrupt;
 pub mod io;
-pub mod kernels;
+pub use stereoflow_kernels as kernels;
 pub mod numpy_rng;
 pub mod outputs;
 pub mod progress;

@@ -22,7 +22,7 @@ use stereoflow::evaluation::scores::{assemble, ImageScore};
 use stereoflow::io::{self, DispFormat, DisparityMap, RgbImage};
 use stereoflow::outputs::depth::{self, Camera, CloudOptions};
 
-// Large blocks on huge pages, as in the command line (src/kernels/alloc.rs says why).
+// Large blocks on huge pages, as in the command line (crates/kernels/src/alloc.rs says why).
 #[global_allocator]
 static ALLOC: stereoflow::kernels::alloc::HugePageAlloc = stereoflow::kernels::alloc::HugePageAlloc;
 

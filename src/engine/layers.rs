@@ -514,7 +514,7 @@ impl RmsNorm {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::tests::values;
+    use crate::kernels::testing::values;
     use candle_core::Device;
 
     /// Conv3d by its definition: six nested loops, zero padding, cubic stride.

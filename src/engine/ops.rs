@@ -21,7 +21,7 @@ pub fn pad_replicate(x: &Tensor, pads: [usize; 4]) -> Result<Tensor> {
 }
 
 /// pad_replicate from candle's ops (other devices and dtypes; the parallel copy's reference).
-pub(crate) fn pad_replicate_composed(x: &Tensor, pads: [usize; 4]) -> Result<Tensor> {
+pub fn pad_replicate_composed(x: &Tensor, pads: [usize; 4]) -> Result<Tensor> {
     let [t, b, l, r] = pads;
     x.pad_with_same(3, l, r)?.pad_with_same(2, t, b)
 }
@@ -102,11 +102,7 @@ pub fn warp_uncertainty(img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result
 }
 
 /// warp_uncertainty from candle's ops (other devices and dtypes; the fused pass's reference).
-pub(crate) fn warp_uncertainty_composed(
-    img_l: &Tensor,
-    img_r: &Tensor,
-    disp: &Tensor,
-) -> Result<Tensor> {
+pub fn warp_uncertainty_composed(img_l: &Tensor, img_r: &Tensor, disp: &Tensor) -> Result<Tensor> {
     let il = (img_l / 255.0)?;
     let ir = (img_r / 255.0)?;
     (il - warp_right_to_left(&ir, disp)?)?
@@ -185,7 +181,7 @@ pub fn lk_features(
 
 /// lk_features' step and confidence from candle's ops (other devices and dtypes; the host
 /// kernel's reference).
-pub(crate) fn lk_step_composed(images: &LkImages, disp: &Tensor) -> Result<Tensor> {
+pub fn lk_step_composed(images: &LkImages, disp: &Tensor) -> Result<Tensor> {
     let (nl, nr) = (&images.left, &images.right);
     let d = disp.to_dtype(DType::F64)?;
     let r = (nl - warp_right_to_left(nr, &d)?)?;
@@ -236,7 +232,7 @@ pub fn groupwise_volume(
 }
 
 /// groupwise_volume from candle's ops (other devices and dtypes; the fused pass's reference).
-pub(crate) fn groupwise_volume_composed(
+pub fn groupwise_volume_composed(
     fl: &Tensor,
     fr: &Tensor,
     max_disp: usize,
@@ -266,7 +262,7 @@ pub fn concat_volume(pl: &Tensor, pr: &Tensor, max_disp: usize) -> Result<Tensor
 }
 
 /// concat_volume from candle's ops (other devices and dtypes; the parallel copy's reference).
-pub(crate) fn concat_volume_composed(pl: &Tensor, pr: &Tensor, max_disp: usize) -> Result<Tensor> {
+pub fn concat_volume_composed(pl: &Tensor, pr: &Tensor, max_disp: usize) -> Result<Tensor> {
     let (b, c, h, w) = pl.dims4()?;
     let mut slices = Vec::with_capacity(max_disp);
     for d in 0..max_disp {
@@ -298,7 +294,7 @@ pub fn pool_last(v: &Tensor) -> Result<Tensor> {
 }
 
 /// pool_last from candle's ops (other devices and dtypes; the fused pass's reference).
-pub(crate) fn pool_last_composed(v: &Tensor) -> Result<Tensor> {
+pub fn pool_last_composed(v: &Tensor) -> Result<Tensor> {
     let mut shape = v.dims().to_vec();
     let n = *shape.last().unwrap() / 2;
     let trimmed = v.narrow(D::Minus1, 0, 2 * n)?;

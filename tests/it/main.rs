@@ -15,6 +15,7 @@ mod depth;
 mod fuzz_regressions;
 mod infer;
 mod io_formats;
+mod kernels_composed;
 mod memory_guard;
 mod merge;
 mod metrics;

@@ -265,7 +265,7 @@ pub fn nearest_up(x: &Tensor, f: usize) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::tests::{max_diff, values};
+    use crate::tests::{max_diff, values};
     use candle_core::DType;
 
     #[test]
@@ -330,50 +330,6 @@ mod tests {
             .transpose(0, 2)
             .unwrap();
         assert_eq!(contiguous(&empty).unwrap().dims(), &[3, 0, 2]);
-    }
-
-    #[test]
-    fn pad_replicate_matches_the_composition() {
-        let dev = candle_core::Device::Cpu;
-        for (seed, &((b, c, h, w), pads)) in [
-            ((1, 3, 5, 7), [1, 2, 0, 3]),
-            ((2, 1, 1, 1), [3, 4, 2, 5]),
-            ((1, 2, 4, 4), [0, 0, 0, 0]),
-            ((1, 3, 6, 2), [0, 2, 4, 0]),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let x = Tensor::from_vec(values(b * c * h * w, seed as u64 + 101), (b, c, h, w), &dev)
-                .unwrap();
-            let want = crate::engine::ops::pad_replicate_composed(&x, pads).unwrap();
-            let got = pad_replicate(&x, pads).unwrap().unwrap();
-            assert_eq!(got.dims(), want.dims());
-            assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w, pads));
-        }
-    }
-
-    #[test]
-    fn concat_volume_matches_the_composition() {
-        let dev = candle_core::Device::Cpu;
-        for (seed, &((b, c, h, w), d)) in [
-            ((1, 2, 3, 7), 4),
-            ((2, 3, 2, 5), 8),
-            ((1, 1, 1, 1), 2),
-            ((1, 4, 4, 9), 9),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let pl = Tensor::from_vec(values(b * c * h * w, seed as u64 + 61), (b, c, h, w), &dev)
-                .unwrap();
-            let pr = Tensor::from_vec(values(b * c * h * w, seed as u64 + 71), (b, c, h, w), &dev)
-                .unwrap();
-            let want = crate::engine::ops::concat_volume_composed(&pl, &pr, d).unwrap();
-            let got = concat_volume(&pl, &pr, d).unwrap().unwrap();
-            assert_eq!(got.dims(), want.dims());
-            assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w, d));
-        }
     }
 
     #[test]

@@ -772,7 +772,7 @@ mod tests {
     /// around the chunk sizes, several column blocks and output-channel blocks.
     #[test]
     fn conv2d_matches_f32_conv_of_bf16_operands() {
-        use crate::kernels::tests::values;
+        use crate::tests::values;
         use candle_core::{Device, Tensor};
         if !available() {
             eprintln!("skipped: this CPU has no AMX");
@@ -785,7 +785,7 @@ mod tests {
             (1, 33, 40, 19, 21, 3, 3, 1, 2),
             (1, 17, 33, 11, 13, 1, 1, 0, 1),
         ];
-        let cases: Vec<_> = crate::kernels::tests::CONV_CASES
+        let cases: Vec<_> = crate::tests::CONV_CASES
             .iter()
             .chain(&tiles)
             .copied()
@@ -839,7 +839,7 @@ mod tests {
     /// linear_bf16 against the f32 product of the bf16-rounded operands.
     #[test]
     fn linear_matches_f32_product_of_bf16_operands() {
-        use crate::kernels::tests::values;
+        use crate::tests::values;
         if !available() {
             eprintln!("skipped: this CPU has no AMX");
             return;
@@ -878,7 +878,7 @@ mod tests {
     /// counts off the 32-key tiles.
     #[test]
     fn attention_matches_f64_on_bf16_operands() {
-        use crate::kernels::tests::values;
+        use crate::tests::values;
         if !available() {
             eprintln!("skipped: this CPU has no AMX");
             return;

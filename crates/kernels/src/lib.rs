@@ -39,6 +39,10 @@
 //! (the composition wrote and reread an L x L matrix per head: 35 GFLOP/s on
 //! the StereoDiTs' 32-wide heads at 960x540).
 
+// Numeric loops index several parallel buffers by one counter, and the entry points take
+// shapes as plain scalars: both read better as they are.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
 pub mod alloc;
 pub mod amx;
 pub mod common;
@@ -46,9 +50,10 @@ pub mod direct;
 pub mod fastmath;
 pub mod fused;
 pub mod movement;
+pub mod testing;
 pub mod winograd;
 
-use crate::kernels::winograd::WinogradWeights;
+use crate::winograd::WinogradWeights;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 use common::{
     cpu_f32, cpu_storage, f32_input_mut, f32_inputs, output_channel_part, output_runs,
@@ -82,7 +87,7 @@ pub fn set_winograd(enabled: bool) {
 /// Sets the precision of every later convolution and linear layer on the CPU.
 /// bf16 needs AMX (Intel Xeon 4th generation or later): without it, an error.
 pub fn set_precision(precision: Precision) -> Result<()> {
-    if precision == Precision::Bf16 && !crate::kernels::amx::available() {
+    if precision == Precision::Bf16 && !crate::amx::available() {
         candle_core::bail!("--precision bf16 needs a CPU with AMX (AMX-BF16 and AMX-TILE, Intel Xeon 4th generation or later), which this one lacks");
     }
     BF16.store(precision == Precision::Bf16, Ordering::Relaxed);
@@ -130,7 +135,7 @@ pub fn conv2d_act(
 pub struct ConvCache {
     tap_major: std::sync::OnceLock<std::sync::Arc<TapMajor>>,
     winograd: std::sync::OnceLock<std::sync::Arc<WinogradWeights>>,
-    amx: std::sync::OnceLock<std::sync::Arc<crate::kernels::amx::ConvWeights>>,
+    amx: std::sync::OnceLock<std::sync::Arc<crate::amx::ConvWeights>>,
 }
 
 /// Conv weights (Cout, Cin, kh, kw) reordered tap-major, (kh*kw) x Cout x Cin: each tap's
@@ -150,7 +155,7 @@ impl TapMajor {
             "TapMajor: weights do not have shape {shape:?}"
         );
         // Entry t * matrix + oc is stored weight oc * taps + t (oc = o * cin + c).
-        let values = crate::kernels::fastmath::par_filled(raw.len(), 1 << 14, |chunk, dst| {
+        let values = crate::fastmath::par_filled(raw.len(), 1 << 14, |chunk, dst| {
             for (i, v) in dst.iter_mut().enumerate() {
                 let j = (chunk << 14) + i;
                 *v = raw[(j % matrix) * taps + j / matrix];
@@ -163,7 +168,7 @@ impl TapMajor {
 /// How [`conv_taps_io`] runs a convolution, and which layout of the weights it reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum ConvPath {
-    /// Few output channels: taps accumulated in registers (`crate::kernels::direct`), weights packed per call.
+    /// Few output channels: taps accumulated in registers (`crate::direct`), weights packed per call.
     Direct,
     /// Few input channels: one GEMM per block over its gathered taps, weights as stored.
     Gathered,
@@ -179,7 +184,7 @@ fn conv_path(cout: usize, cin: usize, (kh, kw): (usize, usize), stride: usize) -
     } else if cin < GATHER_BELOW_CIN {
         ConvPath::Gathered
     } else if (kh, kw, stride) == (3, 3, 1)
-        && crate::kernels::winograd::worth_it(cin, cout)
+        && crate::winograd::worth_it(cin, cout)
         && WINOGRAD.load(Ordering::Relaxed)
     {
         ConvPath::Winograd
@@ -313,7 +318,7 @@ pub fn conv2d_with(
                 &cache.amx,
                 w,
                 shape,
-                |v| crate::kernels::amx::ConvWeights::new(v, shape),
+                |v| crate::amx::ConvWeights::new(v, shape),
                 |m| m.shape(),
             )?),
             None,
@@ -440,7 +445,7 @@ impl candle_core::InplaceOp3 for InPlaceConv {
 }
 
 /// Where a linear layer keeps its weights packed for the bf16 kernel, built on first use.
-pub type PackedWeights = std::sync::OnceLock<std::sync::Arc<crate::kernels::amx::PackedB>>;
+pub type PackedWeights = std::sync::OnceLock<std::sync::Arc<crate::amx::PackedB>>;
 
 /// x (..., in) times `wt` (in, out) plus `bias` (out): a linear layer whose
 /// weights are stored transposed. bf16 on AMX when that precision is set, with the
@@ -473,9 +478,7 @@ pub fn linear(
             let (inner, out) = wt.dims2()?;
             let values = wt.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
             packed
-                .get_or_init(|| {
-                    std::sync::Arc::new(crate::kernels::amx::PackedB::new(&values, inner, out))
-                })
+                .get_or_init(|| std::sync::Arc::new(crate::amx::PackedB::new(&values, inner, out)))
                 .clone()
         }
     };
@@ -631,7 +634,7 @@ impl CustomOp3 for Attention {
             );
         }
         let out = if self.bf16 {
-            crate::kernels::amx::attention_bf16(q, k, v, b * h, l, lk, d)
+            crate::amx::attention_bf16(q, k, v, b * h, l, lk, d)
         } else {
             attention_f32(q, k, v, b * h, l, lk, d, dv)
         };
@@ -705,7 +708,7 @@ fn attention_f32(
                 );
             }
             for (prow, srow) in p.chunks_exact_mut(lk).zip(s.chunks_exact(lk)) {
-                crate::kernels::fused::softmax_row(prow, srow);
+                crate::fused::softmax_row(prow, srow);
             }
             // SAFETY: dst is n x dv (row stride dv); lhs the n x lk probabilities; rhs the
             // lk x dv values (row stride dv).
@@ -773,7 +776,7 @@ impl CustomOp3 for F32Linear {
         let per_task = rows
             .div_ceil(TASKS_PER_THREAD * rayon::current_num_threads())
             .max(LINEAR_ROWS_PER_TASK);
-        let y = crate::kernels::fastmath::par_filled(rows * out, per_task * out, |task, dst| {
+        let y = crate::fastmath::par_filled(rows * out, per_task * out, |task, dst| {
             let n = dst.len() / out;
             for row in dst.chunks_exact_mut(out) {
                 row.copy_from_slice(bias);
@@ -813,7 +816,7 @@ impl CustomOp3 for F32Linear {
 
 /// The bf16 linear layer as a CustomOp2 of x and the bias, with the packed weights.
 struct AmxLinear {
-    weights: std::sync::Arc<crate::kernels::amx::PackedB>,
+    weights: std::sync::Arc<crate::amx::PackedB>,
 }
 
 impl CustomOp2 for AmxLinear {
@@ -839,7 +842,7 @@ impl CustomOp2 for AmxLinear {
             );
         }
         let rows = l1.shape().elem_count() / inner.max(1);
-        let y = crate::kernels::amx::linear_bf16(x, &self.weights, bias, rows);
+        let y = crate::amx::linear_bf16(x, &self.weights, bias, rows);
         let mut shape = dims.to_vec();
         *shape.last_mut().expect("dims checked non-empty") = out;
         Ok((CpuStorage::F32(y), Shape::from(shape)))
@@ -887,7 +890,7 @@ fn column_block(len: usize, k_rows: usize) -> usize {
 }
 /// Below this many input channels the taps are gathered into one GEMM per block.
 const GATHER_BELOW_CIN: usize = 16;
-/// Below this many output channels a block accumulates its taps directly (`crate::kernels::direct`):
+/// Below this many output channels a block accumulates its taps directly (`crate::direct`):
 /// the GEMM's 64-row tiles would be mostly padding (the built-in model's 8-channel trunk ran
 /// at 23 GFLOP/s through them).
 const DIRECT_BELOW_COUT: usize = 32;
@@ -909,7 +912,7 @@ struct TapGemmConv {
     /// bf16 on AMX (amx::conv2d_bf16) instead of the f32 GEMMs.
     bf16: bool,
     /// The weights in AMX's layout, when the layer keeps them (else made per call).
-    prepared: Option<std::sync::Arc<crate::kernels::amx::ConvWeights>>,
+    prepared: Option<std::sync::Arc<crate::amx::ConvWeights>>,
     /// The f32 weights in the path's layout, when the layer keeps them (else made per call).
     f32_weights: Option<F32Weights>,
     /// ReLU on the output.
@@ -950,19 +953,11 @@ impl CustomOp3 for TapGemmConv {
             let prepared = match &self.prepared {
                 Some(w) if w.shape() == self.weight_shape => w.as_ref(),
                 _ => {
-                    made = crate::kernels::amx::ConvWeights::new(weights, self.weight_shape);
+                    made = crate::amx::ConvWeights::new(weights, self.weight_shape);
                     &made
                 }
             };
-            let out = crate::kernels::amx::conv2d_bf16(
-                x,
-                prepared,
-                bias,
-                (n, cin, h, wd),
-                p,
-                s,
-                self.relu,
-            );
+            let out = crate::amx::conv2d_bf16(x, prepared, bias, (n, cin, h, wd), p, s, self.relu);
             let (hout, wout) = ((h + 2 * p - kh) / s + 1, (wd + 2 * p - kw) / s + 1);
             return Ok((CpuStorage::F32(out), Shape::from((n, cout, hout, wout))));
         }
@@ -1069,7 +1064,7 @@ fn conv_taps(
 }
 
 /// conv2d in f32 by tap GEMMs (the module's notes), or by direct accumulation for few
-/// output channels (`crate::kernels::direct`; at stride 1 without planes), a band of output rows at a time:
+/// output channels (`crate::direct`; at stride 1 without planes), a band of output rows at a time:
 /// each band's phase planes are filled from the input (with the rows its taps reach
 /// beyond it), and each column block of the band accumulates its taps in a buffer of
 /// its own, then writes its valid columns (bias added, ReLU when `relu`) to the output.
@@ -1111,9 +1106,9 @@ fn conv_taps_io(
     } else {
         band_floats
     };
-    if direct && s == 1 && crate::kernels::direct::covers(kw) {
+    if direct && s == 1 && crate::direct::covers(kw) {
         // Stride 1 reads the unpadded input itself: no planes, no crop, no band copies.
-        return crate::kernels::direct::conv(
+        return crate::direct::conv(
             io,
             raw_weights,
             bias,
@@ -1159,7 +1154,7 @@ fn conv_taps_io(
         }
     };
     let packed_direct = if direct {
-        crate::kernels::direct::pack(raw_weights, cout, cin * taps)
+        crate::direct::pack(raw_weights, cout, cin * taps)
     } else {
         Vec::new()
     };
@@ -1186,7 +1181,7 @@ fn conv_taps_io(
     };
     // Zeroed by all threads (the padding stays zero): on the calling thread alone, its
     // zeroing and page faults kept the others waiting.
-    let mut planes = crate::kernels::fastmath::par_filled(s * s * cin * plane, 1 << 16, |_, _| {});
+    let mut planes = crate::fastmath::par_filled(s * s * cin * plane, 1 << 16, |_, _| {});
     // Rows of input a block reads per GEMM: cin, or all taps' cin x kh x kw when gathered.
     let k_rows = if gather { cin * kh * kw } else { cin };
     // Writes a finished band buffer (cout x band_rows x wout, `rows` valid) over rows r0.. of
@@ -1235,7 +1230,7 @@ fn conv_taps_io(
                 )
             };
             if winograd {
-                let band = crate::kernels::winograd::Band {
+                let band = crate::winograd::Band {
                     cin,
                     hq,
                     wq,
@@ -1245,7 +1240,7 @@ fn conv_taps_io(
                     dst_rows,
                     row_off,
                 };
-                crate::kernels::winograd::band(&planes, &band, weights, bias, relu);
+                crate::winograd::band(&planes, &band, weights, bias, relu);
                 continue;
             }
             let wide = rows * wq;
@@ -1317,7 +1312,7 @@ fn conv_taps_io(
                                 (0..taps).map(move |t| tap_offset(t / kw, t % kw) + c * plane)
                             })
                             .collect();
-                        crate::kernels::direct::taps_over_planes(
+                        crate::direct::taps_over_planes(
                             dst,
                             cols,
                             &packed_direct,
@@ -2282,35 +2277,7 @@ pub(crate) mod tests {
     use super::*;
     use candle_core::Device;
 
-    /// A small deterministic pseudo-random generator (no dependency needed).
-    pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {
-        let mut state = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (0..n)
-            .map(|_| {
-                state = state
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((state >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
-
-    /// Largest |a - b| of two tensors of one shape.
-    pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        assert_eq!(a.dims(), b.dims());
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    pub(crate) use crate::testing::{max_diff, values};
 
     /// box_mean against a direct loop over each window's in-bounds pixels: windows larger
     /// than the image, one-pixel images, several planes.
@@ -2359,112 +2326,6 @@ pub(crate) mod tests {
             }
         }
         assert!(box_mean(&Tensor::zeros((1, 1, 4, 4), DType::F32, &dev).unwrap(), 4).is_err());
-    }
-
-    /// The host LK normalisation and step against their candle composition (both f64): odd
-    /// sizes, one-pixel images, disparities past both ends, flat (replicate-padded) regions.
-    #[test]
-    fn lk_step_matches_the_composition() {
-        let dev = Device::Cpu;
-        for (seed, &(b, c, h, w)) in [
-            (1, 3, 12, 17),
-            (2, 3, 9, 8),
-            (1, 1, 1, 1),
-            (1, 3, 3, 40),
-            (1, 2, 20, 5),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let img = |s: u64| {
-                let v: Vec<f32> = values(b * c * h * w, s)
-                    .iter()
-                    .map(|v| ((v + 1.0) * 127.5).round())
-                    .collect();
-                // a flat band (what replicate padding makes) in the top rows
-                let v: Vec<f32> = v
-                    .iter()
-                    .enumerate()
-                    .map(|(i, &x)| if (i / w) % h < h / 4 { 100.0 } else { x })
-                    .collect();
-                Tensor::from_vec(v, (b, c, h, w), &dev).unwrap()
-            };
-            let (l, r) = (img(seed as u64 + 11), img(seed as u64 + 21));
-            let d: Vec<f32> = values(b * h * w, seed as u64 + 31)
-                .iter()
-                .map(|v| v * (w as f32 + 2.0))
-                .collect();
-            let disp = Tensor::from_vec(d, (b, 1, h, w), &dev).unwrap();
-            let (nl, nr) = (
-                lk_normalize(&l, 7, 0.02).unwrap().unwrap(),
-                lk_normalize(&r, 7, 0.02).unwrap().unwrap(),
-            );
-            let got = lk_step(&nl, &nr, &disp, 7, 0.01, 2.0).unwrap().unwrap();
-            let images = crate::engine::ops::LkImages::composed(&l, &r).unwrap();
-            assert!(
-                max_diff(
-                    &nl.to_dtype(DType::F32).unwrap(),
-                    &images.left.to_dtype(DType::F32).unwrap()
-                ) <= 1e-6
-            );
-            let want = crate::engine::ops::lk_step_composed(&images, &disp).unwrap();
-            assert!(
-                max_diff(&got, &want) <= 1e-6,
-                "{} (case {:?})",
-                max_diff(&got, &want),
-                (b, c, h, w)
-            );
-        }
-    }
-
-    #[test]
-    fn warp_uncertainty_matches_the_composition_exactly() {
-        let dev = Device::Cpu;
-        for (seed, &(b, c, h, w)) in [(1, 3, 4, 9), (2, 3, 3, 17), (1, 1, 1, 1), (1, 3, 2, 2)]
-            .iter()
-            .enumerate()
-        {
-            let img = |s: u64| {
-                Tensor::from_vec(
-                    values(b * c * h * w, s)
-                        .iter()
-                        .map(|v| ((v + 1.0) * 127.5).round())
-                        .collect::<Vec<f32>>(),
-                    (b, c, h, w),
-                    &dev,
-                )
-                .unwrap()
-            };
-            let (l, r) = (img(seed as u64 + 81), img(seed as u64 + 91));
-            // Disparities through the row and past both ends, fractional, plus a NaN.
-            let mut d: Vec<f32> = values(b * h * w, seed as u64 + 7)
-                .iter()
-                .map(|v| v * (w as f32 + 2.0))
-                .collect();
-            d[0] = f32::NAN;
-            let disp = Tensor::from_vec(d, (b, 1, h, w), &dev).unwrap();
-            let want = crate::engine::ops::warp_uncertainty_composed(&l, &r, &disp)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            let got = warp_uncertainty(&l, &r, &disp)
-                .unwrap()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            assert_eq!(got.len(), want.len());
-            for (g, e) in got.iter().zip(&want) {
-                assert!(
-                    g.to_bits() == e.to_bits() || (g.is_nan() && e.is_nan()),
-                    "{g} vs {e} (case {:?})",
-                    (b, c, h, w)
-                );
-            }
-        }
     }
 
     #[test]
@@ -2701,30 +2562,6 @@ pub(crate) mod tests {
                     "case {:?}: max diff {diff}",
                     (b, h, l, d, lk, dv)
                 );
-            }
-        }
-    }
-
-    /// The resize kernel equals the candle composition bit for bit, up and down, one or
-    /// both axes, for a strided input too.
-    #[test]
-    fn resize_matches_the_composition_exactly() {
-        let dev = Device::Cpu;
-        let x = Tensor::from_vec(values(2 * 3 * 13 * 17, 77), (2, 3, 13, 17), &dev).unwrap();
-        let xt = x
-            .transpose(2, 3)
-            .unwrap()
-            .contiguous()
-            .unwrap()
-            .transpose(2, 3)
-            .unwrap();
-        for &(h, w) in &[(26, 34), (7, 9), (13, 40), (30, 17), (1, 5), (13, 17)] {
-            let want = crate::engine::ops::resize_bilinear_composed(&x, h, w).unwrap();
-            for input in [&x, &xt] {
-                let got = resize_bilinear(input, h, w).unwrap().unwrap();
-                assert_eq!(got.dims(), want.dims());
-                let diff = max_diff(&got, &want);
-                assert_eq!(diff, 0.0, "{h}x{w}");
             }
         }
     }
@@ -3134,7 +2971,7 @@ pub(crate) mod tests {
     /// per-call conversion gives, and weights made for another shape are not used.
     #[test]
     fn bf16_conv_with_prepared_weights_matches_per_call() {
-        if !crate::kernels::amx::available() {
+        if !crate::amx::available() {
             eprintln!("skipped: this CPU has no AMX");
             return;
         }
@@ -3143,7 +2980,7 @@ pub(crate) mod tests {
         let x = Tensor::from_vec(values(n * cin * h * w, 3), (n, cin, h, w), &dev).unwrap();
         let wt = Tensor::from_vec(values(cout * cin * 9, 4), (cout, cin, 3, 3), &dev).unwrap();
         let b = Tensor::from_vec(values(cout, 5), cout, &dev).unwrap();
-        let run = |prepared: Option<std::sync::Arc<crate::kernels::amx::ConvWeights>>| {
+        let run = |prepared: Option<std::sync::Arc<crate::amx::ConvWeights>>| {
             let op = TapGemmConv {
                 padding: 1,
                 stride: 1,
@@ -3161,14 +2998,13 @@ pub(crate) mod tests {
                 .unwrap()
         };
         let per_call = run(None);
-        let made = crate::kernels::amx::ConvWeights::new(
+        let made = crate::amx::ConvWeights::new(
             &wt.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
             (cout, cin, 3, 3),
         );
         assert_eq!(run(Some(std::sync::Arc::new(made))), per_call);
         // Weights of another layer (other values, other shape) are ignored, not read.
-        let other =
-            crate::kernels::amx::ConvWeights::new(&values(cout * cin, 6), (cout, cin, 1, 1));
+        let other = crate::amx::ConvWeights::new(&values(cout * cin, 6), (cout, cin, 1, 1));
         assert_eq!(run(Some(std::sync::Arc::new(other))), per_call);
         // And the f32 result differs from it only by bf16 rounding.
         let f32_out = conv2d_act(&x, &wt, Some(&b), 1, 1, true)

@@ -1573,7 +1573,7 @@ impl candle_core::CustomOp3 for GruUpdate {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::tests::{max_diff, values};
+    use crate::tests::{max_diff, values};
 
     #[test]
     fn cat_channels_matches_candle() {
@@ -1617,69 +1617,6 @@ mod tests {
         let a = Tensor::zeros((1, 2, 3, 4), DType::F32, &dev).unwrap();
         let other = Tensor::zeros((1, 2, 3, 5), DType::F32, &dev).unwrap();
         assert!(cat_channels(&[a, other]).is_err());
-    }
-
-    #[test]
-    fn groupwise_volume_matches_the_composition_exactly() {
-        let dev = candle_core::Device::Cpu;
-        for (seed, &((b, c, h, w), d, g)) in [
-            ((1, 8, 3, 7), 4, 2),
-            ((2, 6, 2, 5), 8, 3),
-            ((1, 4, 1, 1), 2, 4),
-            ((1, 4, 4, 9), 9, 1),
-            ((2, 12, 3, 6), 3, 4),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let fl = Tensor::from_vec(values(b * c * h * w, seed as u64 + 31), (b, c, h, w), &dev)
-                .unwrap();
-            let fr = Tensor::from_vec(values(b * c * h * w, seed as u64 + 41), (b, c, h, w), &dev)
-                .unwrap();
-            let want = crate::engine::ops::groupwise_volume_composed(&fl, &fr, d, g).unwrap();
-            let got = groupwise_volume(&fl, &fr, d, g).unwrap().unwrap();
-            assert_eq!(got.dims(), want.dims());
-            assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w, d, g));
-            // Strided inputs.
-            let flt = fl
-                .transpose(2, 3)
-                .unwrap()
-                .contiguous()
-                .unwrap()
-                .transpose(2, 3)
-                .unwrap();
-            assert_eq!(
-                max_diff(&groupwise_volume(&flt, &fr, d, g).unwrap().unwrap(), &want),
-                0.0
-            );
-        }
-        // Shapes the composition takes instead: groups that do not divide the channels.
-        let x = Tensor::zeros((1, 6, 2, 2), DType::F32, &dev).unwrap();
-        assert!(groupwise_volume(&x, &x, 2, 4).unwrap().is_none());
-    }
-
-    #[test]
-    fn pool_last_matches_the_composition_exactly() {
-        let dev = candle_core::Device::Cpu;
-        for (seed, dims) in [
-            vec![3usize, 4, 9],
-            vec![2, 8],
-            vec![5, 2],
-            vec![1, 1, 3],
-            vec![4, 3000],
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            let n: usize = dims.iter().product();
-            let v = Tensor::from_vec(values(n, seed as u64 + 51), dims.clone(), &dev).unwrap();
-            let want = crate::engine::ops::pool_last_composed(&v).unwrap();
-            let got = pool_last(&v).unwrap().unwrap();
-            assert_eq!(got.dims(), want.dims());
-            assert_eq!(max_diff(&got, &want), 0.0, "{dims:?}");
-        }
-        let one = Tensor::zeros((2, 1), DType::F32, &dev).unwrap();
-        assert!(pool_last(&one).unwrap().is_none());
     }
 
     #[test]
@@ -2087,63 +2024,5 @@ mod tests {
             };
             assert!(max_diff(&got, &composed) < 1e-5, "relu {relu}");
         }
-    }
-
-    /// The fused convex upsampling against the composition: factors 1, 2, 4 and 8, a batch
-    /// of two, odd sizes (border neighbours zero), large logits (the max subtraction), a
-    /// one-pixel map, and a non-contiguous mask.
-    #[test]
-    fn convex_upsample_matches_the_composition() {
-        let dev = Device::Cpu;
-        for (i, &(b, h, w, f)) in [
-            (1, 5, 7, 4),
-            (2, 3, 9, 2),
-            (1, 6, 4, 8),
-            (1, 1, 1, 4),
-            (1, 4, 5, 1),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let seed = 1700 + 3 * i as u64;
-            let disp = Tensor::from_vec(values(b * h * w, seed), (b, 1, h, w), &dev)
-                .unwrap()
-                .affine(30.0, 40.0)
-                .unwrap();
-            let mask = (Tensor::from_vec(
-                values(b * 9 * f * f * h * w, seed + 1),
-                (b, 9 * f * f, h, w),
-                &dev,
-            )
-            .unwrap()
-                * 20.0)
-                .unwrap();
-            let want = crate::engine::ops::convex_upsample_composed(&disp, &mask, f).unwrap();
-            let got = convex_upsample(&disp, &mask, f).unwrap().unwrap();
-            assert_eq!(got.dims(), &[b, 1, f * h, f * w]);
-            // Relative to the output's scale (f times the disparity, up to 560 px here).
-            let scale = want
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                .max(1.0);
-            let d = max_diff(&got, &want);
-            assert!(d <= 1e-6 * scale, "case {i}: max diff {d} at scale {scale}");
-        }
-        // A mask view with other strides (its transpose's transpose).
-        let (h, w, f) = (6, 5, 2);
-        let disp = Tensor::from_vec(values(h * w, 9), (1, 1, h, w), &dev).unwrap();
-        let mask = Tensor::from_vec(values(36 * h * w, 10), (1, 36, w, h), &dev)
-            .unwrap()
-            .transpose(2, 3)
-            .unwrap();
-        let d = max_diff(
-            &convex_upsample(&disp, &mask, f).unwrap().unwrap(),
-            &crate::engine::ops::convex_upsample_composed(&disp, &mask, f).unwrap(),
-        );
-        assert!(d <= 1e-5, "strided mask: max diff {d}");
     }
 }

@@ -707,7 +707,7 @@ unsafe fn output_avx2(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::tests::values;
+    use crate::tests::values;
 
     /// Each vector path this CPU has against the portable transforms (the convolution
     /// tests run whichever this CPU takes), bit for bit: runs of 1-16 tiles, odd widths (the

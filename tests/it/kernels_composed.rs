@@ -1,0 +1,304 @@
+//! The kernels that replace a composition of candle ops, against that composition
+//! (`engine::ops::*_composed`, the path other devices take) over several shapes.
+
+use candle_core::{DType, Device, Tensor};
+use stereoflow::engine::ops;
+use stereoflow::kernels::fused::{convex_upsample, groupwise_volume, pool_last};
+use stereoflow::kernels::movement::{concat_volume, pad_replicate};
+use stereoflow::kernels::testing::{max_diff, values};
+use stereoflow::kernels::{lk_normalize, lk_step, resize_bilinear, warp_uncertainty};
+
+#[test]
+fn groupwise_volume_matches_the_composition_exactly() {
+    let dev = candle_core::Device::Cpu;
+    for (seed, &((b, c, h, w), d, g)) in [
+        ((1, 8, 3, 7), 4, 2),
+        ((2, 6, 2, 5), 8, 3),
+        ((1, 4, 1, 1), 2, 4),
+        ((1, 4, 4, 9), 9, 1),
+        ((2, 12, 3, 6), 3, 4),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let fl =
+            Tensor::from_vec(values(b * c * h * w, seed as u64 + 31), (b, c, h, w), &dev).unwrap();
+        let fr =
+            Tensor::from_vec(values(b * c * h * w, seed as u64 + 41), (b, c, h, w), &dev).unwrap();
+        let want = ops::groupwise_volume_composed(&fl, &fr, d, g).unwrap();
+        let got = groupwise_volume(&fl, &fr, d, g).unwrap().unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w, d, g));
+        // Strided inputs.
+        let flt = fl
+            .transpose(2, 3)
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .transpose(2, 3)
+            .unwrap();
+        assert_eq!(
+            max_diff(&groupwise_volume(&flt, &fr, d, g).unwrap().unwrap(), &want),
+            0.0
+        );
+    }
+    // Shapes the composition takes instead: groups that do not divide the channels.
+    let x = Tensor::zeros((1, 6, 2, 2), DType::F32, &dev).unwrap();
+    assert!(groupwise_volume(&x, &x, 2, 4).unwrap().is_none());
+}
+
+#[test]
+fn pool_last_matches_the_composition_exactly() {
+    let dev = candle_core::Device::Cpu;
+    for (seed, dims) in [
+        vec![3usize, 4, 9],
+        vec![2, 8],
+        vec![5, 2],
+        vec![1, 1, 3],
+        vec![4, 3000],
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let n: usize = dims.iter().product();
+        let v = Tensor::from_vec(values(n, seed as u64 + 51), dims.clone(), &dev).unwrap();
+        let want = ops::pool_last_composed(&v).unwrap();
+        let got = pool_last(&v).unwrap().unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(max_diff(&got, &want), 0.0, "{dims:?}");
+    }
+    let one = Tensor::zeros((2, 1), DType::F32, &dev).unwrap();
+    assert!(pool_last(&one).unwrap().is_none());
+}
+
+/// The fused convex upsampling against the composition: factors 1, 2, 4 and 8, a batch
+/// of two, odd sizes (border neighbours zero), large logits (the max subtraction), a
+/// one-pixel map, and a non-contiguous mask.
+#[test]
+fn convex_upsample_matches_the_composition() {
+    let dev = Device::Cpu;
+    for (i, &(b, h, w, f)) in [
+        (1, 5, 7, 4),
+        (2, 3, 9, 2),
+        (1, 6, 4, 8),
+        (1, 1, 1, 4),
+        (1, 4, 5, 1),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let seed = 1700 + 3 * i as u64;
+        let disp = Tensor::from_vec(values(b * h * w, seed), (b, 1, h, w), &dev)
+            .unwrap()
+            .affine(30.0, 40.0)
+            .unwrap();
+        let mask = (Tensor::from_vec(
+            values(b * 9 * f * f * h * w, seed + 1),
+            (b, 9 * f * f, h, w),
+            &dev,
+        )
+        .unwrap()
+            * 20.0)
+            .unwrap();
+        let want = ops::convex_upsample_composed(&disp, &mask, f).unwrap();
+        let got = convex_upsample(&disp, &mask, f).unwrap().unwrap();
+        assert_eq!(got.dims(), &[b, 1, f * h, f * w]);
+        // Relative to the output's scale (f times the disparity, up to 560 px here).
+        let scale = want
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            .max(1.0);
+        let d = max_diff(&got, &want);
+        assert!(d <= 1e-6 * scale, "case {i}: max diff {d} at scale {scale}");
+    }
+    // A mask view with other strides (its transpose's transpose).
+    let (h, w, f) = (6, 5, 2);
+    let disp = Tensor::from_vec(values(h * w, 9), (1, 1, h, w), &dev).unwrap();
+    let mask = Tensor::from_vec(values(36 * h * w, 10), (1, 36, w, h), &dev)
+        .unwrap()
+        .transpose(2, 3)
+        .unwrap();
+    let d = max_diff(
+        &convex_upsample(&disp, &mask, f).unwrap().unwrap(),
+        &ops::convex_upsample_composed(&disp, &mask, f).unwrap(),
+    );
+    assert!(d <= 1e-5, "strided mask: max diff {d}");
+}
+
+/// The host LK normalisation and step against their candle composition (both f64): odd
+/// sizes, one-pixel images, disparities past both ends, flat (replicate-padded) regions.
+#[test]
+fn lk_step_matches_the_composition() {
+    let dev = Device::Cpu;
+    for (seed, &(b, c, h, w)) in [
+        (1, 3, 12, 17),
+        (2, 3, 9, 8),
+        (1, 1, 1, 1),
+        (1, 3, 3, 40),
+        (1, 2, 20, 5),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let img = |s: u64| {
+            let v: Vec<f32> = values(b * c * h * w, s)
+                .iter()
+                .map(|v| ((v + 1.0) * 127.5).round())
+                .collect();
+            // a flat band (what replicate padding makes) in the top rows
+            let v: Vec<f32> = v
+                .iter()
+                .enumerate()
+                .map(|(i, &x)| if (i / w) % h < h / 4 { 100.0 } else { x })
+                .collect();
+            Tensor::from_vec(v, (b, c, h, w), &dev).unwrap()
+        };
+        let (l, r) = (img(seed as u64 + 11), img(seed as u64 + 21));
+        let d: Vec<f32> = values(b * h * w, seed as u64 + 31)
+            .iter()
+            .map(|v| v * (w as f32 + 2.0))
+            .collect();
+        let disp = Tensor::from_vec(d, (b, 1, h, w), &dev).unwrap();
+        let (nl, nr) = (
+            lk_normalize(&l, 7, 0.02).unwrap().unwrap(),
+            lk_normalize(&r, 7, 0.02).unwrap().unwrap(),
+        );
+        let got = lk_step(&nl, &nr, &disp, 7, 0.01, 2.0).unwrap().unwrap();
+        let images = ops::LkImages::composed(&l, &r).unwrap();
+        assert!(
+            max_diff(
+                &nl.to_dtype(DType::F32).unwrap(),
+                &images.left.to_dtype(DType::F32).unwrap()
+            ) <= 1e-6
+        );
+        let want = ops::lk_step_composed(&images, &disp).unwrap();
+        assert!(
+            max_diff(&got, &want) <= 1e-6,
+            "{} (case {:?})",
+            max_diff(&got, &want),
+            (b, c, h, w)
+        );
+    }
+}
+
+#[test]
+fn warp_uncertainty_matches_the_composition_exactly() {
+    let dev = Device::Cpu;
+    for (seed, &(b, c, h, w)) in [(1, 3, 4, 9), (2, 3, 3, 17), (1, 1, 1, 1), (1, 3, 2, 2)]
+        .iter()
+        .enumerate()
+    {
+        let img = |s: u64| {
+            Tensor::from_vec(
+                values(b * c * h * w, s)
+                    .iter()
+                    .map(|v| ((v + 1.0) * 127.5).round())
+                    .collect::<Vec<f32>>(),
+                (b, c, h, w),
+                &dev,
+            )
+            .unwrap()
+        };
+        let (l, r) = (img(seed as u64 + 81), img(seed as u64 + 91));
+        // Disparities through the row and past both ends, fractional, plus a NaN.
+        let mut d: Vec<f32> = values(b * h * w, seed as u64 + 7)
+            .iter()
+            .map(|v| v * (w as f32 + 2.0))
+            .collect();
+        d[0] = f32::NAN;
+        let disp = Tensor::from_vec(d, (b, 1, h, w), &dev).unwrap();
+        let want = ops::warp_uncertainty_composed(&l, &r, &disp)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let got = warp_uncertainty(&l, &r, &disp)
+            .unwrap()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(got.len(), want.len());
+        for (g, e) in got.iter().zip(&want) {
+            assert!(
+                g.to_bits() == e.to_bits() || (g.is_nan() && e.is_nan()),
+                "{g} vs {e} (case {:?})",
+                (b, c, h, w)
+            );
+        }
+    }
+}
+
+/// The resize kernel equals the candle composition bit for bit, up and down, one or
+/// both axes, for a strided input too.
+#[test]
+fn resize_matches_the_composition_exactly() {
+    let dev = Device::Cpu;
+    let x = Tensor::from_vec(values(2 * 3 * 13 * 17, 77), (2, 3, 13, 17), &dev).unwrap();
+    let xt = x
+        .transpose(2, 3)
+        .unwrap()
+        .contiguous()
+        .unwrap()
+        .transpose(2, 3)
+        .unwrap();
+    for &(h, w) in &[(26, 34), (7, 9), (13, 40), (30, 17), (1, 5), (13, 17)] {
+        let want = ops::resize_bilinear_composed(&x, h, w).unwrap();
+        for input in [&x, &xt] {
+            let got = resize_bilinear(input, h, w).unwrap().unwrap();
+            assert_eq!(got.dims(), want.dims());
+            let diff = max_diff(&got, &want);
+            assert_eq!(diff, 0.0, "{h}x{w}");
+        }
+    }
+}
+
+#[test]
+fn pad_replicate_matches_the_composition() {
+    let dev = candle_core::Device::Cpu;
+    for (seed, &((b, c, h, w), pads)) in [
+        ((1, 3, 5, 7), [1, 2, 0, 3]),
+        ((2, 1, 1, 1), [3, 4, 2, 5]),
+        ((1, 2, 4, 4), [0, 0, 0, 0]),
+        ((1, 3, 6, 2), [0, 2, 4, 0]),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let x =
+            Tensor::from_vec(values(b * c * h * w, seed as u64 + 101), (b, c, h, w), &dev).unwrap();
+        let want = ops::pad_replicate_composed(&x, pads).unwrap();
+        let got = pad_replicate(&x, pads).unwrap().unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w, pads));
+    }
+}
+
+#[test]
+fn concat_volume_matches_the_composition() {
+    let dev = candle_core::Device::Cpu;
+    for (seed, &((b, c, h, w), d)) in [
+        ((1, 2, 3, 7), 4),
+        ((2, 3, 2, 5), 8),
+        ((1, 1, 1, 1), 2),
+        ((1, 4, 4, 9), 9),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let pl =
+            Tensor::from_vec(values(b * c * h * w, seed as u64 + 61), (b, c, h, w), &dev).unwrap();
+        let pr =
+            Tensor::from_vec(values(b * c * h * w, seed as u64 + 71), (b, c, h, w), &dev).unwrap();
+        let want = ops::concat_volume_composed(&pl, &pr, d).unwrap();
+        let got = concat_volume(&pl, &pr, d).unwrap().unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w, d));
+    }
+}
