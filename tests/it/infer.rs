@@ -59,12 +59,7 @@ fn motorcycle_every_format_matches_the_reference() {
         .unwrap();
     let pfm = io::read_disparity(&d.path().join("im0.pfm")).unwrap();
     assert_eq!(pfm.size(), (741, 500));
-    let max_diff = pfm
-        .data
-        .iter()
-        .zip(&reference)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    let max_diff = max_abs_diff(&pfm.data, &reference);
     assert!(
         max_diff <= FINAL_TOL_PX,
         "PFM differs from the reference by {max_diff} px"
@@ -86,6 +81,18 @@ fn motorcycle_every_format_matches_the_reference() {
         5,
         "exactly the five outputs"
     );
+}
+
+/// The tiny fixture model on the CPU with noise seed `seed`.
+fn tiny_engine(seed: u32) -> stereoflow::engine::runner::Engine {
+    use stereoflow::engine::runner::{Engine, NoiseSource, WeightsSource};
+    Engine::load(
+        &WeightsSource::File(weights().into()),
+        candle_core::Device::Cpu,
+        NoiseSource::Seed(seed),
+        None,
+    )
+    .unwrap()
 }
 
 fn small_pair(dir: &Path, name: &str, w: u32, h: u32) -> (PathBuf, PathBuf) {
@@ -504,12 +511,7 @@ fn noise_from_file_reproduces_the_fixture_case() {
         .unwrap()
         .to_vec1::<f32>()
         .unwrap();
-    let max_diff = got
-        .data
-        .iter()
-        .zip(&want)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    let max_diff = max_abs_diff(&got.data, &want);
     assert!(max_diff <= FINAL_TOL_PX, "off by {max_diff} px");
     // Noise of another size is refused, naming the file.
     let moto = root().join("tests/data/motorcycle");
@@ -535,18 +537,10 @@ fn noise_from_file_reproduces_the_fixture_case() {
 /// same steps done by hand with the engine), aligned with the input.
 #[test]
 fn scale_runs_smaller_and_maps_back() {
-    use stereoflow::engine::runner::{
-        predict_scaled, Engine, NoiseSource, StageTimes, WeightsSource,
-    };
+    use stereoflow::engine::runner::{predict_scaled, StageTimes};
     let d = tempfile::tempdir().unwrap();
     let (l, r) = small_pair(d.path(), "p", 96, 64);
-    let engine = Engine::load(
-        &WeightsSource::File(weights().into()),
-        candle_core::Device::Cpu,
-        NoiseSource::Seed(0),
-        None,
-    )
-    .unwrap();
+    let engine = tiny_engine(0);
     let (li, ri) = io::read_pair(&l, &r).unwrap();
     let mut times = StageTimes::default();
     let scaled = predict_scaled(&engine, &li, &ri, 0.5, &mut times).unwrap();
@@ -607,29 +601,19 @@ fn scale_runs_smaller_and_maps_back() {
 /// `.std` files their spread.
 #[test]
 fn samples_share_work_and_match_separate_runs() {
-    use stereoflow::engine::runner::{Engine, NoiseSource, StageTimes, WeightsSource};
+    use stereoflow::engine::runner::StageTimes;
     let d = tempfile::tempdir().unwrap();
     let (l, r) = small_pair(d.path(), "p", 96, 64);
     let (li, ri) = io::read_pair(&l, &r).unwrap();
     let mut times = StageTimes::default();
-    let load = |seed| {
-        Engine::load(
-            &WeightsSource::File(weights().into()),
-            candle_core::Device::Cpu,
-            NoiseSource::Seed(seed),
-            None,
-        )
-        .unwrap()
-    };
-    let samples = load(5).predict_samples(&li, &ri, 3, &mut times).unwrap();
+    let samples = tiny_engine(5)
+        .predict_samples(&li, &ri, 3, &mut times)
+        .unwrap();
     for (i, sample) in samples.iter().enumerate() {
-        let alone = load(5 + i as u32).predict(&li, &ri, &mut times).unwrap();
-        let worst = sample
-            .data
-            .iter()
-            .zip(&alone.data)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let alone = tiny_engine(5 + i as u32)
+            .predict(&li, &ri, &mut times)
+            .unwrap();
+        let worst = max_abs_diff(&sample.data, &alone.data);
         assert!(
             worst <= 1e-4,
             "sample {i} differs from its own run by {worst} px"
@@ -660,20 +644,10 @@ fn samples_share_work_and_match_separate_runs() {
     let (mean, std) =
         stereoflow::engine::samples::reduce(&samples, stereoflow::engine::samples::Reduce::Mean);
     let written = io::read_disparity(&out.join("left.pfm")).unwrap();
-    let worst = written
-        .data
-        .iter()
-        .zip(&mean.data)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    let worst = max_abs_diff(&written.data, &mean.data);
     assert!(worst <= 1e-4, "mean differs by {worst}");
     let spread = io::read_disparity(&out.join("left.std.npy")).unwrap();
-    let worst = spread
-        .data
-        .iter()
-        .zip(&std.data)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    let worst = max_abs_diff(&spread.data, &std.data);
     assert!(worst <= 1e-4, "std differs by {worst}");
     assert!(out.join("left.std.pfm").is_file() && out.join("left.std.color.png").is_file());
     let o = stereoflow(&[
@@ -697,17 +671,11 @@ fn samples_share_work_and_match_separate_runs() {
 #[test]
 fn confidence_beside_each_disparity_and_min_confidence_drops_pixels() {
     use stereoflow::engine::confidence;
-    use stereoflow::engine::runner::{Engine, NoiseSource, StageTimes, WeightsSource};
+    use stereoflow::engine::runner::StageTimes;
     let d = tempfile::tempdir().unwrap();
     let (l, r) = small_pair(d.path(), "p", 96, 64);
     let (li, ri) = io::read_pair(&l, &r).unwrap();
-    let engine = Engine::load(
-        &WeightsSource::File(weights().into()),
-        candle_core::Device::Cpu,
-        NoiseSource::Seed(0),
-        None,
-    )
-    .unwrap();
+    let engine = tiny_engine(0);
     let mut times = StageTimes::default();
     let disparity = engine.predict(&li, &ri, &mut times).unwrap();
     let (ml, mr) = (confidence::mirror_image(&ri), confidence::mirror_image(&li));
@@ -733,18 +701,15 @@ fn confidence_beside_each_disparity_and_min_confidence_drops_pixels() {
     };
     let out = d.path().join("out");
     run(&out, &["--confidence"]);
-    let worst = |a: &[f32], b: &[f32]| {
-        a.iter()
-            .zip(b)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max)
-    };
     let conf = io::read_disparity(&out.join("left.conf.npy")).unwrap();
-    assert!(worst(&conf.data, &want.data) <= 1e-5, "confidence differs");
+    assert!(
+        max_abs_diff(&conf.data, &want.data) <= 1e-5,
+        "confidence differs"
+    );
     assert!(conf.data.iter().all(|c| (0.0..=1.0).contains(c)));
     let written = io::read_disparity(&out.join("left.pfm")).unwrap();
     assert!(
-        worst(&written.data, &disparity.data) <= 1e-4,
+        max_abs_diff(&written.data, &disparity.data) <= 1e-4,
         "disparity changed"
     );
     assert!(out.join("left.conf.pfm").is_file() && out.join("left.conf.color.png").is_file());

@@ -141,12 +141,7 @@ fn middlebury_test_split_with_method_and_time() {
         &root.join("testQ/Bicycle2/im1.png"),
         &d.path().join("plain"),
     );
-    let worst = disp
-        .data
-        .iter()
-        .zip(&want.data)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    let worst = max_abs_diff(&disp.data, &want.data);
     assert!(
         worst <= 1e-4,
         "submitted disparity differs from a plain run by {worst}"

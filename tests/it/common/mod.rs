@@ -60,6 +60,14 @@ pub fn map_from_fn(w: usize, h: usize, f: impl Fn(usize, usize) -> f32) -> Dispa
     DisparityMap::new(w, h, data)
 }
 
+/// Largest |a - b| over two slices, pairwise.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max)
+}
+
 pub fn assert_close(a: f64, b: f64, tol: f64, what: &str) {
     assert!(
         (a - b).abs() <= tol,
