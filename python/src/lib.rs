@@ -311,12 +311,8 @@ impl Model {
                 r.width, r.height, l.width, l.height
             )));
         }
-        if !(scale > 0.0 && scale <= 1.0) {
-            return Err(value_err(format!("scale {scale}: expected 0 < scale <= 1")));
-        }
-        if samples == 0 || samples > 1024 {
-            return Err(value_err(format!("samples {samples}: expected 1 to 1024")));
-        }
+        let run = PairRun::new(scale, samples, Reduce::Mean, confidence)
+            .map_err(|e| value_err(e.to_string()))?;
         let iters = iters.map_or(self.defaults.0, |(a, b)| [a, b]);
         let steps = steps.unwrap_or(self.defaults.1);
         if iters.contains(&0) || steps == 0 || iters.iter().any(|&n| n > 256) || steps > 256 {
@@ -324,12 +320,6 @@ impl Model {
                 "iters {iters:?}, steps {steps}: each from 1 to 256"
             )));
         }
-        let run = PairRun {
-            scale,
-            samples,
-            reduce: Reduce::Mean,
-            confidence,
-        };
         let maps = py
             .detach(|| -> anyhow::Result<PairMaps> {
                 let mut engine = self

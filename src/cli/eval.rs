@@ -58,7 +58,7 @@ pub struct EvalArgs {
     pub pred_dir: Option<PathBuf>,
     #[command(flatten)]
     pub engine: EngineArgs,
-    /// When the model runs: the pair resized by S (0 < S <= 1), as `infer --scale`; the
+    /// When the model runs: the pair resized by S (0 < S <= 4), as `infer --scale`; the
     /// disparity is brought back to the ground truth's size and pixels.
     #[arg(long, default_value_t = 1.0, value_name = "S")]
     pub scale: f64,
@@ -161,20 +161,16 @@ fn run_and_write(args: &EvalArgs, quiet: bool) -> Result<()> {
     if args.pred_dir.is_some() && model_only {
         bail!("--scale, --samples, --confidence and --timings apply to a model run, not to --pred-dir (which scores the <id>.std.<ext> and <id>.conf.<ext> files beside the predictions)");
     }
-    if !(args.scale > 0.0 && args.scale <= 1.0) {
-        bail!("--scale {}: expected a factor with 0 < S <= 1", args.scale);
-    }
-    if args.samples == 0 || args.samples > 1024 {
-        bail!("--samples {}: expected 1 to 1024", args.samples);
-    }
+    let run = crate::engine::runner::PairRun::new(
+        args.scale,
+        args.samples,
+        crate::engine::samples::Reduce::Mean,
+        args.confidence,
+    )
+    .map_err(|e| anyhow::anyhow!("--{e}"))?;
     let model = match &args.pred_dir {
         None => Some(eval::ModelRun {
-            run: crate::engine::runner::PairRun {
-                scale: args.scale,
-                samples: args.samples,
-                reduce: crate::engine::samples::Reduce::Mean,
-                confidence: args.confidence,
-            },
+            run,
             engine: engine_spec(&args.engine)?,
             max_memory: args
                 .engine

@@ -112,8 +112,9 @@ pub struct InferArgs {
     /// Run only part K of N of the pairs.
     #[arg(long, value_name = "K/N")]
     pub shard: Option<String>,
-    /// Run the model on the pair resized by S (0 < S <= 1), for large images; the disparity
-    /// is scaled by 1/S and resized back, so every output still aligns with the input.
+    /// Run the model on the pair resized by S (0 < S <= 4): below 1 for large images, above
+    /// 1 for finer detail at S^2 times the work; the disparity is scaled by 1/S and resized
+    /// back, so every output still aligns with the input.
     #[arg(long, default_value_t = 1.0, value_name = "S")]
     pub scale: f64,
     /// Colour map range (default: 2nd-98th percentile of each map).
@@ -186,16 +187,13 @@ pub fn run(args: &InferArgs, quiet: bool) -> Result<()> {
             vmin: args.vmin,
             vmax: args.vmax,
         },
-        run: crate::engine::runner::PairRun {
-            scale: parse_scale(args.scale)?,
-            samples: match args.samples {
-                0 => bail!("--samples 0: at least one sample is needed"),
-                n if n > 1024 => bail!("--samples {n}: at most 1024"),
-                n => n,
-            },
-            reduce: args.reduce,
-            confidence: args.confidence || args.min_confidence.is_some(),
-        },
+        run: crate::engine::runner::PairRun::new(
+            args.scale,
+            args.samples,
+            args.reduce,
+            args.confidence || args.min_confidence.is_some(),
+        )
+        .map_err(|e| anyhow::anyhow!("--{e}"))?,
         min_confidence: args
             .min_confidence
             .map(|c| {
@@ -249,13 +247,6 @@ pub fn run(args: &InferArgs, quiet: bool) -> Result<()> {
         }
     }
     Ok(())
-}
-
-fn parse_scale(s: f64) -> Result<f64> {
-    if !(s > 0.0 && s <= 1.0) {
-        bail!("--scale {s}: expected a factor with 0 < S <= 1");
-    }
-    Ok(s)
 }
 
 fn parse_cloud(z_far: Option<f32>, flying_px: f32) -> Result<crate::outputs::depth::CloudOptions> {

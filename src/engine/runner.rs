@@ -320,13 +320,25 @@ impl Engine {
 pub const MIN_SCALED_SIDE: usize = 32;
 
 /// [`scaled_size`], refusing a scale that leaves a side below [`MIN_SCALED_SIDE`] (a pair
-/// already that small is run at its own size only).
+/// already that small is run at its own size only) or makes more pixels than an input may
+/// have (`io::limits::MAX_PIXELS`).
 pub fn checked_scaled_size(
     size: (usize, usize),
     scale: f64,
     what: &Path,
 ) -> Result<(usize, usize)> {
     let run = scaled_size(size, scale);
+    if (run.0 as u64).saturating_mul(run.1 as u64) > io::limits::MAX_PIXELS {
+        bail!(
+            "{}: --scale {scale} makes the {}x{} pair {}x{}, more than the {} pixels a pair may have",
+            what.display(),
+            size.0,
+            size.1,
+            run.0,
+            run.1,
+            io::limits::MAX_PIXELS
+        );
+    }
     if scale < 1.0 && run.0.min(run.1) < MIN_SCALED_SIDE {
         bail!(
             "{}: --scale {scale} makes the {}x{} pair {}x{}, below the {MIN_SCALED_SIDE} pixels per side the model needs; use a larger --scale",
@@ -393,10 +405,12 @@ pub fn predict_scaled_samples(
 }
 
 /// What a run makes of each pair: the model at a scale, its samples and how they combine,
-/// and whether the mirrored pair runs too for a confidence map.
+/// and whether the mirrored pair runs too for a confidence map. Made by [`PairRun::new`],
+/// which checks the ranges for every front end (command line, Python).
 #[derive(Clone, Copy, Debug)]
 pub struct PairRun {
-    /// The pair is run resized by this factor (0 < S <= 1), the disparity brought back.
+    /// The pair is run resized by this factor (0 < S <= [`MAX_SCALE`]), the disparity
+    /// brought back.
     pub scale: f64,
     /// Sampler runs per pair; with more than one, the disparity is their `reduce` and their
     /// spread is kept.
@@ -415,7 +429,31 @@ pub struct PairMaps {
     pub confidence: Option<DisparityMap>,
 }
 
+/// Largest `--scale`: enlarging a pair more than 4 times adds no detail the images have,
+/// and the memory guard bounds what a large factor costs.
+pub const MAX_SCALE: f64 = 4.0;
+
+/// Most sampler runs per pair.
+pub const MAX_SAMPLES: usize = 1024;
+
 impl PairRun {
+    /// A run of `samples` samples at `scale`; an error naming the value out of range
+    /// (`scale ...`, `samples ...`: front ends add their own spelling of the option).
+    pub fn new(scale: f64, samples: usize, reduce: Reduce, confidence: bool) -> Result<PairRun> {
+        if !(scale > 0.0 && scale <= MAX_SCALE) {
+            bail!("scale {scale}: expected a factor with 0 < S <= {MAX_SCALE}");
+        }
+        if samples == 0 || samples > MAX_SAMPLES {
+            bail!("samples {samples}: expected 1 to {MAX_SAMPLES}");
+        }
+        Ok(PairRun {
+            scale,
+            samples,
+            reduce,
+            confidence,
+        })
+    }
+
     /// The size the model runs at for a pair of `size` (width, height) read from `left`,
     /// after checking that it fits `budget` with everything this run holds beside the
     /// engine's own peak (the samples' noises and maps, the mirrored pass's maps).
@@ -439,6 +477,12 @@ impl PairRun {
             // During the mirrored pass: the two mirrored images (3 maps each) and the left
             // disparity it will be checked against.
             extra = extra.saturating_add(7 * map);
+        }
+        if self.scale != 1.0 {
+            // The resized pair (3 maps each) and the samples' maps at the run size before
+            // they are resized back.
+            let run_map = (run_size.0 * run_size.1) as u64 * 4;
+            extra = extra.saturating_add(run_map.saturating_mul(6 + self.samples as u64));
         }
         budget.check(engine, run_size, extra, left)?;
         Ok(run_size)
@@ -534,5 +578,42 @@ impl Budget {
             );
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pair_run_checks_its_ranges() {
+        for scale in [0.25, 1.0, 2.0, MAX_SCALE] {
+            assert!(
+                PairRun::new(scale, 1, Reduce::Mean, false).is_ok(),
+                "{scale}"
+            );
+        }
+        for scale in [0.0, -1.0, MAX_SCALE + 0.5, f64::NAN, f64::INFINITY] {
+            let e = PairRun::new(scale, 1, Reduce::Mean, false).unwrap_err();
+            assert!(e.to_string().starts_with("scale "), "{e}");
+        }
+        for samples in [0, MAX_SAMPLES + 1] {
+            let e = PairRun::new(1.0, samples, Reduce::Mean, false).unwrap_err();
+            assert!(e.to_string().starts_with("samples "), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_scaled_run_stays_within_the_input_limits() {
+        let left = Path::new("l.png");
+        assert_eq!(
+            checked_scaled_size((741, 500), 2.0, left).unwrap(),
+            (1482, 1000)
+        );
+        // 2^27 pixels read fine; four times each way they would be 2^31.
+        let e = checked_scaled_size((1 << 14, 1 << 13), 4.0, left).unwrap_err();
+        assert!(e.to_string().contains("more than the"), "{e}");
+        let e = checked_scaled_size((100, 100), 0.1, left).unwrap_err();
+        assert!(e.to_string().contains("32 pixels"), "{e}");
     }
 }

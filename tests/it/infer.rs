@@ -536,28 +536,31 @@ fn noise_from_file_reproduces_the_fixture_case() {
 /// disparity resized back to the input and multiplied by 1/S (checked against the
 /// same steps done by hand with the engine), aligned with the input.
 #[test]
-fn scale_runs_smaller_and_maps_back() {
+fn scale_resizes_the_run_and_maps_back() {
     use stereoflow::engine::runner::{predict_scaled, StageTimes};
     let d = tempfile::tempdir().unwrap();
     let (l, r) = small_pair(d.path(), "p", 96, 64);
     let engine = tiny_engine(0);
     let (li, ri) = io::read_pair(&l, &r).unwrap();
     let mut times = StageTimes::default();
-    let scaled = predict_scaled(&engine, &li, &ri, 0.5, &mut times).unwrap();
-    assert_eq!(scaled.size(), (96, 64));
-    let small = |img: &io::RgbImage| io::RgbImage {
-        width: 48,
-        height: 32,
-        data: io::resize::bilinear(&img.data, 96, 64, 3, 48, 32),
-    };
-    let direct = engine
-        .predict(&small(&li), &small(&ri), &mut times)
-        .unwrap();
-    let want: Vec<f32> = io::resize::bilinear(&direct.data, 48, 32, 1, 96, 64)
-        .iter()
-        .map(|v| v * 2.0)
-        .collect();
-    assert_eq!(scaled.data, want);
+    // Smaller for large images, larger for finer detail: the same resize, run, resize back.
+    for (scale, (w, h)) in [(0.5, (48, 32)), (1.5, (144, 96))] {
+        let scaled = predict_scaled(&engine, &li, &ri, scale, &mut times).unwrap();
+        assert_eq!(scaled.size(), (96, 64));
+        let resized = |img: &io::RgbImage| io::RgbImage {
+            width: w,
+            height: h,
+            data: io::resize::bilinear(&img.data, 96, 64, 3, w, h),
+        };
+        let direct = engine
+            .predict(&resized(&li), &resized(&ri), &mut times)
+            .unwrap();
+        let want: Vec<f32> = io::resize::bilinear(&direct.data, w, h, 1, 96, 64)
+            .iter()
+            .map(|v| v * (96.0 / w as f32))
+            .collect();
+        assert_eq!(scaled.data, want, "--scale {scale}");
+    }
     // Through the command line: the output has the input's size; S = 1 is the plain run.
     let out = d.path().join("out");
     let o = stereoflow(&[
@@ -579,7 +582,7 @@ fn scale_runs_smaller_and_maps_back() {
         io::read_disparity(&out.join("left.pfm")).unwrap().size(),
         (96, 64)
     );
-    for bad in ["0", "1.5", "-1", "nan"] {
+    for bad in ["0", "4.5", "-1", "nan", "inf"] {
         let arg = format!("--scale={bad}");
         let o = stereoflow(&[
             "--quiet",
