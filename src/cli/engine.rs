@@ -67,18 +67,6 @@ pub enum PrecisionName {
     Bf16,
 }
 
-fn parse_device(name: DeviceName) -> Result<candle_core::Device> {
-    match name {
-        DeviceName::Cpu => Ok(candle_core::Device::Cpu),
-        DeviceName::Cuda => {
-            if !cfg!(feature = "cuda") {
-                bail!("--device cuda: this build has no CUDA support (rebuild with `cargo build --release --features cuda`)");
-            }
-            candle_core::Device::new_cuda(0).map_err(|e| anyhow::anyhow!("--device cuda: {e}"))
-        }
-    }
-}
-
 /// Most ConvGRU iterations per stage and Euler steps per sampler a run accepts: far above
 /// every configuration's defaults (at most 32 and 4), below what would run for hours.
 pub const MAX_ITERS: usize = 256;
@@ -115,7 +103,7 @@ pub fn engine_spec(args: &EngineArgs) -> Result<EngineSpec> {
             .weights
             .clone()
             .map_or(WeightsSource::BuiltIn, WeightsSource::File),
-        device: parse_device(args.device)?,
+        device: crate::engine::device::open(args.device == DeviceName::Cuda)?,
         noise: args
             .noise
             .clone()

@@ -15,6 +15,7 @@
 
 pub mod confidence;
 pub mod config;
+pub mod device;
 pub mod dit;
 pub mod dpt;
 pub mod encoders;

@@ -387,10 +387,10 @@ impl StereoFlow {
         taps: &mut Taps,
     ) -> Result<Vec<Tensor>> {
         let mut f = self.features(left, right, taps)?;
-        taps.mark("encoders");
+        taps.mark("encoders", left.device())?;
         let mut stage1 = Some(self.stage1_prior(&f, opts, taps)?);
         f.release_stage1_inputs();
-        taps.mark("stage1");
+        taps.mark("stage1", left.device())?;
         let mut shared2: Option<Stage2Shared> = None;
         let mut outs = Vec::with_capacity(noises.len());
         for (i, noise) in noises.iter().enumerate() {
@@ -403,7 +403,7 @@ impl StereoFlow {
             if i + 1 == noises.len() {
                 stage1 = None; // the last sample: free stage 1's volume before stage 2 runs
             }
-            taps.mark("stage1");
+            taps.mark("stage1", left.device())?;
             let x = if opts.stage1_only {
                 x1
             } else {
@@ -421,7 +421,7 @@ impl StereoFlow {
                 self.stage2_from(&f, shared, &x1, &noise.stage2, opts2, taps)?
             };
             let out = super::ops::crop(&x, f.pads)?;
-            taps.mark("stage2");
+            taps.mark("stage2", left.device())?;
             taps.put("final", &out);
             outs.push(out);
         }

@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
-use candle_core::Tensor;
+use candle_core::{Device, Tensor};
 
 /// Tensors by tap name, and (when timing) the wall time between stage marks:
 /// the hook through which `infer --timings` and the benchmarks time the one
@@ -38,13 +38,16 @@ impl Taps {
     }
 
     /// Ends the stage `name`: its wall time is the time since the previous mark (or since
-    /// the taps were made).
-    pub fn mark(&mut self, name: &'static str) {
+    /// the taps were made). When timing, it first waits for `device` to finish the queued
+    /// work: a GPU's ops return before they have run.
+    pub fn mark(&mut self, name: &'static str, device: &Device) -> candle_core::Result<()> {
         if let Some((last, stages)) = &mut self.clock {
+            device.synchronize()?;
             let now = Instant::now();
             stages.push((name, (now - *last).as_secs_f64()));
             *last = now;
         }
+        Ok(())
     }
 
     /// Seconds of stage `name` (0 if it was not marked).

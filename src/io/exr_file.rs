@@ -71,7 +71,7 @@ fn check_claimed_size(path: &Path) -> Result<()> {
 
 pub fn read_exr(path: &Path) -> Result<DisparityMap> {
     check_claimed_size(path)?;
-    let decoded = super::decoder_guard::catch(|| {
+    let decoded = super::panic_guard::catch(|| {
         read()
             .no_deep_data()
             .largest_resolution_level()

@@ -41,7 +41,7 @@ const MAX_DECODED_BYTES: u64 = 1 << 30;
 pub fn decode_image(path: &Path) -> Result<image::DynamicImage> {
     image_size(path)?;
     let reader = open_limited(path)?;
-    super::decoder_guard::catch(|| reader.decode())
+    super::panic_guard::catch(|| reader.decode())
         .with_context(|| {
             format!(
                 "{}: corrupt image (the decoder failed on it)",
@@ -85,7 +85,7 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
 /// Image size from the file header only (cheap: no pixel decoding).
 pub fn image_size(path: &Path) -> Result<(usize, usize)> {
     let reader = open_limited(path)?;
-    let (w, h) = super::decoder_guard::catch(|| reader.into_dimensions())
+    let (w, h) = super::panic_guard::catch(|| reader.into_dimensions())
         .with_context(|| {
             format!(
                 "{}: corrupt image header (the decoder failed on it)",

@@ -5,7 +5,6 @@
 
 pub mod atomic;
 pub mod colormap;
-pub mod decoder_guard;
 pub mod disparity;
 pub mod exr_file;
 pub mod image_file;
@@ -13,6 +12,7 @@ pub mod kitti_png;
 pub mod limits;
 pub mod map;
 pub mod npy;
+pub mod panic_guard;
 pub mod paths;
 pub mod pfm;
 pub mod resize;

@@ -61,7 +61,7 @@ pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
     let mut last_error = None;
     // Nested dicts first: a top-level dict of dicts holds no tensors itself.
     for key in [Some("state_dict"), Some("model"), None] {
-        let loaded = crate::io::decoder_guard::catch(|| load_checked(path, key, &entry_sizes))
+        let loaded = crate::io::panic_guard::catch(|| load_checked(path, key, &entry_sizes))
             .unwrap_or_else(|| Err(anyhow::anyhow!("the pickle reader failed on this file")));
         match loaded {
             Ok(tensors) if !tensors.is_empty() => return Ok(tensors),

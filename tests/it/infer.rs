@@ -405,7 +405,12 @@ fn bad_input() {
             s(&out),
         ],
         &out,
-        "cuda",
+        // A CUDA build on a machine without a GPU names what is missing instead.
+        if cfg!(feature = "cuda") {
+            "--device cuda: "
+        } else {
+            "--device cuda: this build has no CUDA support"
+        },
     );
 }
 
