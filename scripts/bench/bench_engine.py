@@ -4,6 +4,7 @@ random weights and the same input, with equal thread counts, in one command.
 
   .venv-ref/bin/python scripts/bench/bench_engine.py [--config stereoflow-s] \
       [--sizes 512x256,960x540] [--threads 1,2] [--repeats 3] [--precision f32,bf16]
+      [--device cuda --binary target-cuda/release/stereoflow]
 
 Per size it prints the time of each stage (encoders = padding, normalisation, ViT/DPT,
 cnet, fnet; stage 1 = volume, hourglass, GRU, upsampling and StereoDiT_1/8 sampling;
@@ -22,7 +23,10 @@ speed (this VM's varies by 10-30 % over minutes) reaches both sides alike. With
 PyTorch's first pass is cold, its later ones run in the warm process; each Rust pass is
 cold, weights already loaded). --precision runs the Rust side once per listed
 `--precision` (bf16: AMX), each against the same PyTorch (f32) passes. Needs the release
-binary (built here) and torch.
+binary (built here unless --binary names one) and torch. --device cuda runs both sides on
+the first NVIDIA GPU (PyTorch with CUDA, the Rust binary of scripts/tools/build_cuda.sh), each
+stage's time taken after the GPU has finished it; the FMA peak is then not measured (no
+% peak), and PyTorch's peak is its process's resident memory plus its largest CUDA allocation.
 """
 import argparse
 import json
@@ -76,22 +80,26 @@ import json, resource, sys, time
 import torch
 sys.path.insert(0, ROOT)
 torch.set_num_threads(THREADS)
+DEV = torch.device(DEVICE)
+sync = torch.cuda.synchronize if DEV.type == "cuda" else (lambda: None)
 from scripts.reference.model import StereoFlow
 from scripts.reference.sfio import load_safetensors, read_png
 tensors, meta = load_safetensors(WEIGHTS)
 cfg = json.loads(meta["config"])
-model = StereoFlow(cfg).eval()
+model = StereoFlow(cfg).eval().to(DEV)
 missing, unexpected = model.load_state_dict(tensors, strict=False)
 assert not [k for k in missing if not k.endswith("num_batches_tracked") and "repa" not in k and "mask_token" not in k], missing
 img = lambda p: torch.from_numpy(read_png(p)[..., :3].astype("float32")).permute(2, 0, 1)[None].contiguous()
-l, r = img(LEFT), img(RIGHT)
+l, r = img(LEFT).to(DEV), img(RIGHT).to(DEV)
 marks = {}
 class Clock:
     def __call__(self, name, t):
         if name in ("fnet.fmap_r", "dit1.out", "final"):
+            sync()
             marks[name] = time.perf_counter()
 def run():
     marks.clear()
+    sync()
     t0 = time.perf_counter()
     with torch.no_grad():
         model(l, r, seed=0, tap=Clock())
@@ -122,7 +130,8 @@ for _ in range(WARMUP):
     run()
 for line in sys.stdin:
     if line.strip() == "peak":
-        print(json.dumps({"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}), flush=True)
+        gpu = torch.cuda.max_memory_allocated() if "torch" in globals() and torch.cuda.is_initialized() else 0
+        print(json.dumps({"peak_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss + gpu / 1024) / 1024}), flush=True)
         break
     print(json.dumps(commands[line.strip()]()), flush=True)
 """
@@ -150,8 +159,9 @@ commands = {"run": run}
 class TorchSide:
     """The PyTorch reference in a process of its own, timing one pass per `run()`."""
 
-    def __init__(self, weights, left, right, threads, warmup):
+    def __init__(self, weights, left, right, threads, warmup, device="cpu"):
         code = ((TORCH_CHILD + SERVE).replace("ROOT", repr(ROOT)).replace("THREADS", str(threads)).replace("WARMUP", str(warmup))
+                .replace("DEVICE", repr(device))
                 .replace("WEIGHTS", repr(weights)).replace("LEFT", repr(left)).replace("RIGHT", repr(right)))
         self.p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
@@ -208,8 +218,8 @@ class RustSide:
     """The Rust binary, a fresh process per timed pass (a list file of `warmup` + 1 pairs:
     the warm-up pairs' times, measured alone once, are subtracted)."""
 
-    def __init__(self, binary, weights, left, right, threads, warmup, precision):
-        self.binary, self.weights, self.left, self.right = binary, weights, left, right
+    def __init__(self, binary, weights, left, right, threads, warmup, precision, device="cpu"):
+        self.binary, self.weights, self.left, self.right, self.device = binary, weights, left, right, device
         self.threads, self.warmup, self.precision = threads, warmup, precision
         self.warm = self.times(warmup)[0] if warmup else {"encoders": 0.0, "stage 1": 0.0, "stage 2": 0.0}
         self.peak_kb = 0
@@ -221,7 +231,7 @@ class RustSide:
                 f.write(f"{self.left} {self.right} p{i}\n")
         c = ["/usr/bin/time", "-v", self.binary, "--threads", str(self.threads), "--quiet", "infer", "--list", lst,
              "-o", os.path.join(OUT, "rust-out"), "--format", "pfm", "--weights", self.weights, "--seed", "0", "--timings",
-             "--precision", self.precision]
+             "--precision", self.precision, "--device", self.device]
         p = subprocess.run(c, capture_output=True, text=True)
         if p.returncode != 0:
             raise SystemExit(p.stderr)
@@ -250,23 +260,36 @@ def main():
     ap.add_argument("--ort", action="store_true",
                     help="also time ONNX Runtime (CPU provider) on the reference's ONNX export "
                          "(scripts/reference/export_onnx.py; needs onnx, onnxscript, onnxruntime)")
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
+                    help="where both sides run (cuda: PyTorch with CUDA and a binary built with the cuda feature)")
+    ap.add_argument("--binary", help="the stereoflow binary to time (default: cargo builds target/release/stereoflow)")
     a = ap.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in a.sizes.split(",")]
-    subprocess.run(["cargo", "build", "--release", "--quiet", "--bin", "stereoflow", "--example", "fma_peak"],
-                   cwd=ROOT, check=True)
     target = os.environ.get("CARGO_TARGET_DIR", os.path.join(ROOT, "target"))
-    binary = os.path.join(target, "release", "stereoflow")
     peak_bin = os.path.join(target, "release", "examples", "fma_peak")
+    if a.binary:
+        binary = os.path.abspath(a.binary)
+    else:
+        subprocess.run(["cargo", "build", "--release", "--quiet", "--bin", "stereoflow", "--example", "fma_peak"],
+                       cwd=ROOT, check=True)
+        binary = os.path.join(target, "release", "stereoflow")
 
     def fma_peak(threads):
-        """GFLOP/s of this CPU's f32 FMA at `threads` threads (examples/fma_peak.rs)."""
+        """GFLOP/s of this CPU's f32 FMA at `threads` threads (examples/fma_peak.rs); NaN on
+        a GPU run, or when --binary skipped building the microbenchmark."""
+        if a.device == "cuda" or not os.path.exists(peak_bin):
+            return float("nan"), "not measured"
         out = subprocess.run([peak_bin, str(threads), "2"], capture_output=True, text=True, check=True).stdout
         return float(re.search(r"([0-9.]+) GFLOP/s", out).group(1)), out.strip()
     weights, pairs = prepare(a.config, sizes)
     import platform
     cpu = next((l.split(":")[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
     import torch
-    print(f"{a.config}, random weights, iters and steps of the config; "
+    if a.device == "cuda":
+        if not torch.cuda.is_available():
+            raise SystemExit("bench_engine.py --device cuda: PyTorch sees no CUDA GPU here")
+        cpu = f"{torch.cuda.get_device_name(0)}, host {cpu}"
+    print(f"{a.config} on {a.device}, random weights, iters and steps of the config; "
           f"{a.warmup} warm-up and {a.repeats} timed run(s) per side, taking turns, medians; "
           f"{os.cpu_count()} cores ({cpu}); torch {torch.__version__}")
     print("GFLOP: matmuls, convolutions and attention as torch's flop counter counts them (2 per "
@@ -282,8 +305,8 @@ def main():
         for size in sizes:
             l, r = pairs[size]
             precisions = a.precision.split(",")
-            torch_side = TorchSide(weights, l, r, threads, a.warmup)
-            rust_sides = {p: RustSide(binary, weights, l, r, threads, a.warmup, p) for p in precisions}
+            torch_side = TorchSide(weights, l, r, threads, a.warmup, a.device)
+            rust_sides = {p: RustSide(binary, weights, l, r, threads, a.warmup, p, a.device) for p in precisions}
             torch_runs, rust_runs = [], {p: [] for p in precisions}
             flops = torch_side.flops()
             ort_side = OrtSide(onnx_export(a.config, weights, size, l, r), threads, a.warmup) if a.ort else None

@@ -165,6 +165,7 @@ class StereoFlow(nn.Module):
         B, _, Hp, Wp = lp.shape
         if noise is None:
             noise = self.sample_noise((B, 1, Hp, Wp), generator, seed)
+        noise = {k: v.to(lp.device) for k, v in noise.items()}  # drawn on the CPU
         if tap:
             tap("noise.stage1", noise["stage1"])
             tap("noise.stage2", noise["stage2"])

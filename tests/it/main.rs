@@ -24,4 +24,5 @@ mod parity_tiny;
 mod parity_tiny_lk;
 mod parity_tiny_vit;
 mod safety;
+mod scripts;
 mod submission;
