@@ -486,38 +486,49 @@ pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
 /// the CPU has it, else fastmath's exp), the sum over f32 lanes added in f64. Shared by
 /// softmax and the attention kernels.
 pub(super) fn softmax_row(dst: &mut [f32], src: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if fastmath::Isa::best() != fastmath::Isa::Portable {
-        // SAFETY: every Isa but Portable has AVX2 and FMA.
-        return unsafe { softmax_row_avx2(dst, src) };
-    }
-    softmax_row_portable(dst, src)
-}
-
-fn softmax_row_portable(dst: &mut [f32], src: &[f32]) {
-    let max = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-    fastmath::map1(dst, src, move |v| fastmath::exp(v - max));
-    let inv = 1.0 / lane_sum(dst, |v| v) as f32;
+    let total = exp_shifted_sum(dst, src, row_max(src));
+    let inv = 1.0 / total as f32;
     for d in dst.iter_mut() {
         *d *= inv;
     }
 }
 
-/// [`softmax_row`] in three AVX2 passes: the max, exp and the sum together (8 f32 lanes
-/// over blocks of 4096 values, each block's lanes added in f64, like [`lane_sum`]'s 16), the
-/// scale.
+/// The largest value of a row (-inf for an empty one); a NaN is passed over, as
+/// `f32::max` does.
+pub(super) fn row_max(src: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if fastmath::Isa::best() != fastmath::Isa::Portable {
+        // SAFETY: every Isa but Portable has AVX2 and FMA.
+        return unsafe { row_max_avx2(src) };
+    }
+    src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v))
+}
+
+/// dst = exp(src - max), returning the sum of dst in f64: the middle pass of
+/// [`softmax_row`], and one key chunk's pass of the attention's online softmax.
+pub(super) fn exp_shifted_sum(dst: &mut [f32], src: &[f32], max: f32) -> f64 {
+    assert_eq!(dst.len(), src.len());
+    #[cfg(target_arch = "x86_64")]
+    if fastmath::Isa::best() != fastmath::Isa::Portable {
+        // SAFETY: every Isa but Portable has AVX2 and FMA.
+        return unsafe { exp_shifted_sum_avx2(dst, src, max) };
+    }
+    fastmath::map1(dst, src, move |v| fastmath::exp(v - max));
+    lane_sum(dst, |v| v)
+}
+
+/// [`row_max`] over 8 lanes.
 ///
 /// # Safety
 /// The CPU has AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn softmax_row_avx2(dst: &mut [f32], src: &[f32]) {
+unsafe fn row_max_avx2(src: &[f32]) -> f32 {
     use std::arch::x86_64::*;
-    assert_eq!(dst.len(), src.len());
     // max_ps(v, acc) keeps acc where v is NaN, as f32::max in the portable fold does.
     let mut acc = _mm256_set1_ps(f32::NEG_INFINITY);
     let chunks = src.chunks_exact(8);
-    let mut max = chunks
+    let max = chunks
         .remainder()
         .iter()
         .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
@@ -527,8 +538,20 @@ unsafe fn softmax_row_avx2(dst: &mut [f32], src: &[f32]) {
     }
     let mut l = [0f32; 8];
     _mm256_storeu_ps(l.as_mut_ptr(), acc);
-    max = l.iter().fold(max, |m, &v| m.max(v));
+    l.iter().fold(max, |m, &v| m.max(v))
+}
+
+/// [`exp_shifted_sum`] with AVX2: 8 f32 lanes over blocks of 4096 values, each block's
+/// lanes added in f64, like [`lane_sum`]'s 16.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_shifted_sum_avx2(dst: &mut [f32], src: &[f32], max: f32) -> f64 {
+    use std::arch::x86_64::*;
     let m = _mm256_set1_ps(max);
+    let mut l = [0f32; 8];
     let mut total = 0f64;
     for (d, s) in dst.chunks_mut(4096).zip(src.chunks(4096)) {
         let mut lanes = _mm256_setzero_ps();
@@ -549,6 +572,28 @@ unsafe fn softmax_row_avx2(dst: &mut [f32], src: &[f32]) {
         _mm256_storeu_ps(l.as_mut_ptr(), lanes);
         total += l.iter().map(|&v| v as f64).sum::<f64>() + tail;
     }
+    total
+}
+
+/// The portable [`softmax_row`], which the AVX2 passes are tested against.
+#[cfg(test)]
+fn softmax_row_portable(dst: &mut [f32], src: &[f32]) {
+    let max = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    fastmath::map1(dst, src, move |v| fastmath::exp(v - max));
+    let inv = 1.0 / lane_sum(dst, |v| v) as f32;
+    for d in dst.iter_mut() {
+        *d *= inv;
+    }
+}
+
+/// [`softmax_row`] by its AVX2 passes.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA.
+#[cfg(all(test, target_arch = "x86_64"))]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softmax_row_avx2(dst: &mut [f32], src: &[f32]) {
+    let total = exp_shifted_sum_avx2(dst, src, row_max_avx2(src));
     let inv = 1.0 / total as f32;
     for d in dst.iter_mut() {
         *d *= inv;

@@ -594,9 +594,13 @@ impl candle_core::CustomOp1 for Resize {
     }
 }
 
-/// Floats a task of the f32 attention aims to hold: its scores and their softmax, each
-/// query rows x keys (2 MB, in L2; at least 16 rows, so over 8k keys a task holds more).
+/// Floats a task of the f32 attention holds: its scores and their softmax, each query rows
+/// x keys (2 MB). Where even 16 rows of all the keys would not fit (over 16k keys: a
+/// StereoDiT at full resolution), the task takes its keys a chunk at a time.
 const ATTENTION_TASK_FLOATS: usize = 512 * 1024;
+
+/// Query rows per task of the f32 attention, at most.
+const ATTENTION_MAX_ROWS: usize = 128;
 
 /// The attention op of q, k, v: one shape check, then the bf16 (AMX) or the f32 kernel.
 struct Attention {
@@ -644,8 +648,10 @@ impl CustomOp3 for Attention {
 
 /// The f32 attention over `heads` (batch x heads) of l queries and lk keys: per head and
 /// block of query rows, S = q k^T into a buffer of the task's own, the softmax of each row,
-/// then times v into the output rows. Scores never leave the cache, where the candle
-/// composition writes and rereads an (L x Lk) matrix per head.
+/// then times v into the output rows. Scores never leave the task's buffer, where the candle
+/// composition writes and rereads an (L x Lk) matrix per head. Over 16k keys the keys come
+/// a chunk at a time with an online softmax (running max and sum per row, the output
+/// rescaled as the max grows), so that the buffer stays within [`ATTENTION_TASK_FLOATS`].
 #[allow(clippy::too_many_arguments)]
 fn attention_f32(
     q: &[f32],
@@ -657,10 +663,29 @@ fn attention_f32(
     d: usize,
     dv: usize,
 ) -> Vec<f32> {
+    let fit = ATTENTION_TASK_FLOATS / (2 * lk).max(1);
+    if fit >= 16 {
+        let rows = fit.min(ATTENTION_MAX_ROWS).min(l.max(1));
+        attention_f32_blocks(q, k, v, (heads, l, lk, d, dv), rows, lk)
+    } else {
+        let rows = ATTENTION_MAX_ROWS.min(l.max(1));
+        let chunk = (ATTENTION_TASK_FLOATS / (2 * rows)).max(1);
+        attention_f32_blocks(q, k, v, (heads, l, lk, d, dv), rows, chunk)
+    }
+}
+
+/// [`attention_f32`] with `rows` query rows per task and keys taken `chunk` at a time (all
+/// at once, the plain softmax, when `chunk >= lk`).
+fn attention_f32_blocks(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    (heads, l, lk, d, dv): (usize, usize, usize, usize, usize),
+    rows: usize,
+    chunk: usize,
+) -> Vec<f32> {
     let mut out = vec![0f32; heads * l * dv];
-    let rows = (ATTENTION_TASK_FLOATS / (2 * lk).max(1))
-        .clamp(16, 128)
-        .min(l.max(1));
+    let chunk = chunk.clamp(1, lk.max(1));
     // One task per head and block of query rows.
     let tasks: Vec<(usize, usize, &mut [f32])> = out
         .chunks_mut(l * dv)
@@ -675,65 +700,98 @@ fn attention_f32(
         .into_par_iter()
         .for_each_init(Vec::new, |scores: &mut Vec<f32>, (head, r0, dst)| {
             let n = dst.len() / dv;
-            scores.resize(2 * n * lk, 0.0);
-            let (s, p) = scores.split_at_mut(n * lk);
-            let (qh, kh, vh) = (
-                &q[(head * l + r0) * d..],
-                &k[head * lk * d..],
-                &v[head * lk * dv..],
-            );
-            // SAFETY: s is n x lk (row stride lk); lhs the n x d query rows (row stride d);
-            // rhs k^T, d x lk read from the lk x d keys (column stride d, row stride 1).
-            unsafe {
-                gemm::gemm(
-                    n,
-                    lk,
-                    d,
-                    s.as_mut_ptr(),
-                    1,
-                    lk as isize,
-                    false,
-                    qh.as_ptr(),
-                    1,
-                    d as isize,
-                    kh.as_ptr(),
-                    d as isize,
-                    1,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                );
+            scores.resize(2 * n * chunk, 0.0);
+            let (s, p) = scores.split_at_mut(n * chunk);
+            let qh = &q[(head * l + r0) * d..];
+            let (kh, vh) = (&k[head * lk * d..], &v[head * lk * dv..]);
+            // Per row: the largest score so far and the sum of exp(score - that max).
+            let mut maxes = vec![f32::NEG_INFINITY; n];
+            let mut sums = vec![0f64; n];
+            for c0 in (0..lk).step_by(chunk) {
+                let c = chunk.min(lk - c0);
+                let (s, p) = (&mut s[..n * c], &mut p[..n * c]);
+                // SAFETY: s is n x c (row stride c); lhs the n x d query rows (row stride
+                // d); rhs this chunk's k^T, d x c read from c x d keys (column stride d).
+                unsafe {
+                    gemm::gemm(
+                        n,
+                        c,
+                        d,
+                        s.as_mut_ptr(),
+                        1,
+                        c as isize,
+                        false,
+                        qh.as_ptr(),
+                        1,
+                        d as isize,
+                        kh[c0 * d..].as_ptr(),
+                        d as isize,
+                        1,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                if c == lk {
+                    for (prow, srow) in p.chunks_exact_mut(lk).zip(s.chunks_exact(lk)) {
+                        crate::fused::softmax_row(prow, srow);
+                    }
+                } else {
+                    let rescale = c0 > 0;
+                    for (i, (prow, srow)) in
+                        p.chunks_exact_mut(c).zip(s.chunks_exact(c)).enumerate()
+                    {
+                        let max = crate::fused::row_max(srow).max(maxes[i]);
+                        // A row of -inf scores so far contributes nothing (exp gives 0).
+                        let shift = if max == f32::NEG_INFINITY { 0.0 } else { max };
+                        if rescale && shift != maxes[i] {
+                            let f = fastmath::exp(maxes[i] - shift);
+                            sums[i] *= f as f64;
+                            for o in &mut dst[i * dv..(i + 1) * dv] {
+                                *o *= f;
+                            }
+                        }
+                        maxes[i] = shift;
+                        sums[i] += crate::fused::exp_shifted_sum(prow, srow, shift);
+                    }
+                }
+                // SAFETY: dst is n x dv (row stride dv); lhs the n x c weights; rhs this
+                // chunk's c x dv values (row stride dv). The first chunk writes dst, the
+                // others add to it.
+                unsafe {
+                    gemm::gemm(
+                        n,
+                        dv,
+                        c,
+                        dst.as_mut_ptr(),
+                        1,
+                        dv as isize,
+                        c0 > 0,
+                        p.as_ptr(),
+                        1,
+                        c as isize,
+                        vh[c0 * dv..].as_ptr(),
+                        1,
+                        dv as isize,
+                        if c0 > 0 { 1.0 } else { 0.0 },
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
             }
-            for (prow, srow) in p.chunks_exact_mut(lk).zip(s.chunks_exact(lk)) {
-                crate::fused::softmax_row(prow, srow);
-            }
-            // SAFETY: dst is n x dv (row stride dv); lhs the n x lk probabilities; rhs the
-            // lk x dv values (row stride dv).
-            unsafe {
-                gemm::gemm(
-                    n,
-                    dv,
-                    lk,
-                    dst.as_mut_ptr(),
-                    1,
-                    dv as isize,
-                    false,
-                    p.as_ptr(),
-                    1,
-                    lk as isize,
-                    vh.as_ptr(),
-                    1,
-                    dv as isize,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                );
+            if chunk < lk {
+                for (row, &sum) in dst.chunks_exact_mut(dv).zip(&sums) {
+                    let inv = 1.0 / sum as f32;
+                    for o in row {
+                        *o *= inv;
+                    }
+                }
             }
         });
     out
@@ -2564,6 +2622,54 @@ pub(crate) mod tests {
                 );
             }
         }
+    }
+
+    /// The online softmax over key chunks against candle's softmax(q k^T) v: random shapes,
+    /// chunks from one key to all but one, a last chunk shorter than the others, peaked
+    /// rows whose max arrives late; and a call over 16k keys, which takes the chunked path.
+    #[test]
+    fn attention_by_key_chunks_matches_the_composition() {
+        let dev = Device::Cpu;
+        // Shapes drawn from the deterministic values: below(n) is in 0..n.
+        let draws = values(24 * 8, 77);
+        let mut next = draws.iter();
+        let mut below = |n: usize| ((next.next().unwrap() + 1.0) / 2.0 * n as f32) as usize % n;
+        let composed = |q: &Tensor, k: &Tensor, v: &Tensor| {
+            candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap())
+                .unwrap()
+                .matmul(v)
+                .unwrap()
+        };
+        for case in 0..24u64 {
+            let (h, l, d) = (1 + below(3), 1 + below(40), 1 + below(24));
+            let (lk, dv) = (1 + below(300), 1 + below(24));
+            let rows = 1 + below(l);
+            let chunk = [1, 1 + below(lk), lk.saturating_sub(1).max(1)][case as usize % 3];
+            let seed = 1000 + 3 * case;
+            let q = (Tensor::from_vec(values(h * l * d, seed), (1, h, l, d), &dev).unwrap() * 4.0)
+                .unwrap();
+            let k = Tensor::from_vec(values(h * lk * d, seed + 1), (1, h, lk, d), &dev).unwrap();
+            let v = Tensor::from_vec(values(h * lk * dv, seed + 2), (1, h, lk, dv), &dev).unwrap();
+            let want = composed(&q, &k, &v);
+            let [qs, ks, vs] =
+                [&q, &k, &v].map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let got = attention_f32_blocks(&qs, &ks, &vs, (h, l, lk, d, dv), rows, chunk);
+            let got = Tensor::from_vec(got, (1, h, l, dv), &dev).unwrap();
+            let diff = max_diff(&got, &want);
+            assert!(
+                diff <= 2e-6,
+                "case {:?}: max diff {diff}",
+                (h, l, d, lk, dv, rows, chunk)
+            );
+        }
+        // Over 16k keys: the op itself chunks them.
+        let (l, d, lk) = (9, 8, 17_000);
+        let q = (Tensor::from_vec(values(l * d, 5), (1, 1, l, d), &dev).unwrap() * 4.0).unwrap();
+        let k = Tensor::from_vec(values(lk * d, 6), (1, 1, lk, d), &dev).unwrap();
+        let v = Tensor::from_vec(values(lk * d, 7), (1, 1, lk, d), &dev).unwrap();
+        let got = attention(&q, &k, &v).unwrap().unwrap();
+        let diff = max_diff(&got, &composed(&q, &k, &v));
+        assert!(diff <= 2e-6, "17000 keys: max diff {diff}");
     }
 
     /// Convolving a band of output rows at a time (down to one row per band, where every
