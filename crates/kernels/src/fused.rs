@@ -486,6 +486,16 @@ pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
 /// the CPU has it, else fastmath's exp), the sum over f32 lanes added in f64. Shared by
 /// softmax and the attention kernels.
 pub(super) fn softmax_row(dst: &mut [f32], src: &[f32]) {
+    softmax_row_by(dst, src, row_max, exp_shifted_sum)
+}
+
+/// [`softmax_row`] from its two passes: the dispatched ones, or (in tests) one ISA's.
+fn softmax_row_by(
+    dst: &mut [f32],
+    src: &[f32],
+    row_max: impl Fn(&[f32]) -> f32,
+    exp_shifted_sum: impl Fn(&mut [f32], &[f32], f32) -> f64,
+) {
     let total = exp_shifted_sum(dst, src, row_max(src));
     let inv = 1.0 / total as f32;
     for d in dst.iter_mut() {
@@ -501,6 +511,10 @@ pub(super) fn row_max(src: &[f32]) -> f32 {
         // SAFETY: every Isa but Portable has AVX2 and FMA.
         return unsafe { row_max_avx2(src) };
     }
+    row_max_portable(src)
+}
+
+fn row_max_portable(src: &[f32]) -> f32 {
     src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v))
 }
 
@@ -513,6 +527,10 @@ pub(super) fn exp_shifted_sum(dst: &mut [f32], src: &[f32], max: f32) -> f64 {
         // SAFETY: every Isa but Portable has AVX2 and FMA.
         return unsafe { exp_shifted_sum_avx2(dst, src, max) };
     }
+    exp_shifted_sum_portable(dst, src, max)
+}
+
+fn exp_shifted_sum_portable(dst: &mut [f32], src: &[f32], max: f32) -> f64 {
     fastmath::map1(dst, src, move |v| fastmath::exp(v - max));
     lane_sum(dst, |v| v)
 }
@@ -573,31 +591,6 @@ unsafe fn exp_shifted_sum_avx2(dst: &mut [f32], src: &[f32], max: f32) -> f64 {
         total += l.iter().map(|&v| v as f64).sum::<f64>() + tail;
     }
     total
-}
-
-/// The portable [`softmax_row`], which the AVX2 passes are tested against.
-#[cfg(test)]
-fn softmax_row_portable(dst: &mut [f32], src: &[f32]) {
-    let max = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-    fastmath::map1(dst, src, move |v| fastmath::exp(v - max));
-    let inv = 1.0 / lane_sum(dst, |v| v) as f32;
-    for d in dst.iter_mut() {
-        *d *= inv;
-    }
-}
-
-/// [`softmax_row`] by its AVX2 passes.
-///
-/// # Safety
-/// The CPU has AVX2 and FMA.
-#[cfg(all(test, target_arch = "x86_64"))]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn softmax_row_avx2(dst: &mut [f32], src: &[f32]) {
-    let total = exp_shifted_sum_avx2(dst, src, row_max_avx2(src));
-    let inv = 1.0 / total as f32;
-    for d in dst.iter_mut() {
-        *d *= inv;
-    }
 }
 
 struct SoftmaxLastDim;
@@ -1807,9 +1800,14 @@ mod tests {
                 src[5] = f32::NAN;
             }
             let (mut want, mut got) = (vec![0f32; len], vec![0f32; len]);
-            softmax_row_portable(&mut want, &src);
-            // SAFETY: the CPU has AVX2 and FMA (checked above).
-            unsafe { softmax_row_avx2(&mut got, &src) };
+            softmax_row_by(&mut want, &src, row_max_portable, exp_shifted_sum_portable);
+            // SAFETY (both closures): the CPU has AVX2 and FMA (checked above).
+            softmax_row_by(
+                &mut got,
+                &src,
+                |s| unsafe { row_max_avx2(s) },
+                |d, s, m| unsafe { exp_shifted_sum_avx2(d, s, m) },
+            );
             for (k, (a, b)) in got.iter().zip(&want).enumerate() {
                 // Relative to the value down to the smallest normal float (the -inf entry's
                 // output is about 1e-39): tiny outputs are checked too.

@@ -686,6 +686,8 @@ fn attention_f32_blocks(
 ) -> Vec<f32> {
     let mut out = vec![0f32; heads * l * dv];
     let chunk = chunk.clamp(1, lk.max(1));
+    // Keys in several chunks: the online softmax, each output row normalised at the end.
+    let online = chunk < lk;
     // One task per head and block of query rows.
     let tasks: Vec<(usize, usize, &mut [f32])> = out
         .chunks_mut(l * dv)
@@ -735,7 +737,7 @@ fn attention_f32_blocks(
                         gemm::Parallelism::None,
                     );
                 }
-                if c == lk {
+                if !online {
                     for (prow, srow) in p.chunks_exact_mut(lk).zip(s.chunks_exact(lk)) {
                         crate::fused::softmax_row(prow, srow);
                     }
@@ -785,7 +787,7 @@ fn attention_f32_blocks(
                     );
                 }
             }
-            if chunk < lk {
+            if online {
                 for (row, &sum) in dst.chunks_exact_mut(dv).zip(&sums) {
                     let inv = 1.0 / sum as f32;
                     for o in row {
