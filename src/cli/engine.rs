@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 
-use crate::engine::runner::{EngineSpec, NoiseSource, WeightsSource};
+use crate::engine::runner::{EngineSpec, NoiseSource, WeightsSource, MAX_ITERS, MAX_STEPS};
 
 /// How the model runs: shared by `infer` and `eval --weights`.
 #[derive(Args, Debug, Clone)]
@@ -66,11 +66,6 @@ pub enum PrecisionName {
     F32,
     Bf16,
 }
-
-/// Most ConvGRU iterations per stage and Euler steps per sampler a run accepts: far above
-/// every configuration's defaults (at most 32 and 4), below what would run for hours.
-pub const MAX_ITERS: usize = 256;
-pub const MAX_STEPS: usize = 256;
 
 fn parse_iters(s: &str) -> Result<[usize; 2]> {
     let v: Vec<usize> = s

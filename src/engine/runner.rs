@@ -436,6 +436,11 @@ pub const MAX_SCALE: f64 = 4.0;
 /// Most sampler runs per pair.
 pub const MAX_SAMPLES: usize = 1024;
 
+/// Most ConvGRU iterations per stage and Euler steps per sampler a run accepts: far above
+/// every configuration's defaults (at most 32 and 4), below what would run for hours.
+pub const MAX_ITERS: usize = 256;
+pub const MAX_STEPS: usize = 256;
+
 impl PairRun {
     /// A run of `samples` samples at `scale`; an error naming the value out of range
     /// (`scale ...`, `samples ...`: front ends add their own spelling of the option).
