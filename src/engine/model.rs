@@ -227,10 +227,9 @@ impl StereoFlow {
         let s1 = self.cfg.stage1_settings();
         let guide = guidance_maps(&self.cfg, f.depth.as_ref(), &f.context)?;
         let (fmap_l, fmap_r) = f.fmaps()?;
-        let out = self.stage1.forward(fmap_l, fmap_r, &guide)?;
+        let out = self.stage1.forward(fmap_l, fmap_r, &guide, taps)?;
         taps.put("stage1.match_l", &out.match_l);
         taps.put("stage1.match_r", &out.match_r);
-        taps.put("stage1.volume", &out.volume);
         taps.put("stage1.gev", &out.gev);
         taps.put("stage1.init_disp", &out.init_disp);
         let o = self.cfg.stage1_level_offset();
@@ -243,13 +242,16 @@ impl StereoFlow {
             s1.corr_radius,
             s1.corr_levels,
         )?;
+        // The lookup holds its own layouts of these; the GRU iterations need only those.
+        let init_disp = out.init_disp;
+        drop((out.gev, out.match_l, out.match_r));
         let net = f.context.net[o..o + n].to_vec();
         let (_, prior) = refine(
             &self.update1,
             net,
             &zqr,
             &lookup,
-            out.init_disp,
+            init_disp,
             opts.iters[0],
             &s1,
             taps,

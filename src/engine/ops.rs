@@ -278,11 +278,18 @@ pub fn concat_volume_composed(pl: &Tensor, pr: &Tensor, max_disp: usize) -> Resu
 }
 
 /// (B, H, W, W'): sum_c fl(c, y, x) * fr(c, y, x') / sqrt(C).
+///
+/// The left features are scaled before the product (W' times smaller than the volume), so
+/// the volume is made once: dividing it afterwards held a second copy (145 MB for stage 1
+/// at 2964x1988). The two orders differ by rounding only.
 pub fn allpairs_corr(fl: &Tensor, fr: &Tensor) -> Result<Tensor> {
     let c = fl.dim(1)?;
-    let l = crate::kernels::movement::contiguous(&fl.permute((0, 2, 3, 1))?)?; // (B, H, W, C)
+    let l = fl
+        .permute((0, 2, 3, 1))?
+        .affine(1.0 / (c as f64).sqrt(), 0.0)?; // (B, H, W, C)
+    let l = crate::kernels::movement::contiguous(&l)?;
     let r = crate::kernels::movement::contiguous(&fr.permute((0, 2, 1, 3))?)?; // (B, H, C, W')
-    l.matmul(&r)? / (c as f64).sqrt()
+    l.matmul(&r)
 }
 
 /// Average pooling by 2 along the last axis (kernel 2, stride 2, floor).

@@ -7,6 +7,7 @@ use super::config::{Config, Guidance, NormKind};
 use super::encoders::{ContextFeatures, ConvBlock, DepthFeatures};
 use super::layers::{Conv2d, Conv3d, ConvTranspose3d};
 use super::ops::{avg_pool, concat_volume, groupwise_volume, leaky_relu, sigmoid, softmax};
+use super::taps::Taps;
 use super::weights::Weights;
 
 const LEAKY_SLOPE: f64 = 0.01;
@@ -177,11 +178,11 @@ pub fn guidance_maps(
     }
 }
 
-/// What stage 1 hands to its GRU and lookup.
+/// What stage 1 hands to its GRU and lookup. The combined volume is not kept: at
+/// 2964x1988 it is 220 MB, needed only by the hourglass's stem (it is tapped there).
 pub struct Stage1Output {
     pub match_l: Tensor,
     pub match_r: Tensor,
-    pub volume: Tensor,
     pub gev: Tensor,
     pub init_disp: Tensor,
 }
@@ -213,7 +214,13 @@ impl Stage1Volume {
         })
     }
 
-    pub fn forward(&self, fl: &Tensor, fr: &Tensor, guide: &[Tensor; 4]) -> Result<Stage1Output> {
+    pub fn forward(
+        &self,
+        fl: &Tensor,
+        fr: &Tensor,
+        guide: &[Tensor; 4],
+        taps: &mut Taps,
+    ) -> Result<Stage1Output> {
         let b = fl.dim(0)?;
         let m = self
             .match_desc
@@ -227,9 +234,11 @@ impl Stage1Volume {
             ],
             1,
         )?;
-        let x = self
-            .corr_att
-            .forward(&self.corr_stem.forward(&volume)?, &guide[0])?;
+        taps.put("stage1.volume", &volume);
+        let stem = self.corr_stem.forward(&volume)?;
+        drop(volume);
+        let x = self.corr_att.forward(&stem, &guide[0])?;
+        drop(stem);
         let gev = self.cost_agg.forward(&x, guide)?;
         let prob = softmax(&self.classifier.forward(&gev)?.squeeze(1)?, 1)?;
         let d = prob.dim(1)?;
@@ -238,7 +247,6 @@ impl Stage1Volume {
         Ok(Stage1Output {
             match_l: ml,
             match_r: mr,
-            volume,
             gev,
             init_disp,
         })
