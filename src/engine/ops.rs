@@ -253,6 +253,33 @@ pub fn groupwise_volume_composed(
     Tensor::stack(&slices, 2)
 }
 
+/// IGEV's combined volume (B, G + 2P, D, H, W) of the matching features m (2B, C, H, W)
+/// and their projections p (2B, P, H, W), left views first: the group-wise volume of m's
+/// halves, then the concatenation volume of p's.
+pub fn combined_volume(m: &Tensor, p: &Tensor, max_disp: usize, groups: usize) -> Result<Tensor> {
+    match crate::kernels::fused::combined_volume(m, p, max_disp, groups)? {
+        Some(v) => Ok(v),
+        None => combined_volume_composed(m, p, max_disp, groups),
+    }
+}
+
+/// combined_volume from its two parts (other devices and dtypes; the fused pass's reference).
+pub fn combined_volume_composed(
+    m: &Tensor,
+    p: &Tensor,
+    max_disp: usize,
+    groups: usize,
+) -> Result<Tensor> {
+    let b = m.dim(0)? / 2;
+    Tensor::cat(
+        &[
+            groupwise_volume(&m.narrow(0, 0, b)?, &m.narrow(0, b, b)?, max_disp, groups)?,
+            concat_volume(&p.narrow(0, 0, b)?, &p.narrow(0, b, b)?, max_disp)?,
+        ],
+        1,
+    )
+}
+
 /// (B, 2C, D, H, W): [pl(x); pr(x - d)], zero where x < d (both halves).
 pub fn concat_volume(pl: &Tensor, pr: &Tensor, max_disp: usize) -> Result<Tensor> {
     match crate::kernels::movement::concat_volume(pl, pr, max_disp)? {

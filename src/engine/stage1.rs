@@ -6,7 +6,7 @@ use candle_core::{Result, Tensor};
 use super::config::{Config, Guidance, NormKind};
 use super::encoders::{ContextFeatures, ConvBlock, DepthFeatures};
 use super::layers::{Conv2d, Conv3d, ConvTranspose3d};
-use super::ops::{avg_pool, concat_volume, groupwise_volume, leaky_relu, sigmoid, softmax};
+use super::ops::{avg_pool, combined_volume, leaky_relu, sigmoid, softmax};
 use super::taps::Taps;
 use super::weights::Weights;
 
@@ -222,18 +222,14 @@ impl Stage1Volume {
         taps: &mut Taps,
     ) -> Result<Stage1Output> {
         let b = fl.dim(0)?;
-        let m = self
-            .match_desc
-            .forward(&self.match_conv.forward(&Tensor::cat(&[fl, fr], 0)?)?)?;
+        // One view at a time (the norm is per image): batching them first copied both
+        // 1/4-scale feature maps (150 MB at 2964x1988) where the 1/8 outputs are a quarter.
+        let matching = |f: &Tensor| self.match_desc.forward(&self.match_conv.forward(f)?);
+        let m = Tensor::cat(&[matching(fl)?, matching(fr)?], 0)?;
         let (ml, mr) = (m.narrow(0, 0, b)?, m.narrow(0, b, b)?);
         let p = self.concat_proj.forward(&m)?;
-        let volume = Tensor::cat(
-            &[
-                groupwise_volume(&ml, &mr, self.candidates, self.groups)?,
-                concat_volume(&p.narrow(0, 0, b)?, &p.narrow(0, b, b)?, self.candidates)?,
-            ],
-            1,
-        )?;
+        let volume = combined_volume(&m, &p, self.candidates, self.groups)?;
+        drop(p);
         taps.put("stage1.volume", &volume);
         let stem = self.corr_stem.forward(&volume)?;
         drop(volume);

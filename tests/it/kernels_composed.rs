@@ -3,7 +3,7 @@
 
 use candle_core::{DType, Device, Tensor};
 use stereoflow::engine::ops;
-use stereoflow::kernels::fused::{convex_upsample, groupwise_volume, pool_last};
+use stereoflow::kernels::fused::{combined_volume, convex_upsample, groupwise_volume, pool_last};
 use stereoflow::kernels::movement::{concat_volume, pad_replicate};
 use stereoflow::kernels::testing::{max_diff, values};
 use stereoflow::kernels::{lk_normalize, lk_step, resize_bilinear, warp_uncertainty};
@@ -45,6 +45,57 @@ fn groupwise_volume_matches_the_composition_exactly() {
     // Shapes the composition takes instead: groups that do not divide the channels.
     let x = Tensor::zeros((1, 6, 2, 2), DType::F32, &dev).unwrap();
     assert!(groupwise_volume(&x, &x, 2, 4).unwrap().is_none());
+}
+
+#[test]
+fn combined_volume_matches_its_two_parts_exactly() {
+    let dev = candle_core::Device::Cpu;
+    // (B, C, P, H, W), candidates, groups: candidates past the width, one group, one row.
+    for (seed, &((b, c, pc, h, w), d, g)) in [
+        ((1, 8, 2, 3, 7), 4, 2),
+        ((2, 6, 3, 2, 5), 8, 3),
+        ((1, 4, 1, 1, 1), 2, 4),
+        ((1, 4, 2, 4, 9), 9, 1),
+        ((2, 12, 4, 3, 6), 3, 4),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let m = Tensor::from_vec(
+            values(2 * b * c * h * w, seed as u64 + 51),
+            (2 * b, c, h, w),
+            &dev,
+        )
+        .unwrap();
+        let p = Tensor::from_vec(
+            values(2 * b * pc * h * w, seed as u64 + 61),
+            (2 * b, pc, h, w),
+            &dev,
+        )
+        .unwrap();
+        let want = ops::combined_volume_composed(&m, &p, d, g).unwrap();
+        let got = combined_volume(&m, &p, d, g).unwrap().unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(got.dims()[1], g + 2 * pc);
+        assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, pc, h, w, d, g));
+        // Strided inputs.
+        let mt = m
+            .transpose(2, 3)
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .transpose(2, 3)
+            .unwrap();
+        assert_eq!(
+            max_diff(&combined_volume(&mt, &p, d, g).unwrap().unwrap(), &want),
+            0.0
+        );
+    }
+    // Shapes the composition takes instead: an odd batch, groups that do not divide C.
+    let x = Tensor::zeros((1, 4, 2, 2), DType::F32, &dev).unwrap();
+    assert!(combined_volume(&x, &x, 2, 2).unwrap().is_none());
+    let x = Tensor::zeros((2, 6, 2, 2), DType::F32, &dev).unwrap();
+    assert!(combined_volume(&x, &x, 2, 4).unwrap().is_none());
 }
 
 #[test]

@@ -235,31 +235,139 @@ impl CustomOp2 for GroupwiseVolume {
         let [fl, fr] = f32_inputs("stereoflow-groupwise-volume", [(s1, l1), (s2, l2)])?;
         let (b, c, h, w) = l1.shape().dims4()?;
         let (g, dmax) = (self.groups, self.max_disp);
-        let cpg = c / g;
-        // candle's mean: the sum times the f64 reciprocal taken to f32 (an affine, plus 0).
-        let scale = (1.0 / cpg as f64) as f32;
-        let plane = h * w;
-        let out = fastmath::par_filled(b * g * dmax * plane, plane, |i, dst| {
+        let view = View { c, h, w };
+        let out = fastmath::par_filled(b * g * dmax * h * w, h * w, |i, dst| {
             let (bg, d) = (i / dmax, i % dmax);
             let (bi, gi) = (bg / g, bg % g);
-            if d >= w {
-                return; // no x >= d: zeros
-            }
-            for (y, row) in dst.chunks_exact_mut(w).enumerate() {
-                let acc = &mut row[d..];
-                for ci in 0..cpg {
-                    let at = ((bi * c + gi * cpg + ci) * h + y) * w;
-                    let (l, r) = (&fl[at + d..at + w], &fr[at..at + w - d]);
-                    for ((a, &lv), &rv) in acc.iter_mut().zip(l).zip(r) {
-                        *a += lv * rv;
-                    }
-                }
-                for a in acc.iter_mut() {
-                    *a = *a * scale + 0.0;
-                }
-            }
+            groupwise_plane(dst, (fl, bi), (fr, bi), view, (gi, c / g), d);
         });
         Ok((CpuStorage::F32(out), Shape::from((b, g, dmax, h, w))))
+    }
+}
+
+/// Channels and size of a batch of feature maps, (N, c, h, w) contiguous.
+#[derive(Clone, Copy)]
+struct View {
+    c: usize,
+    h: usize,
+    w: usize,
+}
+
+/// One (group, disparity d) plane of the group-wise volume into `dst` (h x w, zeroed): the
+/// mean over the group's `cpg` channels from `group * cpg` of left(x) * right(x - d), zero
+/// where x < d; `left` and `right` name a map of a batch by its index. Products are summed
+/// from zero in channel order, then times candle's f64 reciprocal taken to f32 (an affine,
+/// plus 0), as the composition computes it.
+fn groupwise_plane(
+    dst: &mut [f32],
+    (left, li): (&[f32], usize),
+    (right, ri): (&[f32], usize),
+    View { c, h, w }: View,
+    (group, cpg): (usize, usize),
+    d: usize,
+) {
+    if d >= w {
+        return; // no x >= d: zeros
+    }
+    let scale = (1.0 / cpg as f64) as f32;
+    for (y, row) in dst.chunks_exact_mut(w).enumerate() {
+        let acc = &mut row[d..];
+        for ci in group * cpg..(group + 1) * cpg {
+            let (l, r) = (
+                &left[((li * c + ci) * h + y) * w..][d..w],
+                &right[((ri * c + ci) * h + y) * w..][..w - d],
+            );
+            for ((a, &lv), &rv) in acc.iter_mut().zip(l).zip(r) {
+                *a += lv * rv;
+            }
+        }
+        for a in acc.iter_mut() {
+            *a = *a * scale + 0.0;
+        }
+    }
+}
+
+/// IGEV's combined volume (B, G + 2P, D, H, W) from the pair's matching features
+/// m (2B, C, H, W) and their projections p (2B, P, H, W), the B left views first: the
+/// group-wise volume of m's halves ([`groupwise_volume`]) followed by the concatenation
+/// volume of p's halves ([p_l(x); p_r(x - d)], zero where x < d: movement::concat_volume),
+/// equal to their concatenation, made in one buffer. The two parts and their concatenation
+/// held it twice over: 440 MB at the start of stage 1 for a 2964x1988 pair, now 220 MB.
+/// None off the CPU, in another dtype, or on shapes [`groupwise_volume`] leaves to the
+/// composition.
+pub fn combined_volume(
+    m: &Tensor,
+    p: &Tensor,
+    max_disp: usize,
+    groups: usize,
+) -> Result<Option<Tensor>> {
+    let (b2, c, h, w) = m.dims4()?;
+    let (pb, pc, ph, pw) = p.dims4()?;
+    if !cpu_f32(m)
+        || !cpu_f32(p)
+        || b2 % 2 != 0
+        || (pb, ph, pw) != (b2, h, w)
+        || groups == 0
+        || c % groups != 0
+        || b2 * c * h * w * max_disp == 0
+    {
+        return Ok(None);
+    }
+    Ok(Some(m.contiguous()?.apply_op2_no_bwd(
+        &p.contiguous()?,
+        &CombinedVolume {
+            max_disp,
+            groups,
+            projected: pc,
+        },
+    )?))
+}
+
+struct CombinedVolume {
+    max_disp: usize,
+    groups: usize,
+    projected: usize,
+}
+
+impl CustomOp2 for CombinedVolume {
+    fn name(&self) -> &'static str {
+        "stereoflow-combined-volume"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let [m, p] = f32_inputs("stereoflow-combined-volume", [(s1, l1), (s2, l2)])?;
+        let (b2, c, h, w) = l1.shape().dims4()?;
+        let (b, g, pc, dmax) = (b2 / 2, self.groups, self.projected, self.max_disp);
+        let channels = g + 2 * pc;
+        let plane = h * w;
+        let out = fastmath::par_filled(b * channels * dmax * plane, plane, |i, dst| {
+            let (bc, d) = (i / dmax, i % dmax);
+            let (bi, ch) = (bc / channels, bc % channels);
+            if ch < g {
+                let view = View { c, h, w };
+                return groupwise_plane(dst, (m, bi), (m, b + bi), view, (ch, c / g), d);
+            }
+            if d >= w {
+                return;
+            }
+            // Left half: p_l at x; right half: p_r at x - d; columns x < d stay zero.
+            let ch = ch - g;
+            let (src, shift) = if ch < pc {
+                (&p[(bi * pc + ch) * plane..][..plane], d)
+            } else {
+                (&p[((b + bi) * pc + ch - pc) * plane..][..plane], 0)
+            };
+            for (row, src_row) in dst.chunks_exact_mut(w).zip(src.chunks_exact(w)) {
+                row[d..].copy_from_slice(&src_row[shift..shift + w - d]);
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, channels, dmax, h, w))))
     }
 }
 
