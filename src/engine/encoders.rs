@@ -6,7 +6,9 @@ use candle_core::{Result, Tensor};
 use super::config::{Config, NormKind};
 use super::layers::Conv2d;
 use super::weights::Weights;
-use crate::kernels::fused::{add_relu_in_place, instance_norm_act_in_place};
+use crate::kernels::fused::{
+    add_conv1x1_relu_in_place, add_relu_in_place, instance_norm_act_in_place,
+};
 
 const INSTANCE_EPS: f64 = 1e-5;
 
@@ -52,6 +54,17 @@ impl NormConv {
             instance_norm_act_in_place(self.conv.forward(x)?, INSTANCE_EPS, true)
         } else {
             self.conv.forward_relu(x)
+        }
+    }
+
+    /// relu(y + forward(x)) written over y (a residual block's other branch, held by no one
+    /// else); a 1x1 stride-1 conv never makes its map (kernels::fused::add_conv1x1_relu_in_place).
+    fn add_relu_in_place(&self, y: Tensor, x: &Tensor) -> Result<Tensor> {
+        match self.conv.pointwise() {
+            Some((w, b)) => {
+                add_conv1x1_relu_in_place(y, x, w, b, self.instance.then_some(INSTANCE_EPS))
+            }
+            None => add_relu_in_place(y, &self.forward(x)?),
         }
     }
 
@@ -109,11 +122,10 @@ impl ResidualBlock {
         let y = self
             .conv2
             .forward_relu_in_place(self.conv1.forward_relu(x)?)?;
-        let shortcut = match &self.downsample {
-            Some(d) => d.forward(x)?,
-            None => x.clone(),
-        };
-        add_relu_in_place(y, &shortcut)
+        match &self.downsample {
+            Some(d) => d.add_relu_in_place(y, x),
+            None => add_relu_in_place(y, x),
+        }
     }
 }
 

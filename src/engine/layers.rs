@@ -161,6 +161,14 @@ impl Conv2d {
         )
     }
 
+    /// The weight and bias of a 1x1 stride-1 convolution without padding (a pixel-wise
+    /// linear map over the channels); None for any other.
+    pub fn pointwise(&self) -> Option<(&Tensor, Option<&Tensor>)> {
+        let (kh, kw) = (self.weight.dims().get(2)?, self.weight.dims().get(3)?);
+        ((*kh, *kw, self.stride, self.padding) == (1, 1, 1, 0))
+            .then_some((&self.weight, self.bias.as_ref()))
+    }
+
     /// relu(conv(x)), the ReLU fused into the convolution's output.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
         crate::kernels::conv2d_with(

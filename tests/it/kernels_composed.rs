@@ -3,7 +3,9 @@
 
 use candle_core::{DType, Device, Tensor};
 use stereoflow::engine::ops;
-use stereoflow::kernels::fused::{combined_volume, convex_upsample, groupwise_volume, pool_last};
+use stereoflow::kernels::fused::{
+    add_conv1x1_relu_in_place, combined_volume, convex_upsample, groupwise_volume, pool_last,
+};
 use stereoflow::kernels::movement::{concat_volume, pad_replicate};
 use stereoflow::kernels::testing::{max_diff, values};
 use stereoflow::kernels::{lk_normalize, lk_step, resize_bilinear, warp_uncertainty};
@@ -96,6 +98,76 @@ fn combined_volume_matches_its_two_parts_exactly() {
     assert!(combined_volume(&x, &x, 2, 2).unwrap().is_none());
     let x = Tensor::zeros((2, 6, 2, 2), DType::F32, &dev).unwrap();
     assert!(combined_volume(&x, &x, 2, 4).unwrap().is_none());
+}
+
+/// The residual shortcut added a chunk of pixels at a time, against candle's 1x1 conv,
+/// (instance norm), add and ReLU: with and without bias and norm, planes shorter and longer
+/// than a chunk, a batch of two.
+#[test]
+fn conv1x1_shortcut_matches_the_composition() {
+    let dev = candle_core::Device::Cpu;
+    for (seed, &(b, cin, cout, h, w)) in [
+        (1, 3, 5, 7, 4),
+        (2, 8, 16, 9, 13),
+        (1, 8, 16, 61, 70),
+        (1, 1, 1, 1, 1),
+        (2, 4, 6, 50, 83),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let s = seed as u64;
+        let x = Tensor::from_vec(values(b * cin * h * w, s + 71), (b, cin, h, w), &dev).unwrap();
+        let y = Tensor::from_vec(values(b * cout * h * w, s + 81), (b, cout, h, w), &dev).unwrap();
+        let wt = Tensor::from_vec(values(cout * cin, s + 91), (cout, cin, 1, 1), &dev).unwrap();
+        let bias = Tensor::from_vec(values(cout, s + 101), cout, &dev).unwrap();
+        for (with_bias, eps) in [
+            (true, None),
+            (false, None),
+            (true, Some(1e-5)),
+            (false, Some(1e-5)),
+        ] {
+            let mut z = x.conv2d(&wt, 0, 1, 1, 1).unwrap();
+            if with_bias {
+                z = z
+                    .broadcast_add(&bias.reshape((1, cout, 1, 1)).unwrap())
+                    .unwrap();
+            }
+            if let Some(eps) = eps {
+                let mean = z.mean_keepdim((2, 3)).unwrap();
+                let centered = z.broadcast_sub(&mean).unwrap();
+                let var = centered.sqr().unwrap().mean_keepdim((2, 3)).unwrap();
+                z = centered
+                    .broadcast_div(&(var + eps).unwrap().sqrt().unwrap())
+                    .unwrap();
+            }
+            let want = (&y + z).unwrap().relu().unwrap();
+            let got = add_conv1x1_relu_in_place(
+                y.copy().unwrap(),
+                &x,
+                &wt,
+                with_bias.then_some(&bias),
+                eps,
+            )
+            .unwrap();
+            let scale = values_max(&want).max(1.0);
+            let diff = max_diff(&got, &want);
+            assert!(
+                diff <= 2e-5 * scale,
+                "{:?} bias {with_bias} eps {eps:?}: max diff {diff}",
+                (b, cin, cout, h, w)
+            );
+        }
+    }
+}
+
+fn values_max(t: &Tensor) -> f32 {
+    t.flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .fold(0f32, |m, v| m.max(v.abs()))
 }
 
 #[test]

@@ -843,6 +843,192 @@ pub fn add_relu_in_place(y: Tensor, shortcut: &Tensor) -> Result<Tensor> {
     Ok(y)
 }
 
+/// relu(y + shortcut(x)) written over y's own values, where the shortcut is a 1x1 stride-1
+/// convolution of x (weight (Cout, Cin, 1, 1), optional bias), instance-normalised (no
+/// affine) when `instance_eps` is given: a residual block's downsample branch computed a
+/// chunk of pixels at a time instead of as a map of its own. The encoders' first residual
+/// block at full resolution held that map (16 channels: 390 MB for a 2964x1988 view) beside
+/// its input and its other branch. y must be a tensor no one else holds. The instance norm's
+/// per-channel mean and variance come from one pass (sums of z and z^2 in f64) before the
+/// pass that adds; candle's composition runs elsewhere (and on other shapes).
+pub fn add_conv1x1_relu_in_place(
+    y: Tensor,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    instance_eps: Option<f64>,
+) -> Result<Tensor> {
+    let (b, cin, h, w) = x.dims4()?;
+    let cout = weight.dim(0)?;
+    let fused = cpu_f32(&y)
+        && cpu_f32(x)
+        && cpu_f32(weight)
+        && y.is_contiguous()
+        && weight.dims() == [cout, cin, 1, 1]
+        && y.dims() == [b, cout, h, w]
+        && bias.is_none_or(|t| cpu_f32(t) && t.dims() == [cout]);
+    if !fused {
+        let mut z = x.conv2d(weight, 0, 1, 1, 1)?;
+        if let Some(t) = bias {
+            z = z.broadcast_add(&t.reshape((1, cout, 1, 1))?)?;
+        }
+        if let Some(eps) = instance_eps {
+            z = instance_norm_composed(&z, eps)?;
+        }
+        return add_relu_in_place(y, &z);
+    }
+    let bias = match bias {
+        Some(t) => t.clone(),
+        None => Tensor::zeros(cout, DType::F32, x.device())?,
+    };
+    let packed = Tensor::cat(&[weight.flatten_all()?, bias], 0)?;
+    y.inplace_op3(
+        &x.contiguous()?,
+        &packed,
+        &AddConv1x1Relu {
+            cin,
+            cout,
+            instance_eps,
+        },
+    )?;
+    Ok(y)
+}
+
+/// Pixels of one chunk of [`AddConv1x1Relu`]: its Cin input rows stay in L1/L2.
+const SHORTCUT_CHUNK: usize = 2048;
+
+struct AddConv1x1Relu {
+    cin: usize,
+    cout: usize,
+    instance_eps: Option<f64>,
+}
+
+impl AddConv1x1Relu {
+    /// z = bias + sum_i w[o, i] x[i] over one chunk's pixels, output channel o at o * n.
+    #[inline(always)]
+    fn chunk(&self, wb: &[f32], x: &[f32], plane: usize, p0: usize, n: usize, z: &mut [f32]) {
+        let (cin, cout) = (self.cin, self.cout);
+        for o in 0..cout {
+            let zo = &mut z[o * n..(o + 1) * n];
+            zo.fill(wb[cout * cin + o]);
+            for i in 0..cin {
+                let wv = wb[o * cin + i];
+                for (a, &v) in zo.iter_mut().zip(&x[i * plane + p0..i * plane + p0 + n]) {
+                    *a += wv * v;
+                }
+            }
+        }
+    }
+}
+
+impl candle_core::InplaceOp3 for AddConv1x1Relu {
+    fn name(&self) -> &'static str {
+        "stereoflow-add-conv1x1-relu-in-place"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<()> {
+        let name = "stereoflow-add-conv1x1-relu-in-place";
+        let [x, wb] = f32_inputs(name, [(s2, l2), (s3, l3)])?;
+        let y = f32_input_mut(name, s1, l1)?;
+        let (b, _, h, w) = l2.shape().dims4()?;
+        let (cin, cout, plane) = (self.cin, self.cout, h * w);
+        if y.len() != b * cout * plane || x.len() != b * cin * plane {
+            candle_core::bail!(
+                "{name}: {} and {} values for {b} x {cout} / {cin} planes",
+                y.len(),
+                x.len()
+            );
+        }
+        let chunks = plane.div_ceil(SHORTCUT_CHUNK);
+        for bi in 0..b {
+            let xb = &x[bi * cin * plane..(bi + 1) * cin * plane];
+            // Per output channel: (shift, scale) applied to z before the add.
+            let affine: Vec<(f32, f32)> = match self.instance_eps {
+                None => vec![(0.0, 1.0); cout],
+                Some(eps) => {
+                    let sums = (0..chunks)
+                        .into_par_iter()
+                        .map_init(Vec::new, |z: &mut Vec<f32>, c| {
+                            let (p0, n) = (
+                                c * SHORTCUT_CHUNK,
+                                SHORTCUT_CHUNK.min(plane - c * SHORTCUT_CHUNK),
+                            );
+                            z.resize(cout * n, 0.0);
+                            fastmath::vectorized(
+                                #[inline(always)]
+                                || self.chunk(wb, xb, plane, p0, n, z),
+                            );
+                            z.chunks_exact(n)
+                                .map(|zo| {
+                                    zo.iter().fold((0f64, 0f64), |(s, q), &v| {
+                                        (s + v as f64, q + (v as f64) * (v as f64))
+                                    })
+                                })
+                                .collect::<Vec<_>>()
+                        })
+                        .reduce(
+                            || vec![(0f64, 0f64); cout],
+                            |a, b| {
+                                a.iter()
+                                    .zip(&b)
+                                    .map(|(x, y)| (x.0 + y.0, x.1 + y.1))
+                                    .collect()
+                            },
+                        );
+                    sums.iter()
+                        .map(|&(s, q)| {
+                            let mean = s / plane as f64;
+                            let var = (q / plane as f64 - mean * mean).max(0.0);
+                            (mean as f32, (1.0 / (var + eps).sqrt()) as f32)
+                        })
+                        .collect()
+                }
+            };
+            let yb = &mut y[bi * cout * plane..(bi + 1) * cout * plane];
+            // One task per chunk: its rows of every output channel, gathered from y's planes.
+            let rows: Vec<Vec<&mut [f32]>> = {
+                let mut per_chunk: Vec<Vec<&mut [f32]>> =
+                    (0..chunks).map(|_| Vec::with_capacity(cout)).collect();
+                for yo in yb.chunks_exact_mut(plane) {
+                    for (c, part) in yo.chunks_mut(SHORTCUT_CHUNK).enumerate() {
+                        per_chunk[c].push(part);
+                    }
+                }
+                per_chunk
+            };
+            rows.into_par_iter().enumerate().for_each_init(
+                Vec::new,
+                |z: &mut Vec<f32>, (c, ys)| {
+                    let (p0, n) = (c * SHORTCUT_CHUNK, ys[0].len());
+                    z.resize(cout * n, 0.0);
+                    fastmath::vectorized(
+                        #[inline(always)]
+                        || {
+                            self.chunk(wb, xb, plane, p0, n, z);
+                            for ((yo, zo), &(shift, scale)) in
+                                ys.into_iter().zip(z.chunks_exact(n)).zip(&affine)
+                            {
+                                for (d, &v) in yo.iter_mut().zip(zo) {
+                                    *d = (*d + (v - shift) * scale).max(0.0);
+                                }
+                            }
+                        },
+                    );
+                },
+            );
+        }
+        Ok(())
+    }
+}
+
 struct AddRelu;
 
 impl InplaceOp2 for AddRelu {
