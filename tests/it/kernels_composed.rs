@@ -32,13 +32,7 @@ fn groupwise_volume_matches_the_composition_exactly() {
         assert_eq!(got.dims(), want.dims());
         assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, h, w, d, g));
         // Strided inputs.
-        let flt = fl
-            .transpose(2, 3)
-            .unwrap()
-            .contiguous()
-            .unwrap()
-            .transpose(2, 3)
-            .unwrap();
+        let flt = strided(&fl);
         assert_eq!(
             max_diff(&groupwise_volume(&flt, &fr, d, g).unwrap().unwrap(), &want),
             0.0
@@ -81,13 +75,7 @@ fn combined_volume_matches_its_two_parts_exactly() {
         assert_eq!(got.dims()[1], g + 2 * pc);
         assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, pc, h, w, d, g));
         // Strided inputs.
-        let mt = m
-            .transpose(2, 3)
-            .unwrap()
-            .contiguous()
-            .unwrap()
-            .transpose(2, 3)
-            .unwrap();
+        let mt = strided(&m);
         assert_eq!(
             max_diff(&combined_volume(&mt, &p, d, g).unwrap().unwrap(), &want),
             0.0
@@ -159,6 +147,17 @@ fn conv1x1_shortcut_matches_the_composition() {
             );
         }
     }
+}
+
+/// The same values as `t` (N, C, H, W) in a layout that is not contiguous: the transpose
+/// of its contiguous transpose.
+fn strided(t: &Tensor) -> Tensor {
+    t.transpose(2, 3)
+        .unwrap()
+        .contiguous()
+        .unwrap()
+        .transpose(2, 3)
+        .unwrap()
 }
 
 fn values_max(t: &Tensor) -> f32 {
@@ -364,13 +363,7 @@ fn warp_uncertainty_matches_the_composition_exactly() {
 fn resize_matches_the_composition_exactly() {
     let dev = Device::Cpu;
     let x = Tensor::from_vec(values(2 * 3 * 13 * 17, 77), (2, 3, 13, 17), &dev).unwrap();
-    let xt = x
-        .transpose(2, 3)
-        .unwrap()
-        .contiguous()
-        .unwrap()
-        .transpose(2, 3)
-        .unwrap();
+    let xt = strided(&x);
     for &(h, w) in &[(26, 34), (7, 9), (13, 40), (30, 17), (1, 5), (13, 17)] {
         let want = ops::resize_bilinear_composed(&x, h, w).unwrap();
         for input in [&x, &xt] {
