@@ -294,6 +294,11 @@ impl DepthTaps {
 /// along channels, against the kernel reshaped to (out, kd * in, kh, kw). One GEMM with
 /// the whole reduction, nothing computed for slices a stride skips, no sums of partial
 /// outputs; the stacked input is kd / stride times the input.
+/// Largest depth-stacked input a [`Conv3d`] makes at once: k copies of the input's planes
+/// for all output depths were three times stage 1's volume (665 MB at 2964x1988, the start
+/// of stage 1's peak); at Motorcycle's size every layer stays one chunk.
+const CONV3D_STACK_BYTES: usize = 64 << 20;
+
 pub struct Conv3d {
     /// (out, kd * in, kh, kw), depth tap major.
     weight: Tensor,
@@ -349,24 +354,40 @@ impl Conv3d {
 
     /// x (B, C, D, H, W) -> (B, O, D', H', W').
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, _, d, _, _) = x.dims5()?;
+        self.forward_in_chunks(x, CONV3D_STACK_BYTES)
+    }
+
+    /// [`Conv3d::forward`] with the depth-stacked input at most `stack_bytes` at a time (at
+    /// least one output depth).
+    fn forward_in_chunks(&self, x: &Tensor, stack_bytes: usize) -> Result<Tensor> {
+        let (b, c, d, h, w) = x.dims5()?;
         let (s, p, k) = (self.stride, self.padding, self.depth);
-        // (B * D', k * C, H, W); it refuses a depth shorter than the kernel and stride 0.
-        let stacked = crate::kernels::movement::depth_taps(x, k, s, p)?;
-        let d_out = (d + 2 * p - k) / s + 1;
-        let y = crate::kernels::conv2d_with(
-            &stacked,
-            &self.weight,
-            self.bias.as_ref(),
-            p,
-            s,
-            false,
-            Some(&self.cache),
-        )?;
-        let (_, o, ho, wo) = y.dims4()?;
-        crate::kernels::movement::contiguous(
-            &y.reshape((b, d_out, o, ho, wo))?.permute((0, 2, 1, 3, 4))?,
-        )
+        let d_out = crate::kernels::movement::conv3d_depth_out(d, k, s, p)?;
+        let per_output = b * k * c * h * w * x.dtype().size_in_bytes();
+        let n = (stack_bytes / per_output.max(1)).clamp(1, d_out);
+        let mut parts = Vec::with_capacity(d_out.div_ceil(n));
+        for first in (0..d_out).step_by(n) {
+            let outputs = first..(first + n).min(d_out);
+            let len = outputs.len();
+            // (B * len, k * C, H, W), then one conv2d over its planes.
+            let stacked = crate::kernels::movement::depth_taps(x, k, s, p, outputs)?;
+            let y = crate::kernels::conv2d_with(
+                &stacked,
+                &self.weight,
+                self.bias.as_ref(),
+                p,
+                s,
+                false,
+                Some(&self.cache),
+            )?;
+            let (_, o, ho, wo) = y.dims4()?;
+            parts.push(y.reshape((b, len, o, ho, wo))?);
+        }
+        let y = match parts.len() {
+            1 => parts.remove(0),
+            _ => Tensor::cat(&parts, 1)?,
+        };
+        crate::kernels::movement::contiguous(&y.permute((0, 2, 1, 3, 4))?)
     }
 }
 
@@ -619,6 +640,19 @@ mod tests {
                 .map(|(g, w)| (g - w).abs())
                 .fold(0f32, f32::max);
             assert!(worst <= 1e-4, "case {:?}: max error {worst}", cases[seed]);
+            // The same layer over chunks of output depths (one, two, three at a time) gives
+            // the one-call result exactly.
+            let whole = conv.forward_in_chunks(&xt, usize::MAX).unwrap();
+            let one_depth = b * k * c * h * w * 4;
+            for n in 1..=3 {
+                let chunked = conv.forward_in_chunks(&xt, n * one_depth).unwrap();
+                assert_eq!(
+                    crate::kernels::testing::max_diff(&chunked, &whole),
+                    0.0,
+                    "case {:?}, {n} output depths per chunk",
+                    cases[seed]
+                );
+            }
         }
     }
 }

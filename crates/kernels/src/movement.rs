@@ -76,26 +76,54 @@ impl candle_core::CustomOp1 for StridedCopy {
     }
 }
 
-/// The input of a conv3d (kernel depth k, stride s, padding p) run as one conv2d over
-/// depth-stacked planes: x (B, C, D, H, W) -> (B * D', k * C, H, W), plane (b * D' + od,
-/// kz * C + c) = x(b, c, od * s + kz - p), zero outside the depth. One pass instead of a
-/// permute, a concatenation with zeros and an index_select.
-pub fn depth_taps(x: &Tensor, k: usize, s: usize, p: usize) -> Result<Tensor> {
-    let (_, _, d, _, _) = x.dims5()?;
+/// Output depths of a conv3d (kernel depth k, stride s, padding p) over an input of depth d;
+/// an error where the padded depth is shorter than the kernel or the stride is 0.
+pub fn conv3d_depth_out(d: usize, k: usize, s: usize, p: usize) -> Result<usize> {
     if d + 2 * p < k || s == 0 {
         candle_core::bail!("conv3d: depth {d} with padding {p} is shorter than the kernel ({k})");
     }
-    let d_out = (d + 2 * p - k) / s + 1;
-    if !cpu_f32(x) || x.elem_count() == 0 {
-        return depth_taps_composed(x, k, s, p, d_out);
+    Ok((d + 2 * p - k) / s + 1)
+}
+
+/// The input of a conv3d (kernel depth k, stride s, padding p) at output depths `outputs`
+/// (within [`conv3d_depth_out`]), run as one conv2d over depth-stacked planes: x (B, C, D,
+/// H, W) -> (B * n, k * C, H, W) for n output depths, plane (b * n + i, kz * C + c) =
+/// x(b, c, (outputs.start + i) * s + kz - p), zero outside the depth. One pass instead of
+/// a permute, a concatenation with zeros and an index_select.
+pub fn depth_taps(
+    x: &Tensor,
+    k: usize,
+    s: usize,
+    p: usize,
+    outputs: std::ops::Range<usize>,
+) -> Result<Tensor> {
+    let (_, _, d, _, _) = x.dims5()?;
+    let d_out = conv3d_depth_out(d, k, s, p)?;
+    if outputs.start >= outputs.end || outputs.end > d_out {
+        candle_core::bail!("conv3d: output depths {outputs:?} outside 0..{d_out}");
     }
-    x.contiguous()?
-        .apply_op1_no_bwd(&DepthTaps { k, s, p, d_out })
+    if !cpu_f32(x) || x.elem_count() == 0 {
+        return depth_taps_composed(x, k, s, p, outputs);
+    }
+    x.contiguous()?.apply_op1_no_bwd(&DepthTaps {
+        k,
+        s,
+        p,
+        first: outputs.start,
+        n: outputs.len(),
+    })
 }
 
 /// depth_taps from candle's ops (other devices and dtypes; the parallel pass's reference).
-fn depth_taps_composed(x: &Tensor, k: usize, s: usize, p: usize, d_out: usize) -> Result<Tensor> {
+fn depth_taps_composed(
+    x: &Tensor,
+    k: usize,
+    s: usize,
+    p: usize,
+    outputs: std::ops::Range<usize>,
+) -> Result<Tensor> {
     let (b, c, _, h, w) = x.dims5()?;
+    let n = outputs.len();
     let by_depth = x.permute((0, 2, 1, 3, 4))?.contiguous()?;
     let padded = if p > 0 {
         let zeros = Tensor::zeros((b, p, c, h, w), x.dtype(), x.device())?;
@@ -103,20 +131,22 @@ fn depth_taps_composed(x: &Tensor, k: usize, s: usize, p: usize, d_out: usize) -
     } else {
         by_depth
     };
-    let index: Vec<u32> = (0..d_out)
+    let index: Vec<u32> = outputs
         .flat_map(|od| (0..k).map(move |kz| (od * s + kz) as u32))
         .collect();
-    let index = Tensor::from_vec(index, d_out * k, x.device())?;
+    let index = Tensor::from_vec(index, n * k, x.device())?;
     padded
         .index_select(&index, 1)?
-        .reshape((b * d_out, k * c, h, w))
+        .reshape((b * n, k * c, h, w))
 }
 
 struct DepthTaps {
     k: usize,
     s: usize,
     p: usize,
-    d_out: usize,
+    /// The first output depth and how many.
+    first: usize,
+    n: usize,
 }
 
 impl candle_core::CustomOp1 for DepthTaps {
@@ -127,13 +157,13 @@ impl candle_core::CustomOp1 for DepthTaps {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let [x] = f32_inputs("stereoflow-depth-taps", [(storage, layout)])?;
         let (b, c, d, h, w) = layout.shape().dims5()?;
-        let (k, s, p, d_out) = (self.k, self.s, self.p, self.d_out);
+        let (k, s, p, n) = (self.k, self.s, self.p, self.n);
         let plane = h * w;
         // SAFETY: each task writes its whole plane (a copy, or zeros in the depth padding).
         let out = unsafe {
-            fastmath::par_written(b * d_out * k * c * plane, plane, |i, dst| {
+            fastmath::par_written(b * n * k * c * plane, plane, |i, dst| {
                 let (bo, j) = (i / (k * c), i % (k * c));
-                let (bi, od, kz, ci) = (bo / d_out, bo % d_out, j / c, j % c);
+                let (bi, od, kz, ci) = (bo / n, self.first + bo % n, j / c, j % c);
                 // Depth od * s + kz of the padded input.
                 match (od * s + kz).checked_sub(p).filter(|&z| z < d) {
                     Some(z) => {
@@ -143,7 +173,7 @@ impl candle_core::CustomOp1 for DepthTaps {
                 }
             })
         };
-        Ok((CpuStorage::F32(out), Shape::from((b * d_out, k * c, h, w))))
+        Ok((CpuStorage::F32(out), Shape::from((b * n, k * c, h, w))))
     }
 }
 
@@ -352,11 +382,7 @@ mod tests {
                 &dev,
             )
             .unwrap();
-            let got = depth_taps(&x, k, s, p).unwrap();
-            let want = depth_taps_composed(&x, k, s, p, (d + 2 * p - k) / s + 1).unwrap();
-            assert_eq!(got.dims(), want.dims(), "{:?}", (b, c, d, h, w, k, s, p));
-            assert_eq!(max_diff(&got, &want), 0.0, "{:?}", (b, c, d, h, w, k, s, p));
-            // A strided input (made contiguous first).
+            let d_out = conv3d_depth_out(d, k, s, p).unwrap();
             let xt = x
                 .transpose(3, 4)
                 .unwrap()
@@ -364,9 +390,28 @@ mod tests {
                 .unwrap()
                 .transpose(3, 4)
                 .unwrap();
-            assert_eq!(max_diff(&depth_taps(&xt, k, s, p).unwrap(), &want), 0.0);
+            // Every output depth at once, then each single one and a middle run of them.
+            let mut ranges: Vec<std::ops::Range<usize>> = std::iter::once(0..d_out)
+                .chain((0..d_out).map(|od| od..od + 1))
+                .collect();
+            if d_out > 2 {
+                ranges.push(1..d_out - 1);
+            }
+            for outputs in ranges {
+                let got = depth_taps(&x, k, s, p, outputs.clone()).unwrap();
+                let want = depth_taps_composed(&x, k, s, p, outputs.clone()).unwrap();
+                let case = (b, c, d, h, w, k, s, p, outputs.clone());
+                assert_eq!(got.dims(), want.dims(), "{case:?}");
+                assert_eq!(max_diff(&got, &want), 0.0, "{case:?}");
+                // A strided input (made contiguous first).
+                let strided = depth_taps(&xt, k, s, p, outputs).unwrap();
+                assert_eq!(max_diff(&strided, &want), 0.0, "{case:?}");
+            }
         }
         let x = Tensor::zeros((1, 1, 1, 2, 2), DType::F32, &dev).unwrap();
-        assert!(depth_taps(&x, 3, 1, 0).is_err());
+        assert!(depth_taps(&x, 3, 1, 0, 0..1).is_err());
+        let x = Tensor::zeros((1, 1, 4, 2, 2), DType::F32, &dev).unwrap();
+        assert!(depth_taps(&x, 3, 1, 1, 2..5).is_err());
+        assert!(depth_taps(&x, 3, 1, 1, 2..2).is_err());
     }
 }
