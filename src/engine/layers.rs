@@ -289,16 +289,17 @@ impl DepthTaps {
     }
 }
 
-/// Conv3d (out, in, kd, kh, kw), cubic stride and padding, optional bias (or folded BN),
-/// as one 2D convolution: each output depth reads the kd input slices it needs, stacked
-/// along channels, against the kernel reshaped to (out, kd * in, kh, kw). One GEMM with
-/// the whole reduction, nothing computed for slices a stride skips, no sums of partial
-/// outputs; the stacked input is kd / stride times the input.
 /// Largest depth-stacked input a [`Conv3d`] makes at once: k copies of the input's planes
 /// for all output depths were three times stage 1's volume (665 MB at 2964x1988, the start
 /// of stage 1's peak); at Motorcycle's size every layer stays one chunk.
 const CONV3D_STACK_BYTES: usize = 64 << 20;
 
+/// Conv3d (out, in, kd, kh, kw), cubic stride and padding, optional bias (or folded BN),
+/// as one 2D convolution: each output depth reads the kd input slices it needs, stacked
+/// along channels, against the kernel reshaped to (out, kd * in, kh, kw). One GEMM with
+/// the whole reduction, nothing computed for slices a stride skips, no sums of partial
+/// outputs; the stacked input is kd / stride times the input, made [`CONV3D_STACK_BYTES`]
+/// at most at a time.
 pub struct Conv3d {
     /// (out, kd * in, kh, kw), depth tap major.
     weight: Tensor,
@@ -383,10 +384,8 @@ impl Conv3d {
             let (_, o, ho, wo) = y.dims4()?;
             parts.push(y.reshape((b, len, o, ho, wo))?);
         }
-        let y = match parts.len() {
-            1 => parts.remove(0),
-            _ => Tensor::cat(&parts, 1)?,
-        };
+        // (cat of a single part is that part, not a copy)
+        let y = Tensor::cat(&parts, 1)?;
         crate::kernels::movement::contiguous(&y.permute((0, 2, 1, 3, 4))?)
     }
 }

@@ -868,10 +868,7 @@ pub fn add_conv1x1_relu_in_place(
         && y.dims() == [b, cout, h, w]
         && bias.is_none_or(|t| cpu_f32(t) && t.dims() == [cout]);
     if !fused {
-        let mut z = x.conv2d(weight, 0, 1, 1, 1)?;
-        if let Some(t) = bias {
-            z = z.broadcast_add(&t.reshape((1, cout, 1, 1))?)?;
-        }
+        let mut z = crate::conv2d(x, weight, bias, 0, 1)?;
         if let Some(eps) = instance_eps {
             z = instance_norm_composed(&z, eps)?;
         }
