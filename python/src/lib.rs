@@ -12,8 +12,8 @@ use std::sync::Mutex;
 
 use stereoflow::datasets::{middlebury, DatasetKind, DatasetSpec};
 use stereoflow::engine::runner::{
-    run_pair, Budget, Engine, EngineSpec, NoiseSource, PairMaps, PairRun, StageTimes,
-    WeightsSource, MAX_ITERS, MAX_STEPS,
+    check_schedule, run_pair, Budget, Engine, EngineSpec, NoiseSource, PairMaps, PairRun,
+    StageTimes, WeightsSource,
 };
 use stereoflow::engine::samples::Reduce;
 use stereoflow::eval::{score_frame, EvalJob, Frame, Ranking, RankingKind};
@@ -316,15 +316,7 @@ impl Model {
             .map_err(|e| value_err(e.to_string()))?;
         let iters = iters.map_or(self.defaults.0, |(a, b)| [a, b]);
         let steps = steps.unwrap_or(self.defaults.1);
-        if iters.contains(&0)
-            || steps == 0
-            || iters.iter().any(|&n| n > MAX_ITERS)
-            || steps > MAX_STEPS
-        {
-            return Err(value_err(format!(
-                "iters {iters:?}, steps {steps}: iterations from 1 to {MAX_ITERS}, steps from 1 to {MAX_STEPS}"
-            )));
-        }
+        check_schedule(Some(iters), Some(steps)).map_err(|e| value_err(e.to_string()))?;
         let maps = py
             .detach(|| -> anyhow::Result<PairMaps> {
                 let mut engine = self

@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 
-use crate::engine::runner::{EngineSpec, NoiseSource, WeightsSource, MAX_ITERS, MAX_STEPS};
+use crate::engine::runner::{check_schedule, EngineSpec, NoiseSource, WeightsSource};
 
 /// How the model runs: shared by `infer` and `eval --weights`.
 #[derive(Args, Debug, Clone)]
@@ -67,6 +67,7 @@ pub enum PrecisionName {
     Bf16,
 }
 
+/// Two comma-separated counts, e.g. `8,8`; their range is `runner::check_schedule`'s.
 fn parse_iters(s: &str) -> Result<[usize; 2]> {
     let v: Vec<usize> = s
         .split(',')
@@ -77,21 +78,14 @@ fn parse_iters(s: &str) -> Result<[usize; 2]> {
         })
         .collect::<Result<_>>()?;
     match v.as_slice() {
-        [a, b] if *a > MAX_ITERS || *b > MAX_ITERS => {
-            bail!("--iters {s:?}: at most {MAX_ITERS} iterations per stage")
-        }
-        [a, b] if *a > 0 && *b > 0 => Ok([*a, *b]),
-        _ => bail!("--iters {s:?}: expected two positive numbers like 8,8"),
+        [a, b] => Ok([*a, *b]),
+        _ => bail!("--iters {s:?}: expected two numbers like 8,8"),
     }
 }
 
 pub fn engine_spec(args: &EngineArgs) -> Result<EngineSpec> {
-    if args.steps == Some(0) {
-        bail!("--steps must be at least 1");
-    }
-    if let Some(n) = args.steps.filter(|&n| n > MAX_STEPS) {
-        bail!("--steps {n}: at most {MAX_STEPS} steps per sampler");
-    }
+    let iters = args.iters.as_deref().map(parse_iters).transpose()?;
+    check_schedule(iters, args.steps).map_err(|e| anyhow::anyhow!("--{e}"))?;
     Ok(EngineSpec {
         // Without --weights, the shipped default model built into the binary.
         weights: args
@@ -104,7 +98,7 @@ pub fn engine_spec(args: &EngineArgs) -> Result<EngineSpec> {
             .clone()
             .map_or(NoiseSource::Seed(args.seed), NoiseSource::File),
         max_disp: args.max_disp,
-        iters: args.iters.as_deref().map(parse_iters).transpose()?,
+        iters,
         steps: args.steps,
         no_dit: args.no_dit,
         no_final_dit: args.no_final_dit,

@@ -441,6 +441,19 @@ pub const MAX_SAMPLES: usize = 1024;
 pub const MAX_ITERS: usize = 256;
 pub const MAX_STEPS: usize = 256;
 
+/// Checks a run's ConvGRU iterations per stage and Euler steps per sampler (`None`: the
+/// weights' defaults) for every front end; the error names the value out of range
+/// (`iters ...`, `steps ...`: front ends add their own spelling of the option).
+pub fn check_schedule(iters: Option<[usize; 2]>, steps: Option<usize>) -> Result<()> {
+    if let Some([a, b]) = iters.filter(|it| it.iter().any(|n| !(1..=MAX_ITERS).contains(n))) {
+        bail!("iters {a},{b}: expected 1 to {MAX_ITERS} iterations per stage");
+    }
+    if let Some(n) = steps.filter(|n| !(1..=MAX_STEPS).contains(n)) {
+        bail!("steps {n}: expected 1 to {MAX_STEPS} steps per sampler");
+    }
+    Ok(())
+}
+
 impl PairRun {
     /// A run of `samples` samples at `scale`; an error naming the value out of range
     /// (`scale ...`, `samples ...`: front ends add their own spelling of the option).
@@ -605,6 +618,25 @@ mod tests {
         for samples in [0, MAX_SAMPLES + 1] {
             let e = PairRun::new(1.0, samples, Reduce::Mean, false).unwrap_err();
             assert!(e.to_string().starts_with("samples "), "{e}");
+        }
+    }
+
+    #[test]
+    fn schedule_checks_its_ranges() {
+        for (iters, steps) in [
+            (None, None),
+            (Some([1, 1]), Some(1)),
+            (Some([MAX_ITERS, 8]), Some(MAX_STEPS)),
+        ] {
+            assert!(check_schedule(iters, steps).is_ok(), "{iters:?} {steps:?}");
+        }
+        for iters in [[0, 8], [8, 0], [MAX_ITERS + 1, 8], [8, usize::MAX]] {
+            let e = check_schedule(Some(iters), Some(2)).unwrap_err();
+            assert!(e.to_string().starts_with("iters "), "{e}");
+        }
+        for steps in [0, MAX_STEPS + 1] {
+            let e = check_schedule(Some([8, 8]), Some(steps)).unwrap_err();
+            assert!(e.to_string().starts_with("steps "), "{e}");
         }
     }
 

@@ -1200,7 +1200,7 @@ fn work_is_bounded() {
         "-o",
         s(&out),
     ]);
-    assert_one_error(&o, &["--iters", "at most 256"]);
+    assert_one_error(&o, &["--iters", "expected 1 to 256"]);
     let o = stereoflow(&[
         "--quiet",
         "infer",
@@ -1213,7 +1213,7 @@ fn work_is_bounded() {
         "-o",
         s(&out),
     ]);
-    assert_one_error(&o, &["--steps", "at most 256"]);
+    assert_one_error(&o, &["--steps", "expected 1 to 256"]);
     // More threads than cores: a warning, and the run takes the cores there are.
     let o = within(
         60,
