@@ -5,6 +5,7 @@
 
 use super::common::{cpu_f32, cpu_storage, f32_input_mut, f32_inputs};
 use super::fastmath;
+use super::matmul::{matmul, MatRef, Parallelism};
 use candle_core::{CpuStorage, CustomOp2, DType, InplaceOp2, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -1307,51 +1308,27 @@ fn nerf_patch_gemm(
     // SAFETY: row-major operands of the stated sizes: h (pixels x wide) = xn (pixels x
     // hx) w1 (hx x wide); then dst (pixels x hx) += silu(h) w2 (wide x hx).
     unsafe {
-        gemm::gemm(
-            pixels,
-            wide,
-            hx,
+        matmul(
+            (pixels, wide, hx),
             h.as_mut_ptr(),
-            1,
-            wide as isize,
+            wide,
             false,
-            xn.as_ptr(),
-            1,
-            hx as isize,
-            w1.as_ptr(),
-            1,
-            wide as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
+            MatRef::rows(xn.as_ptr(), hx),
+            MatRef::rows(w1.as_ptr(), wide),
+            Parallelism::None,
         );
     }
     let mut hs = vec![0f32; pixels * wide];
     fastmath::map1(&mut hs, &h, fastmath::silu);
     unsafe {
-        gemm::gemm(
-            pixels,
-            hx,
-            wide,
+        matmul(
+            (pixels, hx, wide),
             dst.as_mut_ptr(),
-            1,
-            hx as isize,
+            hx,
             true,
-            hs.as_ptr(),
-            1,
-            wide as isize,
-            w2.as_ptr(),
-            1,
-            hx as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
+            MatRef::rows(hs.as_ptr(), wide),
+            MatRef::rows(w2.as_ptr(), hx),
+            Parallelism::None,
         );
     }
 }

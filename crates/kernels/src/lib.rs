@@ -49,10 +49,12 @@ pub mod common;
 pub mod direct;
 pub mod fastmath;
 pub mod fused;
+pub mod matmul;
 pub mod movement;
 pub mod testing;
 pub mod winograd;
 
+use crate::matmul::{matmul, MatRef, Parallelism};
 use crate::winograd::WinogradWeights;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 use common::{
@@ -715,26 +717,14 @@ fn attention_f32_blocks(
                 // SAFETY: s is n x c (row stride c); lhs the n x d query rows (row stride
                 // d); rhs this chunk's k^T, d x c read from c x d keys (column stride d).
                 unsafe {
-                    gemm::gemm(
-                        n,
-                        c,
-                        d,
+                    matmul(
+                        (n, c, d),
                         s.as_mut_ptr(),
-                        1,
-                        c as isize,
+                        c,
                         false,
-                        qh.as_ptr(),
-                        1,
-                        d as isize,
-                        kh[c0 * d..].as_ptr(),
-                        d as isize,
-                        1,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
+                        MatRef::rows(qh.as_ptr(), d),
+                        MatRef::cols(kh[c0 * d..].as_ptr(), d),
+                        Parallelism::None,
                     );
                 }
                 if !online {
@@ -764,26 +754,14 @@ fn attention_f32_blocks(
                 // chunk's c x dv values (row stride dv). The first chunk writes dst, the
                 // others add to it.
                 unsafe {
-                    gemm::gemm(
-                        n,
-                        dv,
-                        c,
+                    matmul(
+                        (n, dv, c),
                         dst.as_mut_ptr(),
-                        1,
-                        dv as isize,
+                        dv,
                         c0 > 0,
-                        p.as_ptr(),
-                        1,
-                        c as isize,
-                        vh[c0 * dv..].as_ptr(),
-                        1,
-                        dv as isize,
-                        if c0 > 0 { 1.0 } else { 0.0 },
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
+                        MatRef::rows(p.as_ptr(), c),
+                        MatRef::rows(vh[c0 * dv..].as_ptr(), dv),
+                        Parallelism::None,
                     );
                 }
             }
@@ -845,26 +823,14 @@ impl CustomOp3 for F32Linear {
             // SAFETY: dst is n x out (row stride out), xs n x inner, wt inner x out, all
             // row-major and in bounds.
             unsafe {
-                gemm::gemm(
-                    n,
-                    out,
-                    inner,
+                matmul(
+                    (n, out, inner),
                     dst.as_mut_ptr(),
-                    1,
-                    out as isize,
+                    out,
                     true,
-                    xs.as_ptr(),
-                    1,
-                    inner as isize,
-                    wt.as_ptr(),
-                    1,
-                    out as isize,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
+                    MatRef::rows(xs.as_ptr(), inner),
+                    MatRef::rows(wt.as_ptr(), out),
+                    Parallelism::None,
                 );
             }
         });
@@ -1343,26 +1309,14 @@ fn conv_taps_io(
                         // with row stride rhs_rs inside the planes or im2col (the extra plane row
                         // keeps every tap's view inside its plane).
                         unsafe {
-                            gemm::gemm(
-                                rows_m,
-                                cols,
-                                k,
+                            matmul(
+                                (rows_m, cols, k),
                                 dst.as_mut_ptr(),
-                                1,
-                                cols as isize,
+                                cols,
                                 true,
-                                lhs,
-                                1,
-                                k as isize,
-                                rhs,
-                                1,
-                                rhs_rs as isize,
-                                1.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                gemm::Parallelism::None,
+                                MatRef::rows(lhs, k),
+                                MatRef::rows(rhs, rhs_rs),
+                                Parallelism::None,
                             );
                         }
                     };
@@ -1485,26 +1439,14 @@ fn conv1x1(
             // SAFETY: this task writes only columns c0..c0+cols of the image's output (cout x
             // pixels); lhs is the cout x cin weights, rhs columns c0.. of the cin x pixels input.
             unsafe {
-                gemm::gemm(
-                    cout,
-                    cols,
-                    cin,
+                matmul(
+                    (cout, cols, cin),
                     dst_at.get().add(c0),
-                    1,
-                    pixels as isize,
+                    pixels,
                     true,
-                    weights.as_ptr(),
-                    1,
-                    cin as isize,
-                    xb.as_ptr().add(c0),
-                    1,
-                    pixels as isize,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
+                    MatRef::rows(weights.as_ptr(), cin),
+                    MatRef::rows(xb.as_ptr().add(c0), pixels),
+                    Parallelism::None,
                 );
             }
             if relu {
@@ -1646,33 +1588,21 @@ impl CustomOp3 for GemmCol2im {
         for b in 0..n {
             let xb = &x[b * cin * pixels..(b + 1) * cin * pixels];
             let par = if rows * pixels * cin > 1 << 18 && threads > 1 {
-                gemm::Parallelism::Rayon(threads)
+                Parallelism::Rayon(threads)
             } else {
-                gemm::Parallelism::None
+                Parallelism::None
             };
             // SAFETY: cols is rows x pixels (row stride pixels); lhs element (r, c) is
             // weights[c * rows + r] (the transpose of the (Cin, Cout*kh*kw) weights); rhs is
             // the image, cin x pixels.
             unsafe {
-                gemm::gemm(
-                    rows,
-                    pixels,
-                    cin,
+                matmul(
+                    (rows, pixels, cin),
                     cols.as_mut_ptr(),
-                    1,
-                    pixels as isize,
+                    pixels,
                     false,
-                    weights.as_ptr(),
-                    rows as isize,
-                    1,
-                    xb.as_ptr(),
-                    1,
-                    pixels as isize,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
+                    MatRef::cols(weights.as_ptr(), rows),
+                    MatRef::rows(xb.as_ptr(), pixels),
                     par,
                 );
             }

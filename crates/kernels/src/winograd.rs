@@ -12,6 +12,7 @@
 //! layer's transformed weights U (16 x Cout x Cin, made once) into M (16 x Cout x tiles),
 //! M transformed back into the tiles' outputs, bias added, ReLU when asked.
 
+use super::matmul::{matmul, MatRef, Parallelism};
 use rayon::prelude::*;
 
 use super::common::{output_channel_part, SendPtr, GEMM_TILE};
@@ -172,26 +173,14 @@ pub(super) fn band(planes: &[f32], b: &Band, u: &[f32], bias: &[f32], relu: bool
                 // SAFETY: dst is this task's rows_m x len part of M, lhs a row-major rows_m x cin
                 // matrix inside U (rows m0..), rhs the cin x len matrix of point p inside V.
                 unsafe {
-                    gemm::gemm(
-                        rows_m,
-                        len,
-                        cin,
+                    matmul(
+                        (rows_m, len, cin),
                         dst,
-                        1,
-                        len as isize,
+                        len,
                         false,
-                        lhs,
-                        1,
-                        cin as isize,
-                        rhs,
-                        1,
-                        len as isize,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
+                        MatRef::rows(lhs, cin),
+                        MatRef::rows(rhs, len),
+                        Parallelism::None,
                     );
                 }
             }
