@@ -12,6 +12,21 @@ use crate::kernels::fused::{
 
 const INSTANCE_EPS: f64 = 1e-5;
 
+/// The images' normalisation, (x - mean) / std per channel ((1, 3, 1, 1) each). Each trunk
+/// applies it just before its stem, so that a view's normalised copy lives only as long as
+/// the stem reads it (at 2964x2000 a view is 74 MB).
+pub struct ImageNorm {
+    pub mean: Tensor,
+    pub std: Tensor,
+}
+
+impl ImageNorm {
+    /// x: a padded image (B, 3, H, W), 0..255.
+    pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)
+    }
+}
+
 /// A conv followed by the encoder's norm: BatchNorm is folded into the conv at load time,
 /// InstanceNorm is applied after it.
 pub struct NormConv {
@@ -194,8 +209,9 @@ impl Trunk {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut x = self.stem.forward_relu(x)?;
+    /// x: a padded image, 0..255, normalised here by `norm`.
+    fn forward(&self, x: &Tensor, norm: &ImageNorm) -> Result<Tensor> {
+        let mut x = self.stem.forward_relu(&norm.apply(x)?)?;
         for layer in &self.layers {
             x = layer.forward(x)?;
         }
@@ -291,9 +307,14 @@ impl ContextEncoder {
         })
     }
 
-    /// x: normalised left image (B, 3, H, W).
-    pub fn forward(&self, x: &Tensor, depth: Option<&DepthFeatures>) -> Result<ContextFeatures> {
-        let x = self.trunk.forward(x)?;
+    /// x: the padded left image (B, 3, H, W), 0..255.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        norm: &ImageNorm,
+        depth: Option<&DepthFeatures>,
+    ) -> Result<ContextFeatures> {
+        let x = self.trunk.forward(x, norm)?;
         // Level 1/8 is computed from the trunk output before the injection (as in DEFOM).
         let y = self.layer4.forward(x.clone())?;
         let z = self.layer5.forward(y.clone())?;
@@ -344,17 +365,24 @@ impl MatchingEncoder {
         })
     }
 
-    /// Returns (fmap_l, fmap_r) at 1/4.
+    /// Returns (fmap_l, fmap_r) at 1/4 of the padded images (0..255).
     pub fn forward(
         &self,
         left: &Tensor,
         right: &Tensor,
+        norm: &ImageNorm,
         path1: Option<&Tensor>,
     ) -> Result<(Tensor, Tensor)> {
         let b = left.dim(0)?;
         // One view at a time through the trunk: its full-resolution maps are the engine's
         // largest, and per-image norms make this the same as running the pair as a batch.
-        let x = Tensor::cat(&[self.trunk.forward(left)?, self.trunk.forward(right)?], 0)?;
+        let x = Tensor::cat(
+            &[
+                self.trunk.forward(left, norm)?,
+                self.trunk.forward(right, norm)?,
+            ],
+            0,
+        )?;
         let x = match (&self.inject, path1) {
             (Some(inj), Some(p)) => (x + inj.forward(p)?)?,
             (None, _) => x,

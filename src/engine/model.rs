@@ -12,7 +12,7 @@ use super::weights::Weights;
 
 use super::dit::StereoDit;
 use super::dpt::DepthFrontEnd;
-use super::encoders::{ContextEncoder, ContextFeatures, DepthFeatures, MatchingEncoder};
+use super::encoders::{ContextEncoder, ContextFeatures, DepthFeatures, ImageNorm, MatchingEncoder};
 use super::lookup::Lookup;
 use super::sampler::SamplerInputs;
 use super::stage1::{guidance_maps, Stage1Volume};
@@ -88,8 +88,7 @@ fn with_max_disp(mut cfg: Config, max_disp: Option<usize>) -> Result<Config> {
 
 pub struct StereoFlow {
     cfg: Config,
-    mean: Tensor,
-    std: Tensor,
+    norm: ImageNorm,
     /// ViT + DPT, when the config has a depth model.
     depth: Option<DepthFrontEnd>,
     cnet: ContextEncoder,
@@ -130,8 +129,10 @@ impl StereoFlow {
         }
         let (s1, s2) = (cfg.stage1_settings(), cfg.stage2_settings());
         Ok(Self {
-            mean: w.get("mean")?,
-            std: w.get("std")?,
+            norm: ImageNorm {
+                mean: w.get("mean")?,
+                std: w.get("std")?,
+            },
             depth: cfg
                 .depth_model
                 .as_ref()
@@ -171,39 +172,39 @@ impl StereoFlow {
         (h + t + b, w + l + r)
     }
 
-    /// Pads the pair, normalises it and runs the encoders. left/right: (B, 3 or 1, H, W), 0..255,
-    /// any dtype (computed in f32).
-    pub fn features(&self, left: &Tensor, right: &Tensor, taps: &mut Taps) -> Result<Features> {
-        let to_rgb = |x: &Tensor| -> Result<Tensor> {
-            let x = x.to_dtype(DType::F32)?;
-            if x.dim(1)? == 1 {
-                x.repeat((1, 3, 1, 1))
-            } else {
-                Ok(x)
-            }
-        };
-        let (left, right) = (to_rgb(left)?, to_rgb(right)?);
+    /// Pads the pair and runs the encoders (each normalises a view just before its stem).
+    /// left/right: (B, 3 or 1, H, W), 0..255, any dtype (computed in f32); taken by value so
+    /// that the unpadded views are freed once padded (at 2964x2000 they are 142 MB).
+    pub fn features(&self, left: Tensor, right: Tensor, taps: &mut Taps) -> Result<Features> {
         let (_, _, h, w) = left.dims4()?;
         let pads = super::ops::pad_amounts(h, w, self.cfg.pad_multiple);
-        let lp = super::ops::pad_replicate(&left, pads)?;
-        let rp = super::ops::pad_replicate(&right, pads)?;
+        let padded = |x: Tensor| -> Result<Tensor> {
+            let x = x.to_dtype(DType::F32)?;
+            let x = if x.dim(1)? == 1 {
+                x.repeat((1, 3, 1, 1))?
+            } else {
+                x
+            };
+            super::ops::pad_replicate(&x, pads)
+        };
+        let (lp, rp) = (padded(left)?, padded(right)?);
         taps.put("pad.left", &lp);
         taps.put("pad.right", &rp);
-        let normalise = |x: &Tensor| x.broadcast_sub(&self.mean)?.broadcast_div(&self.std);
-        let (nl, nr) = (normalise(&lp)?, normalise(&rp)?);
         let depth = match &self.depth {
-            Some(front) => Some(front.forward(&nl, &nr, taps)?),
+            Some(front) => {
+                Some(front.forward(&self.norm.apply(&lp)?, &self.norm.apply(&rp)?, taps)?)
+            }
             None => None,
         };
-        let context = self.cnet.forward(&nl, depth.as_ref())?;
+        let context = self.cnet.forward(&lp, &self.norm, depth.as_ref())?;
         for (i, s) in [4, 8, 16].iter().enumerate() {
             taps.put(&format!("cnet.net{s}"), &context.net[i]);
             taps.put(&format!("cnet.inp{s}"), &context.inp[i]);
             taps.put(&format!("cnet.feat{s}"), &context.feat[i]);
         }
-        let (fmap_l, fmap_r) = self
-            .fnet
-            .forward(&nl, &nr, depth.as_ref().map(|d| &d.path1))?;
+        let (fmap_l, fmap_r) =
+            self.fnet
+                .forward(&lp, &rp, &self.norm, depth.as_ref().map(|d| &d.path1))?;
         taps.put("fnet.fmap_l", &fmap_l);
         taps.put("fnet.fmap_r", &fmap_r);
         Ok(Features {
@@ -372,7 +373,13 @@ impl StereoFlow {
         opts: RunOptions,
         taps: &mut Taps,
     ) -> Result<Tensor> {
-        let mut out = self.forward_samples(left, right, std::slice::from_ref(noise), opts, taps)?;
+        let mut out = self.forward_samples(
+            left.clone(),
+            right.clone(),
+            std::slice::from_ref(noise),
+            opts,
+            taps,
+        )?;
         Ok(out.remove(0))
     }
 
@@ -382,17 +389,18 @@ impl StereoFlow {
     /// the cropped disparities in the order of `noises`; stage times sum over samples.
     pub fn forward_samples(
         &self,
-        left: &Tensor,
-        right: &Tensor,
+        left: Tensor,
+        right: Tensor,
         noises: &[Noise],
         opts: RunOptions,
         taps: &mut Taps,
     ) -> Result<Vec<Tensor>> {
+        let device = left.device().clone();
         let mut f = self.features(left, right, taps)?;
-        taps.mark("encoders", left.device())?;
+        taps.mark("encoders", &device)?;
         let mut stage1 = Some(self.stage1_prior(&f, opts, taps)?);
         f.release_stage1_inputs();
-        taps.mark("stage1", left.device())?;
+        taps.mark("stage1", &device)?;
         let mut shared2: Option<Stage2Shared> = None;
         let mut outs = Vec::with_capacity(noises.len());
         for (i, noise) in noises.iter().enumerate() {
@@ -405,7 +413,7 @@ impl StereoFlow {
             if i + 1 == noises.len() {
                 stage1 = None; // the last sample: free stage 1's volume before stage 2 runs
             }
-            taps.mark("stage1", left.device())?;
+            taps.mark("stage1", &device)?;
             let x = if opts.stage1_only {
                 x1
             } else {
@@ -423,7 +431,7 @@ impl StereoFlow {
                 self.stage2_from(&f, shared, &x1, &noise.stage2, opts2, taps)?
             };
             let out = super::ops::crop(&x, f.pads)?;
-            taps.mark("stage2", left.device())?;
+            taps.mark("stage2", &device)?;
             taps.put("final", &out);
             outs.push(out);
         }

@@ -298,7 +298,7 @@ impl Engine {
         let mut taps = Taps::timing();
         let outs = self
             .model
-            .forward_samples(&l, &r, &noises, self.opts, &mut taps)
+            .forward_samples(l, r, &noises, self.opts, &mut taps)
             .map_err(candle_err)?;
         times.encoders += taps.seconds("encoders");
         times.stage1 += taps.seconds("stage1");

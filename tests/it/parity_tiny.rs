@@ -112,7 +112,11 @@ fn without_dit_stage1_returns_its_prior() {
     let reference = &run().reference;
     let mut taps = Taps::disabled();
     let f = model
-        .features(&reference["left"], &reference["right"], &mut taps)
+        .features(
+            reference["left"].clone(),
+            reference["right"].clone(),
+            &mut taps,
+        )
         .unwrap();
     let opts = RunOptions {
         refine: false,
