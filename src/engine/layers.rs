@@ -106,6 +106,17 @@ impl Conv2d {
         self.weight.dims()[0]
     }
 
+    /// factor * conv(x) as one conv, its weight and bias scaled: no second map of the
+    /// output's size, and the same values when the factor is a power of two.
+    pub fn scaled(self, factor: f64) -> Result<Self> {
+        Ok(Self {
+            weight: (self.weight * factor)?,
+            bias: self.bias.map(|b| b * factor).transpose()?,
+            cache: Default::default(),
+            ..self
+        })
+    }
+
     /// One conv computing `parts`' outputs, stacked in order along channels: convs that
     /// read the same input become one larger GEMM. All must share stride and padding.
     pub fn stacked(parts: &[Conv2d]) -> Result<Self> {

@@ -129,7 +129,9 @@ impl UpdateBlock {
             head1: Conv2d::load(w, &format!("{p}.disp_head.conv1"), 1, 1)?,
             head2: Conv2d::load(w, &format!("{p}.disp_head.conv2"), 1, 1)?,
             mask1: Conv2d::load(w, &format!("{p}.mask.0"), 1, 1)?,
-            mask2: Conv2d::load(w, &format!("{p}.mask.2"), 1, 0)?,
+            // The mask's 0.25 folded into its last conv: at full resolution the scaled copy
+            // of the mask (222 MB at 2964x2000) was each stage's peak.
+            mask2: Conv2d::load(w, &format!("{p}.mask.2"), 1, 0)?.scaled(0.25)?,
         })
     }
 
@@ -163,9 +165,10 @@ impl UpdateBlock {
         self.head2.forward(&self.head1.forward_relu(&net[0])?)
     }
 
-    /// Convex-upsampling mask of the finest hidden state: 0.25 * mask.2(relu(mask.0(net))).
+    /// Convex-upsampling mask of the finest hidden state: 0.25 * mask.2(relu(mask.0(net))),
+    /// the factor in `mask2`'s weights.
     fn mask(&self, net0: &Tensor) -> Result<Tensor> {
-        self.mask2.forward(&self.mask1.forward_relu(net0)?)? * 0.25
+        self.mask2.forward(&self.mask1.forward_relu(net0)?)
     }
 }
 
