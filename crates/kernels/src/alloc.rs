@@ -9,8 +9,10 @@
 //! at least MIN_MAPPED bytes is a mapping advised with `MADV_HUGEPAGE` (where THP is in
 //! "madvise" or "always" mode, its 2 MB-aligned stretches fault in 2 MB at a time; small
 //! pages elsewhere), and a freed one is kept, resident, for the next request of a similar
-//! size. Kept bytes are capped at 1/8 of the live ones within 16-256 MB, checked as blocks
-//! are kept: what the cache holds adds at most that to the peak.
+//! size. Kept bytes are capped at half the live ones within 64-256 MB, checked as blocks are
+//! kept, and a request the cache cannot serve first gives back what would take the mapped
+//! bytes more than 64 MB past the largest live total so far: that is all the cache adds to
+//! the peak.
 //!
 //! Installed by the binary (`main.rs`) and by `examples/bench_ops.rs`, so that ops are timed
 //! as the binary runs them; the library leaves the choice to its user.
@@ -66,6 +68,24 @@ static KEPT: Mutex<Kept> = Mutex::new(Kept {
 });
 /// Bytes of mappings handed out and not yet freed.
 static LIVE: AtomicUsize = AtomicUsize::new(0);
+/// The largest LIVE total so far, as of the last new mapping.
+static PEAK_LIVE: AtomicUsize = AtomicUsize::new(0);
+
+impl Kept {
+    /// Removes the oldest kept mapping: (address, length).
+    fn pop_oldest(&mut self) -> Option<(usize, usize)> {
+        let (_, i) = self
+            .blocks
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| b.1 != 0)
+            .map(|(i, b)| (b.2, i))
+            .min()?;
+        let (p, len, _) = std::mem::take(&mut self.blocks[i]);
+        self.bytes -= len;
+        Some((p, len))
+    }
+}
 
 fn kept() -> std::sync::MutexGuard<'static, Kept> {
     KEPT.lock().unwrap_or_else(|e| e.into_inner())
@@ -103,19 +123,10 @@ fn keep(p: usize, len: usize) {
         let mut k = kept();
         // Ends with room for len and a free slot (once every slot is empty, bytes is 0).
         while k.bytes + len > cap || k.blocks.iter().all(|b| b.1 != 0) {
-            let Some((_, i)) = k
-                .blocks
-                .iter()
-                .enumerate()
-                .filter(|(_, b)| b.1 != 0)
-                .map(|(i, b)| (b.2, i))
-                .min()
-            else {
+            let Some(block) = k.pop_oldest() else {
                 break;
             };
-            let (q, l, _) = std::mem::take(&mut k.blocks[i]);
-            k.bytes -= l;
-            evicted[n] = (q, l);
+            evicted[n] = block;
             n += 1;
         }
         if let Some(slot) = k.blocks.iter().position(|b| b.1 == 0) {
@@ -128,6 +139,32 @@ fn keep(p: usize, len: usize) {
         }
     }
     for &(q, l) in evicted[..n].iter().chain(unkept.iter()) {
+        unsafe { unmap(q, l) };
+    }
+}
+
+/// Before a new mapping of `len` bytes: unmaps the oldest kept ones until the mapped bytes
+/// (live, kept and the new one) are at most KEPT_FLOOR above the largest live total so far
+/// (or the cache is empty). So the cache adds at most KEPT_FLOOR to the peak, and keeps its
+/// blocks wherever the live bytes are below their peak. Kept blocks of sizes no longer asked
+/// for had added up to the cap, 256 MB, to the full-size peak; with no allowance above the
+/// live peak, Motorcycle's page faults rose from 64 to 101 thousand.
+fn give_back_kept(len: usize) {
+    let live = LIVE.load(Ordering::Relaxed) + len;
+    let ceiling = PEAK_LIVE.fetch_max(live, Ordering::Relaxed).max(live) + KEPT_FLOOR;
+    let mut evicted = [(0usize, 0usize); KEPT_SLOTS];
+    let mut n = 0;
+    {
+        let mut k = kept();
+        while live + k.bytes > ceiling {
+            let Some(block) = k.pop_oldest() else {
+                break;
+            };
+            evicted[n] = block;
+            n += 1;
+        }
+    }
+    for &(q, l) in &evicted[..n] {
         unsafe { unmap(q, l) };
     }
 }
@@ -181,7 +218,10 @@ unsafe fn take(size: usize) -> (*mut u8, bool) {
     };
     let (base, len, fresh) = match take_kept(len) {
         Some((p, l)) => (p, l, false),
-        None => (unsafe { map(len) }, len, true),
+        None => {
+            give_back_kept(len);
+            (unsafe { map(len) }, len, true)
+        }
     };
     if base == 0 {
         return (std::ptr::null_mut(), false);
