@@ -252,7 +252,8 @@ fn convex_upsample_matches_the_composition() {
 }
 
 /// The host LK normalisation and step against their candle composition (both f64): odd
-/// sizes, one-pixel images, disparities past both ends, flat (replicate-padded) regions.
+/// sizes, one-pixel images, disparities past both ends, flat (replicate-padded) regions,
+/// seams between the bands the host kernels stream.
 #[test]
 fn lk_step_matches_the_composition() {
     let dev = Device::Cpu;
@@ -262,6 +263,8 @@ fn lk_step_matches_the_composition() {
         (1, 1, 1, 1),
         (1, 3, 3, 40),
         (1, 2, 20, 5),
+        // taller than a band of the host kernels' streamed box means
+        (1, 3, 150, 9),
     ]
     .iter()
     .enumerate()

@@ -45,6 +45,7 @@
 
 pub mod alloc;
 pub mod amx;
+mod box_filter;
 pub mod common;
 pub mod direct;
 pub mod fastmath;
@@ -54,9 +55,12 @@ pub mod movement;
 pub mod testing;
 pub mod winograd;
 
+use crate::box_filter::{band_rows, box_mean_band, box_mean_plane, BAND_ROWS};
 use crate::matmul::{matmul, MatRef, Parallelism};
 use crate::winograd::WinogradWeights;
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor,
+};
 use common::{
     cpu_f32, cpu_storage, f32_input_mut, f32_inputs, output_channel_part, output_runs,
     whole_rounds, Io, SendPtr, TASKS_PER_THREAD,
@@ -2060,85 +2064,68 @@ pub fn box_mean(x: &Tensor, k: usize) -> Result<Tensor> {
         .to_device(x.device())
 }
 
-/// One (h, w) plane of box_mean with window radius r: window sums along x, then a running
-/// column sum along y, divided by the in-bounds count.
-fn box_mean_plane(img: &[f64], h: usize, w: usize, r: usize, dst: &mut [f64]) {
-    if h == 0 || w == 0 {
-        return;
-    }
-    // The in-bounds length of the window centred on i along an axis of n.
-    let count = |i: usize, n: usize| (i + r).min(n - 1) + 1 - i.saturating_sub(r);
-    let mut rows = vec![0.0f64; h * w];
-    for y in 0..h {
-        let (line, sums) = (&img[y * w..(y + 1) * w], &mut rows[y * w..(y + 1) * w]);
-        let mut acc: f64 = line[..r.min(w)].iter().sum();
-        for x in 0..w {
-            if x + r < w {
-                acc += line[x + r];
-            }
-            if x > r {
-                acc -= line[x - r - 1];
-            }
-            sums[x] = acc;
-        }
-    }
-    let mut col = vec![0.0f64; w];
-    for y in 0..r.min(h) {
-        col.iter_mut()
-            .zip(&rows[y * w..(y + 1) * w])
-            .for_each(|(c, &v)| *c += v);
-    }
-    for y in 0..h {
-        if y + r < h {
-            col.iter_mut()
-                .zip(&rows[(y + r) * w..(y + r + 1) * w])
-                .for_each(|(c, &v)| *c += v);
-        }
-        if y > r {
-            col.iter_mut()
-                .zip(&rows[(y - r - 1) * w..(y - r) * w])
-                .for_each(|(c, &v)| *c -= v);
-        }
-        let cy = count(y, h);
-        for (x, (d, &s)) in dst[y * w..(y + 1) * w].iter_mut().zip(&col).enumerate() {
-            *d = s / (cy * count(x, w)) as f64;
-        }
-    }
-}
-
 /// ops::local_normalize(I / 255) in f64 on the host, (B, C, H, W) f64: the images ops::lk_step
-/// reads, made once per sampler run. None off the CPU or in another dtype.
+/// reads, made once per sampler run, each plane streamed band by band from the f32 image (no
+/// f64 copy of it, no plane-sized temporaries). None off the CPU or in another dtype.
 pub fn lk_normalize(img: &Tensor, window: usize, floor: f64) -> Result<Option<Tensor>> {
     let (b, c, h, w) = img.dims4()?;
     if !cpu_f32(img) || b * c * h * w == 0 || window.is_multiple_of(2) {
         return Ok(None);
     }
-    let plane = h * w;
-    let src: Vec<f64> = img
-        .flatten_all()?
-        .to_vec1::<f32>()?
-        .iter()
-        .map(|&v| v as f64 / 255.0)
-        .collect();
-    let mut out = vec![0.0f64; src.len()];
-    out.par_chunks_mut(plane)
-        .zip(src.par_chunks(plane))
-        .for_each(|(dst, src)| {
-            let mut mean = vec![0.0f64; plane];
-            let mut sq = vec![0.0f64; plane];
-            box_mean_plane(src, h, w, window / 2, &mut mean);
-            box_mean_plane(
-                &src.iter().map(|v| v * v).collect::<Vec<_>>(),
-                h,
-                w,
-                window / 2,
-                &mut sq,
-            );
-            for (((d, &v), &m), &q) in dst.iter_mut().zip(src).zip(&mean).zip(&sq) {
-                *d = (v - m) / ((q - m * m).max(0.0) + floor * floor).sqrt();
-            }
-        });
-    Ok(Some(Tensor::from_vec(out, (b, c, h, w), &Device::Cpu)?))
+    Ok(Some(img.contiguous()?.apply_op1_no_bwd(&LkNormalize {
+        r: window / 2,
+        floor,
+    })?))
+}
+
+struct LkNormalize {
+    r: usize,
+    floor: f64,
+}
+
+impl CustomOp1 for LkNormalize {
+    fn name(&self) -> &'static str {
+        "stereoflow-lk-normalize"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let [img] = f32_inputs("stereoflow-lk-normalize", [(s, l)])?;
+        let (_, _, h, w) = l.shape().dims4()?;
+        let (plane, floor2) = (h * w, self.floor * self.floor);
+        let mut out = vec![0.0f64; img.len()];
+        out.par_chunks_mut(plane)
+            .zip(img.par_chunks(plane))
+            .for_each(|(dst, src)| {
+                let value = |i: usize| src[i] as f64 / 255.0;
+                dst.par_chunks_mut(BAND_ROWS * w)
+                    .enumerate()
+                    .for_each(|(band, out)| {
+                        let rows = band_rows(band, h);
+                        let y0 = rows.start;
+                        // The means of I and of I^2 over each window.
+                        box_mean_band(
+                            (h, w, self.r, 2),
+                            rows,
+                            |y, row| {
+                                let (v, q) = row.split_at_mut(w);
+                                for x in 0..w {
+                                    let a = value(y * w + x);
+                                    (v[x], q[x]) = (a, a * a);
+                                }
+                            },
+                            |y, means| {
+                                let (m, q) = means.split_at(w);
+                                let o = &mut out[(y - y0) * w..(y - y0 + 1) * w];
+                                for x in 0..w {
+                                    let var = (q[x] - m[x] * m[x]).max(0.0);
+                                    o[x] = (value(y * w + x) - m[x]) / (var + floor2).sqrt();
+                                }
+                            },
+                        );
+                    });
+            });
+        Ok((CpuStorage::F64(out), l.shape().clone()))
+    }
 }
 
 /// The LK step and confidence of ops::lk_features, (B, 2, H, W) f32, in one host pass in f64
@@ -2201,62 +2188,64 @@ impl CustomOp3 for LkStep {
         let (b, c, h, w) = l1.shape().dims4()?;
         let plane = h * w;
         let (r, eps, clamp) = (self.window / 2, self.eps, self.clamp);
-        // Per pixel: sum_c r g and sum_c g^2 (planes 0 and 1 of each image).
-        let mut terms = vec![0.0f64; b * 2 * plane];
-        terms
-            .par_chunks_mut(2 * plane)
-            .enumerate()
-            .for_each(|(bi, t)| {
-                let (rg, gg) = t.split_at_mut(plane);
-                rg.par_chunks_mut(w)
-                    .zip(gg.par_chunks_mut(w))
-                    .enumerate()
-                    .for_each(|(y, (rg, gg))| {
-                        let last = (w - 1) as f64;
-                        // sample1d along the row at pos: taps floor(pos), floor(pos) + 1, zero outside.
-                        let sample = |row: &[f64], pos: f64| {
-                            let f = pos.floor();
-                            let a = pos - f;
-                            let tap = |i: f64| {
-                                if i >= 0.0 && i <= last {
-                                    row[i as usize]
-                                } else {
-                                    0.0
-                                }
-                            };
-                            (1.0 - a) * tap(f) + a * tap(f + 1.0)
-                        };
-                        for x in 0..w {
-                            let dx = d[bi * plane + y * w + x] as f64;
-                            let (mut srg, mut sgg) = (0.0f64, 0.0f64);
-                            for ch in 0..c {
-                                let at = ((bi * c + ch) * h + y) * w;
-                                let row = &nr[at..at + w];
-                                let res = nl[at + x] - sample(row, x as f64 - dx);
-                                let g = sample(row, x as f64 - (dx - 0.5))
-                                    - sample(row, x as f64 - (dx + 0.5));
-                                srg += res * g;
-                                sgg += g * g;
-                            }
-                            rg[x] = srg;
-                            gg[x] = sgg;
-                        }
-                    });
-            });
-        let mut sums = vec![0.0f64; b * 2 * plane];
-        sums.par_chunks_mut(plane)
-            .zip(terms.par_chunks(plane))
-            .for_each(|(dst, src)| box_mean_plane(src, h, w, r, dst));
+        let last = (w - 1) as f64;
+        // sample1d along the row at pos: taps floor(pos), floor(pos) + 1, zero outside.
+        let sample = |row: &[f64], pos: f64| {
+            let f = pos.floor();
+            let a = pos - f;
+            let tap = |i: f64| {
+                if i >= 0.0 && i <= last {
+                    row[i as usize]
+                } else {
+                    0.0
+                }
+            };
+            (1.0 - a) * tap(f) + a * tap(f + 1.0)
+        };
         let mut out = vec![0.0f32; b * 2 * plane];
         out.par_chunks_mut(2 * plane)
-            .zip(sums.par_chunks(2 * plane))
-            .for_each(|(o, s)| {
-                let (a, bb) = s.split_at(plane);
-                let (step, conf) = o.split_at_mut(plane);
-                for i in 0..plane {
-                    step[i] = (-a[i] / (bb[i] + eps)).clamp(-clamp, clamp) as f32;
-                    conf[i] = (bb[i] / (bb[i] + 1.0)) as f32;
-                }
+            .enumerate()
+            .for_each(|(bi, o)| {
+                let (steps, confs) = o.split_at_mut(plane);
+                steps
+                    .par_chunks_mut(BAND_ROWS * w)
+                    .zip(confs.par_chunks_mut(BAND_ROWS * w))
+                    .enumerate()
+                    .for_each(|(band, (step, conf))| {
+                        let rows = band_rows(band, h);
+                        let y0 = rows.start;
+                        box_mean_band(
+                            (h, w, r, 2),
+                            rows,
+                            // Per pixel of row y: sum_c r g, then sum_c g^2.
+                            |y, row| {
+                                let (rg, gg) = row.split_at_mut(w);
+                                for x in 0..w {
+                                    let dx = d[bi * plane + y * w + x] as f64;
+                                    let (mut srg, mut sgg) = (0.0f64, 0.0f64);
+                                    for ch in 0..c {
+                                        let at = ((bi * c + ch) * h + y) * w;
+                                        let row = &nr[at..at + w];
+                                        let res = nl[at + x] - sample(row, x as f64 - dx);
+                                        let g = sample(row, x as f64 - (dx - 0.5))
+                                            - sample(row, x as f64 - (dx + 0.5));
+                                        srg += res * g;
+                                        sgg += g * g;
+                                    }
+                                    (rg[x], gg[x]) = (srg, sgg);
+                                }
+                            },
+                            |y, means| {
+                                let (a, bb) = means.split_at(w);
+                                let at = (y - y0) * w;
+                                for x in 0..w {
+                                    step[at + x] =
+                                        (-a[x] / (bb[x] + eps)).clamp(-clamp, clamp) as f32;
+                                    conf[at + x] = (bb[x] / (bb[x] + 1.0)) as f32;
+                                }
+                            },
+                        );
+                    });
             });
         Ok((CpuStorage::F32(out), Shape::from((b, 2, h, w))))
     }
