@@ -126,8 +126,11 @@ pub fn local_normalize(img: &Tensor, k: usize, floor: f64) -> Result<Tensor> {
     (img - m)? / (var + floor * floor)?.sqrt()?
 }
 
-/// The locally normalised views lk_features reads (f64, (B, C, H, W)): n = local_normalize(I /
-/// 255). They do not depend on the disparity, so a sampler run makes them once.
+/// The locally normalised views lk_features reads ((B, C, H, W)): n = local_normalize(I /
+/// 255), computed in f64 and stored in f32. They do not depend on the disparity, so a sampler
+/// run makes them once. Stored in f32 the pair at 2964x2000 holds 148 MB instead of 296 MB;
+/// the built-in model's Motorcycle disparity moves by at most 6.7e-5 px against f64 views
+/// (mean 2.4e-6 px). What needs f64 is E[I^2] - mean^2 and the step's sums, computed so.
 pub struct LkImages {
     pub left: Tensor,
     pub right: Tensor,
@@ -144,8 +147,10 @@ impl LkImages {
 
     /// From candle's ops (other devices and dtypes; the host kernel's reference).
     pub fn composed(img_l: &Tensor, img_r: &Tensor) -> Result<Self> {
-        let n =
-            |t: &Tensor| local_normalize(&(t.to_dtype(DType::F64)? / 255.0)?, LK_WINDOW, LK_FLOOR);
+        let n = |t: &Tensor| {
+            local_normalize(&(t.to_dtype(DType::F64)? / 255.0)?, LK_WINDOW, LK_FLOOR)?
+                .to_dtype(DType::F32)
+        };
         Ok(Self {
             left: n(img_l)?,
             right: n(img_r)?,
@@ -182,7 +187,10 @@ pub fn lk_features(
 /// lk_features' step and confidence from candle's ops (other devices and dtypes; the host
 /// kernel's reference).
 pub fn lk_step_composed(images: &LkImages, disp: &Tensor) -> Result<Tensor> {
-    let (nl, nr) = (&images.left, &images.right);
+    let (nl, nr) = (
+        &images.left.to_dtype(DType::F64)?,
+        &images.right.to_dtype(DType::F64)?,
+    );
     let d = disp.to_dtype(DType::F64)?;
     let r = (nl - warp_right_to_left(nr, &d)?)?;
     let g = (warp_right_to_left(nr, &(&d - 0.5)?)? - warp_right_to_left(nr, &(&d + 0.5)?)?)?;

@@ -2064,9 +2064,10 @@ pub fn box_mean(x: &Tensor, k: usize) -> Result<Tensor> {
         .to_device(x.device())
 }
 
-/// ops::local_normalize(I / 255) in f64 on the host, (B, C, H, W) f64: the images ops::lk_step
-/// reads, made once per sampler run, each plane streamed band by band from the f32 image (no
-/// f64 copy of it, no plane-sized temporaries). None off the CPU or in another dtype.
+/// ops::local_normalize(I / 255) computed in f64 on the host and stored in f32, (B, C, H, W):
+/// the images ops::lk_step reads, made once per sampler run, each plane streamed band by band
+/// from the f32 image (no f64 copy of it, no plane-sized temporaries). None off the CPU or in
+/// another dtype.
 pub fn lk_normalize(img: &Tensor, window: usize, floor: f64) -> Result<Option<Tensor>> {
     let (b, c, h, w) = img.dims4()?;
     if !cpu_f32(img) || b * c * h * w == 0 || window.is_multiple_of(2) {
@@ -2092,7 +2093,7 @@ impl CustomOp1 for LkNormalize {
         let [img] = f32_inputs("stereoflow-lk-normalize", [(s, l)])?;
         let (_, _, h, w) = l.shape().dims4()?;
         let (plane, floor2) = (h * w, self.floor * self.floor);
-        let mut out = vec![0.0f64; img.len()];
+        let mut out = vec![0.0f32; img.len()];
         out.par_chunks_mut(plane)
             .zip(img.par_chunks(plane))
             .for_each(|(dst, src)| {
@@ -2118,18 +2119,19 @@ impl CustomOp1 for LkNormalize {
                                 let o = &mut out[(y - y0) * w..(y - y0 + 1) * w];
                                 for x in 0..w {
                                     let var = (q[x] - m[x] * m[x]).max(0.0);
-                                    o[x] = (value(y * w + x) - m[x]) / (var + floor2).sqrt();
+                                    let n = (value(y * w + x) - m[x]) / (var + floor2).sqrt();
+                                    o[x] = n as f32;
                                 }
                             },
                         );
                     });
             });
-        Ok((CpuStorage::F64(out), l.shape().clone()))
+        Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 }
 
 /// The LK step and confidence of ops::lk_features, (B, 2, H, W) f32, in one host pass in f64
-/// from the normalised images `nl`, `nr` (B, C, H, W) f64 (lk_normalize): the composition
+/// from the normalised images `nl`, `nr` (B, C, H, W) f32 (lk_normalize): the composition
 /// made some forty image-sized f64 tensors per call (0.26 s of a 1 s Motorcycle run on one
 /// thread). disp (B, 1, H, W) f32. None off the CPU or in other dtypes.
 pub fn lk_step(
@@ -2141,8 +2143,7 @@ pub fn lk_step(
     clamp: f64,
 ) -> Result<Option<Tensor>> {
     let (b, c, h, w) = nl.dims4()?;
-    let f64_cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F64;
-    if !(f64_cpu(nl) && f64_cpu(nr) && cpu_f32(disp))
+    if !(cpu_f32(nl) && cpu_f32(nr) && cpu_f32(disp))
         || nr.dims() != nl.dims()
         || disp.dims() != [b, 1, h, w]
         || b * c * h * w == 0
@@ -2177,25 +2178,18 @@ impl CustomOp3 for LkStep {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        fn f64_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f64]> {
-            match (s, l.contiguous_offsets()) {
-                (CpuStorage::F64(v), Some((a, b))) => Ok(&v[a..b]),
-                _ => candle_core::bail!("stereoflow-lk-step: contiguous f64 images only"),
-            }
-        }
-        let (nl, nr) = (f64_slice(s1, l1)?, f64_slice(s2, l2)?);
-        let [d] = f32_inputs("stereoflow-lk-step", [(s3, l3)])?;
+        let [nl, nr, d] = f32_inputs("stereoflow-lk-step", [(s1, l1), (s2, l2), (s3, l3)])?;
         let (b, c, h, w) = l1.shape().dims4()?;
         let plane = h * w;
         let (r, eps, clamp) = (self.window / 2, self.eps, self.clamp);
         let last = (w - 1) as f64;
         // sample1d along the row at pos: taps floor(pos), floor(pos) + 1, zero outside.
-        let sample = |row: &[f64], pos: f64| {
+        let sample = |row: &[f32], pos: f64| {
             let f = pos.floor();
             let a = pos - f;
             let tap = |i: f64| {
                 if i >= 0.0 && i <= last {
-                    row[i as usize]
+                    row[i as usize] as f64
                 } else {
                     0.0
                 }
@@ -2226,7 +2220,7 @@ impl CustomOp3 for LkStep {
                                     for ch in 0..c {
                                         let at = ((bi * c + ch) * h + y) * w;
                                         let row = &nr[at..at + w];
-                                        let res = nl[at + x] - sample(row, x as f64 - dx);
+                                        let res = nl[at + x] as f64 - sample(row, x as f64 - dx);
                                         let g = sample(row, x as f64 - (dx - 0.5))
                                             - sample(row, x as f64 - (dx + 0.5));
                                         srg += res * g;
