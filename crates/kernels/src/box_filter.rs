@@ -82,24 +82,34 @@ pub(crate) fn box_mean_band(
     }
 }
 
-/// One h x w plane's box means (radius r) into `dst`, band by band.
-pub(crate) fn box_mean_plane(img: &[f64], h: usize, w: usize, r: usize, dst: &mut [f64]) {
+/// Runs `f(rows, out)` in parallel over the bands of an h x w plane `dst`, `out` being the
+/// band's rows of it.
+pub(crate) fn par_bands<T: Send>(
+    dst: &mut [T],
+    h: usize,
+    w: usize,
+    f: impl Fn(Range<usize>, &mut [T]) + Sync,
+) {
     use rayon::prelude::*;
     if h == 0 || w == 0 {
         return;
     }
     dst.par_chunks_mut(BAND_ROWS * w)
         .enumerate()
-        .for_each(|(band, out)| {
-            let rows = band_rows(band, h);
-            let y0 = rows.start;
-            box_mean_band(
-                (h, w, r, 1),
-                rows,
-                |y, row| row.copy_from_slice(&img[y * w..(y + 1) * w]),
-                |y, means| out[(y - y0) * w..(y - y0 + 1) * w].copy_from_slice(means),
-            );
-        });
+        .for_each(|(band, out)| f(band_rows(band, h), out));
+}
+
+/// One h x w plane's box means (radius r) into `dst`, band by band.
+pub(crate) fn box_mean_plane(img: &[f64], h: usize, w: usize, r: usize, dst: &mut [f64]) {
+    par_bands(dst, h, w, |rows, out| {
+        let y0 = rows.start;
+        box_mean_band(
+            (h, w, r, 1),
+            rows,
+            |y, row| row.copy_from_slice(&img[y * w..(y + 1) * w]),
+            |y, means| out[(y - y0) * w..(y - y0 + 1) * w].copy_from_slice(means),
+        );
+    });
 }
 
 #[cfg(test)]

@@ -55,7 +55,7 @@ pub mod movement;
 pub mod testing;
 pub mod winograd;
 
-use crate::box_filter::{band_rows, box_mean_band, box_mean_plane, BAND_ROWS};
+use crate::box_filter::{band_rows, box_mean_band, box_mean_plane, par_bands, BAND_ROWS};
 use crate::matmul::{matmul, MatRef, Parallelism};
 use crate::winograd::WinogradWeights;
 use candle_core::{
@@ -2098,33 +2098,30 @@ impl CustomOp1 for LkNormalize {
             .zip(img.par_chunks(plane))
             .for_each(|(dst, src)| {
                 let value = |i: usize| src[i] as f64 / 255.0;
-                dst.par_chunks_mut(BAND_ROWS * w)
-                    .enumerate()
-                    .for_each(|(band, out)| {
-                        let rows = band_rows(band, h);
-                        let y0 = rows.start;
-                        // The means of I and of I^2 over each window.
-                        box_mean_band(
-                            (h, w, self.r, 2),
-                            rows,
-                            |y, row| {
-                                let (v, q) = row.split_at_mut(w);
-                                for x in 0..w {
-                                    let a = value(y * w + x);
-                                    (v[x], q[x]) = (a, a * a);
-                                }
-                            },
-                            |y, means| {
-                                let (m, q) = means.split_at(w);
-                                let o = &mut out[(y - y0) * w..(y - y0 + 1) * w];
-                                for x in 0..w {
-                                    let var = (q[x] - m[x] * m[x]).max(0.0);
-                                    let n = (value(y * w + x) - m[x]) / (var + floor2).sqrt();
-                                    o[x] = n as f32;
-                                }
-                            },
-                        );
-                    });
+                par_bands(dst, h, w, |rows, out| {
+                    let y0 = rows.start;
+                    // The means of I and of I^2 over each window.
+                    box_mean_band(
+                        (h, w, self.r, 2),
+                        rows,
+                        |y, row| {
+                            let (v, q) = row.split_at_mut(w);
+                            for x in 0..w {
+                                let a = value(y * w + x);
+                                (v[x], q[x]) = (a, a * a);
+                            }
+                        },
+                        |y, means| {
+                            let (m, q) = means.split_at(w);
+                            let o = &mut out[(y - y0) * w..(y - y0 + 1) * w];
+                            for x in 0..w {
+                                let var = (q[x] - m[x] * m[x]).max(0.0);
+                                let n = (value(y * w + x) - m[x]) / (var + floor2).sqrt();
+                                o[x] = n as f32;
+                            }
+                        },
+                    );
+                });
             });
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
