@@ -6,6 +6,7 @@
 use super::common::{cpu_f32, cpu_storage, f32_input_mut, f32_inputs};
 use super::fastmath;
 use super::matmul::{matmul, MatRef, Parallelism};
+use super::movement::{concat_plane, Half};
 use candle_core::{CpuStorage, CustomOp2, DType, InplaceOp2, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -354,19 +355,16 @@ impl CustomOp2 for CombinedVolume {
                 let view = View { c, h, w };
                 return groupwise_plane(dst, (m, bi), (m, b + bi), view, (ch, c / g), d);
             }
-            if d >= w {
-                return;
-            }
-            // Left half: p_l at x; right half: p_r at x - d; columns x < d stay zero.
             let ch = ch - g;
-            let (src, shift) = if ch < pc {
-                (&p[(bi * pc + ch) * plane..][..plane], d)
+            let (src, half) = if ch < pc {
+                (&p[(bi * pc + ch) * plane..][..plane], Half::Left)
             } else {
-                (&p[((b + bi) * pc + ch - pc) * plane..][..plane], 0)
+                (
+                    &p[((b + bi) * pc + ch - pc) * plane..][..plane],
+                    Half::Right,
+                )
             };
-            for (row, src_row) in dst.chunks_exact_mut(w).zip(src.chunks_exact(w)) {
-                row[d..].copy_from_slice(&src_row[shift..shift + w - d]);
-            }
+            concat_plane(dst, src, w, d, half);
         });
         Ok((CpuStorage::F32(out), Shape::from((b, channels, dmax, h, w))))
     }

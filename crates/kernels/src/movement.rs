@@ -258,27 +258,42 @@ impl candle_core::CustomOp2 for ConcatVolume {
         let (b, c, h, w) = l1.shape().dims4()?;
         let dmax = self.max_disp;
         let plane = h * w;
-        // SAFETY: each task writes its whole plane (zeros where x < d, a copy after).
-        let out = unsafe {
-            fastmath::par_written(b * 2 * c * dmax * plane, plane, |i, dst| {
-                let (bc, d) = (i / dmax, i % dmax);
-                let (bi, ch) = (bc / (2 * c), bc % (2 * c));
-                if d >= w {
-                    return fastmath::write_fill(dst, 0.0);
-                }
-                // Left half: pl at x; right half: pr at x - d; columns x < d zero.
-                let (src, shift) = if ch < c {
-                    (&pl[(bi * c + ch) * plane..][..plane], d)
-                } else {
-                    (&pr[(bi * c + ch - c) * plane..][..plane], 0)
-                };
-                for (row, src_row) in dst.chunks_exact_mut(w).zip(src.chunks_exact(w)) {
-                    fastmath::write_fill(&mut row[..d], 0.0);
-                    fastmath::write_slice(&mut row[d..], &src_row[shift..shift + w - d]);
-                }
-            })
-        };
+        let out = fastmath::par_filled(b * 2 * c * dmax * plane, plane, |i, dst| {
+            let (bc, d) = (i / dmax, i % dmax);
+            let (bi, ch) = (bc / (2 * c), bc % (2 * c));
+            let (src, half) = if ch < c {
+                (&pl[(bi * c + ch) * plane..][..plane], Half::Left)
+            } else {
+                (&pr[(bi * c + ch - c) * plane..][..plane], Half::Right)
+            };
+            concat_plane(dst, src, w, d, half);
+        });
         Ok((CpuStorage::F32(out), Shape::from((b, 2 * c, dmax, h, w))))
+    }
+}
+
+/// Which half of a concatenation volume a plane belongs to.
+#[derive(Clone, Copy)]
+pub(crate) enum Half {
+    /// pl(x): the left view's features at the pixel itself.
+    Left,
+    /// pr(x - d): the right view's features d pixels to the left.
+    Right,
+}
+
+/// One plane of the concatenation volume [pl(x); pr(x - d)] at disparity d into `dst`
+/// (h x w, zeroed): `src` is the feature plane (h x w) of `half`'s view; columns x < d
+/// stay zero in both halves.
+pub(crate) fn concat_plane(dst: &mut [f32], src: &[f32], w: usize, d: usize, half: Half) {
+    if d >= w {
+        return;
+    }
+    let shift = match half {
+        Half::Left => d,
+        Half::Right => 0,
+    };
+    for (row, src_row) in dst.chunks_exact_mut(w).zip(src.chunks_exact(w)) {
+        row[d..].copy_from_slice(&src_row[shift..shift + w - d]);
     }
 }
 
