@@ -672,7 +672,7 @@ pub fn run_timed(job: &EvalJob) -> Result<(Report, StageTimes)> {
             pairs: 1,
             ..Default::default()
         };
-        let maps = crate::engine::runner::run_pair(engine, &l, &r, &model.run, &mut t_run)?;
+        let maps = crate::engine::runner::run_pair(engine, l, r, &model.run, &mut t_run)?;
         times
             .lock()
             .map_err(|_| anyhow::anyhow!("timing lock poisoned"))?

@@ -331,8 +331,12 @@ fn run_pairs(
         let t = Instant::now();
         let (l, r) = io::read_pair(&p.left, &p.right)?;
         times.read += t.elapsed().as_secs_f64();
+        let camera = job.calib_of(p, formats)?.map(Camera::read).transpose()?;
+        // The point cloud's colours: the left view is kept beside the model's run only for
+        // the formats that need the camera; otherwise the run takes the pair and frees it.
+        let left = camera.as_ref().map(|_| l.clone());
         let model_s = times.encoders + times.stage1 + times.stage2;
-        let maps = run_pair(&engine, &l, &r, &job.run, &mut times)?;
+        let maps = run_pair(&engine, l, r, &job.run, &mut times)?;
         let model_s = times.encoders + times.stage1 + times.stage2 - model_s;
         let bad = maps
             .disparity
@@ -354,10 +358,9 @@ fn run_pairs(
             _ => maps.disparity,
         };
         let t = Instant::now();
-        let camera = job.calib_of(p, formats)?.map(Camera::read).transpose()?;
-        let scene = camera.as_ref().map(|camera| Scene {
+        let scene = camera.as_ref().zip(left.as_ref()).map(|(camera, left)| Scene {
             camera,
-            left: &l,
+            left,
             cloud: &job.cloud,
         });
         let made = Made {

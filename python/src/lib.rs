@@ -333,7 +333,7 @@ impl Model {
                     Path::new("left"),
                 )?;
                 self.pool
-                    .install(|| run_pair(&engine, &l, &r, &run, &mut StageTimes::default()))
+                    .install(|| run_pair(&engine, l, r, &run, &mut StageTimes::default()))
             })
             .map_err(py_err)?;
         let mut items = vec![to_numpy(py, maps.disparity)?];

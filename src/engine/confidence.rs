@@ -29,19 +29,17 @@ pub const WINDOW: usize = 5;
 /// Weight of the disparity gradient's magnitude (pixels per pixel) in the uncertainty.
 pub const GRADIENT_WEIGHT: f32 = 0.5;
 
-/// The image mirrored left to right.
-pub fn mirror_image(img: &RgbImage) -> RgbImage {
-    let mut data = Vec::with_capacity(img.data.len());
-    for row in img.data.chunks_exact((img.width * 3).max(1)) {
-        for px in row.chunks_exact(3).rev() {
-            data.extend_from_slice(px);
+/// The image mirrored left to right, in place.
+pub fn mirror_image(mut img: RgbImage) -> RgbImage {
+    for row in img.data.chunks_exact_mut((img.width * 3).max(1)) {
+        // Reversing the row's values reverses its pixels and each pixel's channels; the
+        // second pass puts every pixel's channels back in order.
+        row.reverse();
+        for px in row.chunks_exact_mut(3) {
+            px.reverse();
         }
     }
-    RgbImage {
-        width: img.width,
-        height: img.height,
-        data,
-    }
+    img
 }
 
 /// The map mirrored left to right.
@@ -200,9 +198,12 @@ mod tests {
             height: 2,
             data: (0..18).map(|v| v as f32).collect(),
         };
-        let m = mirror_image(&img);
-        assert_eq!(&m.data[..9], &[6., 7., 8., 3., 4., 5., 0., 1., 2.]);
-        assert_eq!(mirror_image(&m).data, img.data);
+        let m = mirror_image(img.clone());
+        assert_eq!(
+            m.data,
+            [6., 7., 8., 3., 4., 5., 0., 1., 2., 15., 16., 17., 12., 13., 14., 9., 10., 11.]
+        );
+        assert_eq!(mirror_image(m).data, img.data);
         let d = map(3, 2, |x, y| (x + 10 * y) as f32);
         assert_eq!(mirror_map(&d).data, vec![2., 1., 0., 12., 11., 10.]);
         assert_eq!(mirror_map(&mirror_map(&d)).data, d.data);

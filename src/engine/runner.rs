@@ -154,8 +154,10 @@ fn candle_err(e: candle_core::Error) -> anyhow::Error {
     anyhow::anyhow!("{e}")
 }
 
-pub fn image_tensor(img: &RgbImage, device: &Device) -> Result<Tensor> {
-    Tensor::from_slice(&img.data, (img.height, img.width, 3), device)
+/// The image as a (1, 3, H, W) tensor. It takes the image, so that its pixels are freed
+/// as soon as they are copied to planes: at 2964x1988 a view is 71 MB.
+pub fn image_tensor(img: RgbImage, device: &Device) -> Result<Tensor> {
+    Tensor::from_vec(img.data, (img.height, img.width, 3), device)
         .and_then(|t| t.permute((2, 0, 1))?.unsqueeze(0)?.contiguous())
         .map_err(candle_err)
 }
@@ -245,11 +247,12 @@ impl Engine {
         }
     }
 
-    /// Runs one pair; `times` accumulates the stage times.
+    /// Runs one pair; `times` accumulates the stage times. The pair is taken, so that the
+    /// images do not stay in memory beside the model's copies of them.
     pub fn predict(
         &self,
-        left: &RgbImage,
-        right: &RgbImage,
+        left: RgbImage,
+        right: RgbImage,
         times: &mut StageTimes,
     ) -> Result<DisparityMap> {
         Ok(self.predict_samples(left, right, 1, times)?.remove(0))
@@ -259,16 +262,17 @@ impl Engine {
     /// (a noise file gives one sample only); the encoders and the stage-1 prior run once.
     pub fn predict_samples(
         &self,
-        left: &RgbImage,
-        right: &RgbImage,
+        left: RgbImage,
+        right: RgbImage,
         count: usize,
         times: &mut StageTimes,
     ) -> Result<Vec<DisparityMap>> {
+        let (w, h) = (left.width, left.height);
         let (l, r) = (
             image_tensor(left, &self.device)?,
             image_tensor(right, &self.device)?,
         );
-        let (hp, wp) = self.model.padded_size(left.height, left.width);
+        let (hp, wp) = self.model.padded_size(h, w);
         let noises: Vec<Noise> = match &self.noise {
             LoadedNoise::Seed(s) => (0..count)
                 .map(|i| {
@@ -309,7 +313,7 @@ impl Engine {
                     .flatten_all()
                     .and_then(|t| t.to_vec1::<f32>())
                     .map_err(candle_err)?;
-                Ok(DisparityMap::new(left.width, left.height, data))
+                Ok(DisparityMap::new(w, h, data))
             })
             .collect()
     }
@@ -362,8 +366,8 @@ pub fn scaled_size(size: (usize, usize), scale: f64) -> (usize, usize) {
 /// the input's size in the input's pixels.
 pub fn predict_scaled(
     engine: &Engine,
-    left: &RgbImage,
-    right: &RgbImage,
+    left: RgbImage,
+    right: RgbImage,
     scale: f64,
     times: &mut StageTimes,
 ) -> Result<DisparityMap> {
@@ -373,8 +377,8 @@ pub fn predict_scaled(
 /// [`predict_scaled`] for `count` samples of the sampler (see `Engine::predict_samples`).
 pub fn predict_scaled_samples(
     engine: &Engine,
-    left: &RgbImage,
-    right: &RgbImage,
+    left: RgbImage,
+    right: RgbImage,
     scale: f64,
     count: usize,
     times: &mut StageTimes,
@@ -384,12 +388,13 @@ pub fn predict_scaled_samples(
     }
     let (w, h) = (left.width, left.height);
     let (sw, sh) = scaled_size((w, h), scale);
-    let small = |img: &RgbImage| RgbImage {
+    // Each view is dropped once resized: only the run's copies go on to the model.
+    let resized = |img: RgbImage| RgbImage {
         width: sw,
         height: sh,
         data: io::resize::bilinear(&img.data, w, h, 3, sw, sh),
     };
-    let maps = engine.predict_samples(&small(left), &small(right), count, times)?;
+    let maps = engine.predict_samples(resized(left), resized(right), count, times)?;
     // Disparities are in pixels of the width they were measured at.
     let gain = w as f32 / sw as f32;
     Ok(maps
@@ -508,28 +513,43 @@ impl PairRun {
 }
 
 /// Runs `run` on one pair; `times` accumulates the stage times (the mirrored pass included).
+/// The pair is taken: without the mirrored pass its images are freed as the model copies
+/// them; with it they are kept for that pass and mirrored in place.
 pub fn run_pair(
     engine: &Engine,
-    left: &RgbImage,
-    right: &RgbImage,
+    left: RgbImage,
+    right: RgbImage,
     run: &PairRun,
     times: &mut StageTimes,
 ) -> Result<PairMaps> {
-    let maps = predict_scaled_samples(engine, left, right, run.scale, run.samples, times)?;
+    let (maps, kept) = if run.confidence {
+        let maps = predict_scaled_samples(
+            engine,
+            left.clone(),
+            right.clone(),
+            run.scale,
+            run.samples,
+            times,
+        )?;
+        (maps, Some((left, right)))
+    } else {
+        let maps = predict_scaled_samples(engine, left, right, run.scale, run.samples, times)?;
+        (maps, None)
+    };
     let (disparity, std) = if maps.len() == 1 {
         (maps.into_iter().next().context("no sample")?, None)
     } else {
         let (value, std) = reduce(&maps, run.reduce);
         (value, Some(std))
     };
-    let confidence = if run.confidence {
+    let confidence = if let Some((left, right)) = kept {
         // The mirrored right view is a left view whose match lies to its right: the model's
         // disparity of it, mirrored back, is the right view's.
         let (ml, mr) = (
             confidence::mirror_image(right),
             confidence::mirror_image(left),
         );
-        let mirrored = predict_scaled(engine, &ml, &mr, run.scale, times)?;
+        let mirrored = predict_scaled(engine, ml, mr, run.scale, times)?;
         let right_disparity = confidence::mirror_map(&mirrored);
         Some(confidence::left_right(&disparity, &right_disparity))
     } else {

@@ -550,7 +550,7 @@ fn scale_resizes_the_run_and_maps_back() {
     let mut times = StageTimes::default();
     // Smaller for large images, larger for finer detail: the same resize, run, resize back.
     for (scale, (w, h)) in [(0.5, (48, 32)), (1.5, (144, 96))] {
-        let scaled = predict_scaled(&engine, &li, &ri, scale, &mut times).unwrap();
+        let scaled = predict_scaled(&engine, li.clone(), ri.clone(), scale, &mut times).unwrap();
         assert_eq!(scaled.size(), (96, 64));
         let resized = |img: &io::RgbImage| io::RgbImage {
             width: w,
@@ -558,7 +558,7 @@ fn scale_resizes_the_run_and_maps_back() {
             data: io::resize::bilinear(&img.data, 96, 64, 3, w, h),
         };
         let direct = engine
-            .predict(&resized(&li), &resized(&ri), &mut times)
+            .predict(resized(&li), resized(&ri), &mut times)
             .unwrap();
         let want: Vec<f32> = io::resize::bilinear(&direct.data, w, h, 1, 96, 64)
             .iter()
@@ -615,11 +615,11 @@ fn samples_share_work_and_match_separate_runs() {
     let (li, ri) = io::read_pair(&l, &r).unwrap();
     let mut times = StageTimes::default();
     let samples = tiny_engine(5)
-        .predict_samples(&li, &ri, 3, &mut times)
+        .predict_samples(li.clone(), ri.clone(), 3, &mut times)
         .unwrap();
     for (i, sample) in samples.iter().enumerate() {
         let alone = tiny_engine(5 + i as u32)
-            .predict(&li, &ri, &mut times)
+            .predict(li.clone(), ri.clone(), &mut times)
             .unwrap();
         let worst = max_abs_diff(&sample.data, &alone.data);
         assert!(
@@ -685,9 +685,9 @@ fn confidence_beside_each_disparity_and_min_confidence_drops_pixels() {
     let (li, ri) = io::read_pair(&l, &r).unwrap();
     let engine = tiny_engine(0);
     let mut times = StageTimes::default();
-    let disparity = engine.predict(&li, &ri, &mut times).unwrap();
-    let (ml, mr) = (confidence::mirror_image(&ri), confidence::mirror_image(&li));
-    let right = confidence::mirror_map(&engine.predict(&ml, &mr, &mut times).unwrap());
+    let disparity = engine.predict(li.clone(), ri.clone(), &mut times).unwrap();
+    let (ml, mr) = (confidence::mirror_image(ri), confidence::mirror_image(li));
+    let right = confidence::mirror_map(&engine.predict(ml, mr, &mut times).unwrap());
     let want = confidence::left_right(&disparity, &right);
     let w = weights();
     let run = |out: &Path, extra: &[&str]| {
