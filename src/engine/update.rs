@@ -70,11 +70,10 @@ impl ConvGru {
         let hx = crate::kernels::fused::cat_channels(&parts)?;
         drop(parts);
         let zr = self.convzr.forward(&hx)?;
-        let gates = gru_gates(&zr, &c.zrq, &hx)?; // [r*h | x | z | h]
-        let width = hx.dim(1)?;
-        drop((zr, hx));
-        let q = self.convq.forward(&gates.narrow(1, 0, width)?)?;
-        gru_update(&q, &c.zrq, &gates)
+        let (rx, zh) = gru_gates(zr, &c.zrq, h, hx)?; // [r*h | x], [z | h]
+        let q = self.convq.forward(&rx)?;
+        drop(rx);
+        gru_update(&q, &c.zrq, &zh)
     }
 }
 

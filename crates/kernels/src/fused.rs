@@ -1722,26 +1722,31 @@ impl candle_core::CustomOp3 for PixelEmbed {
     }
 }
 
-/// The ConvGRU's gates. With zr = convzr(cat(h, x)) (B, 2n, H, W), the
-/// context terms c = (cz | cr | cq) (B, 3n, H, W) and hx = cat(h, x), returns
-/// (B, 3n + cx, H, W) holding [r*h | x | z | h], z = sigmoid(zr_z + cz),
-/// r = sigmoid(zr_r + cr): its first n + cx channels are convq's input, and
-/// the rest is what [`gru_update`] needs. One pass instead of six tensors.
-pub fn gru_gates(zr: &Tensor, c: &Tensor, hx: &Tensor) -> Result<Tensor> {
+/// The ConvGRU's gates, written over the two maps they come from. With zr =
+/// convzr(cat(h, x)) (B, 2n, H, W), the context terms c = (cz | cr | cq) (B, 3n, H, W),
+/// the hidden state h (B, n, H, W) and hx = cat(h, x), returns (rx, zh): rx = [r*h | x]
+/// (convq's input) in hx's storage and zh = [z | h] (what [`gru_update`] reads) in zr's,
+/// z = sigmoid(zr_z + cz), r = sigmoid(zr_r + cr). zr and hx must be tensors no one else
+/// holds (fresh outputs): on the CPU their storage is overwritten. A fresh [r*h | x | z | h]
+/// map beside them was stage 2's peak at full resolution (190 MB more at 2964x2000).
+pub fn gru_gates(zr: Tensor, c: &Tensor, h: &Tensor, hx: Tensor) -> Result<(Tensor, Tensor)> {
     let n = zr.dim(1)? / 2;
-    if !cpu_f32(zr) || !cpu_f32(c) || !cpu_f32(hx) {
-        let h = hx.narrow(1, 0, n)?;
+    if !cpu_f32(&zr) || !cpu_f32(c) || !cpu_f32(h) || !cpu_f32(&hx) {
         let z = candle_nn::ops::sigmoid(&(zr.narrow(1, 0, n)? + c.narrow(1, 0, n)?)?)?;
         let r = candle_nn::ops::sigmoid(&(zr.narrow(1, n, n)? + c.narrow(1, n, n)?)?)?;
         let x = hx.narrow(1, n, hx.dim(1)? - n)?;
-        return Tensor::cat(&[&(r * &h)?, &x, &z, &h], 1);
+        return Ok((Tensor::cat(&[&(r * h)?, &x], 1)?, Tensor::cat(&[&z, h], 1)?));
     }
-    zr.contiguous()?
-        .apply_op3_no_bwd(&c.contiguous()?, &hx.contiguous()?, &GruGates { n })
+    let (c, h) = (c.contiguous()?, h.contiguous()?);
+    let (zr, hx) = (zr.contiguous()?, hx.contiguous()?);
+    // r first: it reads zr's r half, which the second op replaces by h.
+    hx.inplace_op3(&zr, &c, &GruGate::ResetTimesHidden { n })?;
+    zr.inplace_op3(&c, &h, &GruGate::UpdateAndHidden { n })?;
+    Ok((hx, zr))
 }
 
 /// h' = (1 - z) h + z tanh(q + cq), with q = convq(...) (B, n, H, W), c the
-/// context terms (B, 3n, H, W) and `gates` the output of [`gru_gates`].
+/// context terms (B, 3n, H, W) and `gates` ending in [z | h] (the `zh` of [`gru_gates`]).
 pub fn gru_update(q: &Tensor, c: &Tensor, gates: &Tensor) -> Result<Tensor> {
     let n = q.dim(1)?;
     if !cpu_f32(q) || !cpu_f32(c) || !cpu_f32(gates) {
@@ -1757,73 +1762,88 @@ pub fn gru_update(q: &Tensor, c: &Tensor, gates: &Tensor) -> Result<Tensor> {
         .apply_op3_no_bwd(&c.contiguous()?, &gates.contiguous()?, &GruUpdate)
 }
 
-struct GruGates {
-    n: usize,
+/// The two in-place halves of [`gru_gates`].
+enum GruGate {
+    /// On hx (B, n + cx, H, W), reading zr and c: its first n planes h become r * h.
+    ResetTimesHidden { n: usize },
+    /// On zr (B, 2n, H, W), reading c and h: z over its first n planes, h over the rest.
+    UpdateAndHidden { n: usize },
 }
 
-impl candle_core::CustomOp3 for GruGates {
+impl candle_core::InplaceOp3 for GruGate {
     fn name(&self) -> &'static str {
         "stereoflow-gru-gates"
     }
 
     fn cpu_fwd(
         &self,
-        s1: &CpuStorage,
+        s1: &mut CpuStorage,
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
         s3: &CpuStorage,
         l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let [zr, c, hx] = f32_inputs("stereoflow-gru-gates", [(s1, l1), (s2, l2), (s3, l3)])?;
-        let n = self.n;
-        let (b, two_n, h, w) = l1.shape().dims4()?;
-        let (bc, three_n, hc, wc) = l2.shape().dims4()?;
-        let (bh, width, hh, wh) = l3.shape().dims4()?;
-        if two_n != 2 * n
-            || three_n != 3 * n
-            || width < n
-            || (bc, hc, wc) != (b, h, w)
-            || (bh, hh, wh) != (b, h, w)
-        {
+    ) -> Result<()> {
+        let name = self.name();
+        let [a, b] = f32_inputs(name, [(s2, l2), (s3, l3)])?;
+        let dst = f32_input_mut(name, s1, l1)?;
+        let (bn, width, h, w) = l1.shape().dims4()?;
+        let px = h * w;
+        let (n, fits) = match *self {
+            GruGate::ResetTimesHidden { n } => (
+                n,
+                width >= n && a.len() == bn * 2 * n * px && b.len() == bn * 3 * n * px,
+            ),
+            GruGate::UpdateAndHidden { n } => (
+                n,
+                width == 2 * n && a.len() == bn * 3 * n * px && b.len() == bn * n * px,
+            ),
+        };
+        if !fits || dst.len() != bn * width * px {
             candle_core::bail!(
-                "stereoflow-gru-gates: shapes {:?} {:?} {:?} do not fit",
+                "{name}: shapes {:?} {:?} {:?} do not fit",
                 l1.shape(),
                 l2.shape(),
                 l3.shape()
             );
         }
-        let (cx, px) = (width - n, h * w);
-        let out_c = 3 * n + cx;
-        // One task per (image, output channel) plane.
-        let out = fastmath::par_filled(b * out_c * px, px, |i, dst| {
-            let (bi, ch) = (i / out_c, i % out_c);
-            fn plane(t: &[f32], bi: usize, channels: usize, k: usize, px: usize) -> &[f32] {
-                &t[(bi * channels + k) * px..(bi * channels + k + 1) * px]
-            }
-            if ch < n {
-                // r * h
-                let (zr_r, cr, hp) = (
-                    plane(zr, bi, 2 * n, n + ch, px),
-                    plane(c, bi, 3 * n, n + ch, px),
-                    plane(hx, bi, width, ch, px),
-                );
-                fastmath::map3(dst, zr_r, cr, hp, |a, b, hv| fastmath::sigmoid(a + b) * hv);
-            } else if ch < n + cx {
-                dst.copy_from_slice(plane(hx, bi, width, ch, px));
-            } else if ch < 2 * n + cx {
-                let k = ch - n - cx;
-                fastmath::map2(
-                    dst,
-                    plane(zr, bi, 2 * n, k, px),
-                    plane(c, bi, 3 * n, k, px),
-                    |a, b| fastmath::sigmoid(a + b),
-                );
-            } else {
-                dst.copy_from_slice(plane(hx, bi, width, ch - 2 * n - cx, px));
-            }
-        });
-        Ok((CpuStorage::F32(out), Shape::from((b, out_c, h, w))))
+        fn plane(t: &[f32], px: usize, channels: usize, bi: usize, k: usize) -> &[f32] {
+            &t[(bi * channels + k) * px..][..px]
+        }
+        dst.par_chunks_mut(px.max(1))
+            .enumerate()
+            .for_each(|(i, d)| {
+                let (bi, ch) = (i / width, i % width);
+                match *self {
+                    GruGate::ResetTimesHidden { .. } if ch < n => {
+                        let (zr_r, cr) = (plane(a, px, 2 * n, bi, n + ch), plane(b, px, 3 * n, bi, n + ch));
+                        fastmath::vectorized(
+                            #[inline(always)]
+                            || {
+                                for ((d, &u), &v) in d.iter_mut().zip(zr_r).zip(cr) {
+                                    *d *= fastmath::sigmoid(u + v);
+                                }
+                            },
+                        )
+                    }
+                    GruGate::ResetTimesHidden { .. } => {} // x stays
+                    GruGate::UpdateAndHidden { .. } if ch < n => {
+                        let cz = plane(a, px, 3 * n, bi, ch);
+                        fastmath::vectorized(
+                            #[inline(always)]
+                            || {
+                                for (d, &v) in d.iter_mut().zip(cz) {
+                                    *d = fastmath::sigmoid(*d + v);
+                                }
+                            },
+                        )
+                    }
+                    GruGate::UpdateAndHidden { .. } => {
+                        d.copy_from_slice(plane(b, px, n, bi, ch - n))
+                    }
+                }
+            });
+        Ok(())
     }
 }
 
@@ -1848,7 +1868,7 @@ impl candle_core::CustomOp3 for GruUpdate {
         let (bc, three_n, hc, wc) = l2.shape().dims4()?;
         let (bg, width, hg, wg) = l3.shape().dims4()?;
         if three_n != 3 * n
-            || width < 3 * n
+            || width < 2 * n
             || (bc, hc, wc) != (b, h, w)
             || (bg, hg, wg) != (b, h, w)
         {
@@ -2255,11 +2275,15 @@ mod tests {
             .unwrap();
         let want_h =
             ((z.affine(-1.0, 1.0).unwrap() * &hprev).unwrap() + (&z * qt).unwrap()).unwrap();
-        let gates = gru_gates(&zr, &c, &hx).unwrap();
-        assert_eq!(gates.dims(), &[b, 3 * n + cx, h, w]);
         let want_in = Tensor::cat(&[&rh, &x], 1).unwrap();
-        assert!(max_diff(&gates.narrow(1, 0, n + cx).unwrap(), &want_in) <= 1e-6);
-        assert!(max_diff(&gru_update(&q, &c, &gates).unwrap(), &want_h) <= 1e-6);
+        // On fresh copies: the two maps are written over.
+        let (rx, zh) = gru_gates(zr.copy().unwrap(), &c, &hprev, hx.copy().unwrap()).unwrap();
+        assert_eq!(rx.dims(), &[b, n + cx, h, w]);
+        assert_eq!(zh.dims(), &[b, 2 * n, h, w]);
+        assert!(max_diff(&rx, &want_in) <= 1e-6);
+        assert!(max_diff(&zh.narrow(1, 0, n).unwrap(), &z) <= 1e-6);
+        assert!(max_diff(&zh.narrow(1, n, n).unwrap(), &hprev) == 0.0);
+        assert!(max_diff(&gru_update(&q, &c, &zh).unwrap(), &want_h) <= 1e-6);
     }
 
     #[test]
