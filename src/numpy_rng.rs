@@ -113,6 +113,13 @@ impl Mt19937 {
         (0..n).map(|_| self.standard_normal() as f32).collect()
     }
 
+    /// Advances the stream past `n` standard normals, as `standard_normal_f32(n)` would.
+    pub fn skip_standard_normals(&mut self, n: usize) {
+        for _ in 0..n {
+            self.standard_normal();
+        }
+    }
+
     /// `np.random.permutation(n)`: Fisher-Yates from the end.
     pub fn permutation(&mut self, n: usize) -> Vec<usize> {
         let mut arr: Vec<usize> = (0..n).collect();

@@ -266,13 +266,13 @@ impl StereoFlow {
         &self,
         f: &Features,
         lookup: &Lookup,
-        prior: &Tensor,
-        eps: &Tensor,
+        prior: Tensor,
+        eps: Tensor,
         opts: RunOptions,
         taps: &mut Taps,
     ) -> Result<Tensor> {
         if !opts.refine {
-            return Ok(prior.clone());
+            return Ok(prior);
         }
         let inputs = self.sampler_inputs(lookup, self.cfg.stage1_settings().scale, f);
         super::sampler::sample(&self.dit1, prior, eps, opts.steps, &inputs, taps, "dit1.")
@@ -282,12 +282,12 @@ impl StereoFlow {
     pub fn stage1(
         &self,
         f: &Features,
-        eps: &Tensor,
+        eps: Tensor,
         opts: RunOptions,
         taps: &mut Taps,
     ) -> Result<Tensor> {
         let (lookup, prior) = self.stage1_prior(f, opts, taps)?;
-        self.stage1_sample(f, &lookup, &prior, eps, opts, taps)
+        self.stage1_sample(f, &lookup, prior, eps, opts, taps)
     }
 
     /// What stage 2 computes from the features alone: the gate inputs and the correlation
@@ -308,7 +308,7 @@ impl StereoFlow {
         f: &Features,
         shared: &Stage2Shared,
         x1: &Tensor,
-        eps: &Tensor,
+        eps: Tensor,
         opts: RunOptions,
         taps: &mut Taps,
     ) -> Result<Tensor> {
@@ -331,7 +331,7 @@ impl StereoFlow {
             return Ok(prior);
         }
         let inputs = self.sampler_inputs(&shared.lookup, s2.scale, f);
-        super::sampler::sample(&self.dit2, &prior, eps, opts.steps, &inputs, taps, "dit2.")
+        super::sampler::sample(&self.dit2, prior, eps, opts.steps, &inputs, taps, "dit2.")
     }
 
     /// Stage 2 from the stage-1 output x1: returns `dit2.out` (padded; the prior without `refine`).
@@ -339,7 +339,7 @@ impl StereoFlow {
         &self,
         f: &Features,
         x1: &Tensor,
-        eps: &Tensor,
+        eps: Tensor,
         opts: RunOptions,
         taps: &mut Taps,
     ) -> Result<Tensor> {
@@ -398,20 +398,23 @@ impl StereoFlow {
         let device = left.device().clone();
         let mut f = self.features(left, right, taps)?;
         taps.mark("encoders", &device)?;
-        let mut stage1 = Some(self.stage1_prior(&f, opts, taps)?);
+        let (lookup1, prior1) = self.stage1_prior(&f, opts, taps)?;
+        let (mut lookup1, mut prior1) = (Some(lookup1), Some(prior1));
         f.release_stage1_inputs();
         taps.mark("stage1", &device)?;
         let mut shared2: Option<Stage2Shared> = None;
         let mut outs = Vec::with_capacity(noises.len());
         for (i, noise) in noises.iter().enumerate() {
-            taps.put("noise.stage1", &noise.stage1);
-            taps.put("noise.stage2", &noise.stage2);
-            let (lookup1, prior1) = stage1
-                .as_ref()
-                .ok_or_else(|| candle_core::Error::Msg("stage 1 already freed".into()))?;
-            let x1 = self.stage1_sample(&f, lookup1, prior1, &noise.stage1, opts, taps)?;
-            if i + 1 == noises.len() {
-                stage1 = None; // the last sample: free stage 1's volume before stage 2 runs
+            let last = i + 1 == noises.len();
+            let freed = || candle_core::Error::Msg("stage 1 already freed".into());
+            // The last sample takes the prior, which the sampler drops once it has made x0.
+            let prior = if last { prior1.take() } else { prior1.clone() }.ok_or_else(freed)?;
+            let eps = noise.stage1()?;
+            taps.put("noise.stage1", &eps);
+            let lookup = lookup1.as_ref().ok_or_else(freed)?;
+            let x1 = self.stage1_sample(&f, lookup, prior, eps, opts, taps)?;
+            if last {
+                lookup1 = None; // free stage 1's volume before stage 2 runs
             }
             taps.mark("stage1", &device)?;
             let x = if opts.stage1_only {
@@ -428,7 +431,9 @@ impl StereoFlow {
                     refine: opts.refine && opts.final_dit,
                     ..opts
                 };
-                self.stage2_from(&f, shared, &x1, &noise.stage2, opts2, taps)?
+                let eps = noise.stage2()?;
+                taps.put("noise.stage2", &eps);
+                self.stage2_from(&f, shared, &x1, eps, opts2, taps)?
             };
             let out = super::ops::crop(&x, f.pads)?;
             taps.mark("stage2", &device)?;

@@ -289,7 +289,10 @@ impl Engine {
                         path.display()
                     );
                 }
-                if noise.stage1.dims() != [1, 1, hp, wp] || noise.stage2.dims() != [1, 1, hp, wp] {
+                let fits = |t: Tensor| t.dims() == [1, 1, hp, wp];
+                if !fits(noise.stage1().map_err(candle_err)?)
+                    || !fits(noise.stage2().map_err(candle_err)?)
+                {
                     bail!(
                         "{}: noise must be 1x1x{hp}x{wp} for this input (padded size)",
                         path.display()

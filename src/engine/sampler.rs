@@ -12,26 +12,38 @@ use super::lookup::Lookup;
 use super::ops::{avg_pool, PhotometricInput};
 use super::taps::Taps;
 
-/// Standard-normal noise of the two samplers, each (B, 1, Hp, Wp) at padded full resolution.
+/// Standard-normal noise of the two samplers, each (B, 1, Hp, Wp) at padded full
+/// resolution: drawn from a seed when its sampler starts, or given. Drawn late and dropped
+/// once the sampler has added it, neither map is held beside the rest of the run (24 MB
+/// each at 2964x2000, both held through the whole pass when drawn up front).
 #[derive(Clone)]
-pub struct Noise {
-    pub stage1: Tensor,
-    pub stage2: Tensor,
+pub enum Noise {
+    Seed {
+        seed: u32,
+        shape: (usize, usize, usize, usize),
+        device: Device,
+    },
+    Given {
+        stage1: Tensor,
+        stage2: Tensor,
+    },
 }
 
 impl Noise {
     /// Noise from a seed, drawn exactly as the reference's fixtures draw it:
     /// `numpy.random.RandomState(seed).standard_normal(shape)` cast to f32, stage 1 first, then
-    /// stage 2 from the same stream.
+    /// stage 2 from the same stream. Nothing is drawn until a sampler asks.
     pub fn from_seed(seed: u32, shape: (usize, usize, usize, usize), dev: &Device) -> Result<Self> {
-        let n = shape.0 * shape.1 * shape.2 * shape.3;
-        let mut rng = Mt19937::new(seed);
-        let stage1 = rng.standard_normal_f32(n);
-        let stage2 = rng.standard_normal_f32(n);
-        Ok(Self {
-            stage1: Tensor::from_vec(stage1, shape, dev)?,
-            stage2: Tensor::from_vec(stage2, shape, dev)?,
+        Ok(Self::Seed {
+            seed,
+            shape,
+            device: dev.clone(),
         })
+    }
+
+    /// Given noise maps, e.g. a reference case's.
+    pub fn given(stage1: Tensor, stage2: Tensor) -> Self {
+        Self::Given { stage1, stage2 }
     }
 
     /// Reads `noise.stage1` and `noise.stage2` from a safetensors file.
@@ -42,11 +54,45 @@ impl Noise {
                 candle_core::Error::Msg(format!("{}: no tensor `{name}`", path.display()))
             })
         };
-        Ok(Self {
-            stage1: take("noise.stage1")?,
-            stage2: take("noise.stage2")?,
-        })
+        Ok(Self::given(take("noise.stage1")?, take("noise.stage2")?))
     }
+
+    /// StereoDiT_1/8's noise.
+    pub fn stage1(&self) -> Result<Tensor> {
+        match self {
+            Self::Seed {
+                seed,
+                shape,
+                device,
+            } => {
+                let mut rng = Mt19937::new(*seed);
+                Tensor::from_vec(rng.standard_normal_f32(count(*shape)), *shape, device)
+            }
+            Self::Given { stage1, .. } => Ok(stage1.clone()),
+        }
+    }
+
+    /// StereoDiT_1/4's noise. From a seed its values follow stage 1's in the stream, so
+    /// those are drawn again first (2 ms at 741x500, 0.15 s at 2964x2000, against holding
+    /// them through the run).
+    pub fn stage2(&self) -> Result<Tensor> {
+        match self {
+            Self::Seed {
+                seed,
+                shape,
+                device,
+            } => {
+                let mut rng = Mt19937::new(*seed);
+                rng.skip_standard_normals(count(*shape));
+                Tensor::from_vec(rng.standard_normal_f32(count(*shape)), *shape, device)
+            }
+            Self::Given { stage2, .. } => Ok(stage2.clone()),
+        }
+    }
+}
+
+fn count(shape: (usize, usize, usize, usize)) -> usize {
+    shape.0 * shape.1 * shape.2 * shape.3
 }
 
 /// What the sampler needs besides the DiT: the stage lookup and the padded images.
@@ -64,10 +110,13 @@ pub struct SamplerInputs<'a> {
 /// x = prior + sigma_max * eps; for k < N, t = k/N: C = lookup(avgpool_s(x)/s) nearest-up,
 /// U = photometric features at x (ops::PhotometricInput), x += v(x, t, C, U) / N. Taps
 /// `<prefix>x0`, `<prefix>step<k>.*`, `<prefix>out`.
+///
+/// The prior and the noise are taken and dropped once x0 is made: at full resolution each is
+/// a 24 MB map that the StereoDiT's peak need not hold.
 pub fn sample(
     dit: &StereoDit,
-    prior: &Tensor,
-    eps: &Tensor,
+    prior: Tensor,
+    eps: Tensor,
     steps: usize,
     inp: &SamplerInputs,
     taps: &mut Taps,
@@ -118,7 +167,8 @@ mod tests {
         ];
         let noise = Noise::from_seed(2024, (1, 1, 2, 3), &Device::Cpu).unwrap();
         let got = noise
-            .stage1
+            .stage1()
+            .unwrap()
             .flatten_all()
             .unwrap()
             .to_vec1::<f32>()
@@ -126,5 +176,18 @@ mod tests {
         for (g, e) in got.iter().zip(&expected) {
             assert!((g - e).abs() <= 1e-6, "{got:?} vs {expected:?}");
         }
+    }
+
+    /// Stage 2's noise, drawn on its own, continues the stream where stage 1's ends: the two
+    /// are the first and second half of one draw of twice the values.
+    #[test]
+    fn seeded_stage2_noise_follows_stage1_in_one_stream() {
+        let shape = (1, 1, 5, 7);
+        let noise = Noise::from_seed(11, shape, &Device::Cpu).unwrap();
+        let both = Mt19937::new(11).standard_normal_f32(2 * 35);
+        let values = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(values(noise.stage1().unwrap()), both[..35]);
+        assert_eq!(values(noise.stage2().unwrap()), both[35..]);
+        assert_eq!(noise.stage2().unwrap().dims(), &[1, 1, 5, 7]);
     }
 }

@@ -123,7 +123,7 @@ fn without_dit_stage1_returns_its_prior() {
         ..CASE_OPTS
     };
     let prior = model
-        .stage1(&f, &reference["noise.stage1"], opts, &mut taps)
+        .stage1(&f, reference["noise.stage1"].clone(), opts, &mut taps)
         .unwrap();
     let (d, r) = diff(&prior, &reference["stage1.prior"]);
     assert!(
@@ -143,17 +143,14 @@ fn batch_of_two() {
     let opts = CASE_OPTS;
     // Second pair: the views swapped, with the noise fields swapped too.
     let (left2, right2) = (&r["right"], &r["left"]);
-    let noise2 = Noise {
-        stage1: r["noise.stage2"].clone(),
-        stage2: r["noise.stage1"].clone(),
-    };
+    let noise2 = Noise::given(r["noise.stage2"].clone(), r["noise.stage1"].clone());
     let single2 = model
         .forward(left2, right2, &noise2, opts, &mut Taps::disabled())
         .unwrap();
-    let noise = Noise {
-        stage1: cat(&r["noise.stage1"], &noise2.stage1),
-        stage2: cat(&r["noise.stage2"], &noise2.stage2),
-    };
+    let noise = Noise::given(
+        cat(&r["noise.stage1"], &r["noise.stage2"]),
+        cat(&r["noise.stage2"], &r["noise.stage1"]),
+    );
     let out = model
         .forward(
             &cat(&r["left"], left2),

@@ -38,10 +38,10 @@ pub fn run_case(config: &str) -> Run {
     let reference =
         candle_core::safetensors::load(fixture(&format!("{config}.case.safetensors")), &dev)
             .unwrap();
-    let noise = Noise {
-        stage1: reference["noise.stage1"].clone(),
-        stage2: reference["noise.stage2"].clone(),
-    };
+    let noise = Noise::given(
+        reference["noise.stage1"].clone(),
+        reference["noise.stage2"].clone(),
+    );
     let mut taps = Taps::recording();
     model
         .forward(
