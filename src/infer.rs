@@ -358,11 +358,14 @@ fn run_pairs(
             _ => maps.disparity,
         };
         let t = Instant::now();
-        let scene = camera.as_ref().zip(left.as_ref()).map(|(camera, left)| Scene {
-            camera,
-            left,
-            cloud: &job.cloud,
-        });
+        let scene = camera
+            .as_ref()
+            .zip(left.as_ref())
+            .map(|(camera, left)| Scene {
+                camera,
+                left,
+                cloud: &job.cloud,
+            });
         let made = Made {
             disparity: &map,
             std: maps.std.as_ref(),

@@ -1816,7 +1816,10 @@ impl candle_core::InplaceOp3 for GruGate {
                 let (bi, ch) = (i / width, i % width);
                 match *self {
                     GruGate::ResetTimesHidden { .. } if ch < n => {
-                        let (zr_r, cr) = (plane(a, px, 2 * n, bi, n + ch), plane(b, px, 3 * n, bi, n + ch));
+                        let (zr_r, cr) = (
+                            plane(a, px, 2 * n, bi, n + ch),
+                            plane(b, px, 3 * n, bi, n + ch),
+                        );
                         fastmath::vectorized(
                             #[inline(always)]
                             || {
