@@ -3,6 +3,7 @@
 //! `np.random.RandomState(s).standard_normal(n)` (the sampler's seeded noise,
 //! so the engine and the PyTorch reference draw the same noise from a seed).
 
+#[derive(Clone)]
 pub struct Mt19937 {
     state: [u32; 624],
     index: usize,

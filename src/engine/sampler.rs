@@ -1,6 +1,7 @@
 //! Transition Flow Matching Euler sampler, and the noise it starts from.
 
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 use candle_core::{Device, Result, Tensor};
 
@@ -22,6 +23,8 @@ pub enum Noise {
         seed: u32,
         shape: (usize, usize, usize, usize),
         device: Device,
+        /// The stream where stage 1's values end, once drawn: stage 2's values follow them.
+        after_stage1: Arc<Mutex<Option<Mt19937>>>,
     },
     Given {
         stage1: Tensor,
@@ -38,6 +41,7 @@ impl Noise {
             seed,
             shape,
             device: dev.clone(),
+            after_stage1: Arc::default(),
         })
     }
 
@@ -64,31 +68,45 @@ impl Noise {
                 seed,
                 shape,
                 device,
+                after_stage1,
             } => {
                 let mut rng = Mt19937::new(*seed);
-                Tensor::from_vec(rng.standard_normal_f32(count(*shape)), *shape, device)
+                let values = rng.standard_normal_f32(count(*shape));
+                *lock(after_stage1) = Some(rng);
+                Tensor::from_vec(values, *shape, device)
             }
             Self::Given { stage1, .. } => Ok(stage1.clone()),
         }
     }
 
-    /// StereoDiT_1/4's noise. From a seed its values follow stage 1's in the stream, so
-    /// those are drawn again first (2 ms at 741x500, 0.15 s at 2964x2000, against holding
-    /// them through the run).
+    /// StereoDiT_1/4's noise. From a seed its values follow stage 1's in the stream: they
+    /// continue where [`Noise::stage1`] stopped, or stage 1's are drawn again first if it
+    /// has not run (21 ms a map at 741x500 on a Zen 1 core).
     pub fn stage2(&self) -> Result<Tensor> {
         match self {
             Self::Seed {
                 seed,
                 shape,
                 device,
+                after_stage1,
             } => {
-                let mut rng = Mt19937::new(*seed);
-                rng.skip_standard_normals(count(*shape));
+                let resumed = lock(after_stage1).clone();
+                let mut rng = resumed.unwrap_or_else(|| {
+                    let mut rng = Mt19937::new(*seed);
+                    rng.skip_standard_normals(count(*shape));
+                    rng
+                });
                 Tensor::from_vec(rng.standard_normal_f32(count(*shape)), *shape, device)
             }
             Self::Given { stage2, .. } => Ok(stage2.clone()),
         }
     }
+}
+
+/// The saved stream. It is only ever replaced whole, so a lock poisoned by a panic elsewhere
+/// still holds a usable state.
+fn lock(m: &Mutex<Option<Mt19937>>) -> std::sync::MutexGuard<'_, Option<Mt19937>> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 fn count(shape: (usize, usize, usize, usize)) -> usize {
@@ -186,7 +204,12 @@ mod tests {
         let noise = Noise::from_seed(11, shape, &Device::Cpu).unwrap();
         let both = Mt19937::new(11).standard_normal_f32(2 * 35);
         let values = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        // Stage 2 first (stage 1's values drawn again), then in the sampler's order (stage 2
+        // resumes the stream stage 1 left), and stage 2 again from that saved stream.
+        let fresh = Noise::from_seed(11, shape, &Device::Cpu).unwrap();
+        assert_eq!(values(fresh.stage2().unwrap()), both[35..]);
         assert_eq!(values(noise.stage1().unwrap()), both[..35]);
+        assert_eq!(values(noise.stage2().unwrap()), both[35..]);
         assert_eq!(values(noise.stage2().unwrap()), both[35..]);
         assert_eq!(noise.stage2().unwrap().dims(), &[1, 1, 5, 7]);
     }
