@@ -27,14 +27,14 @@ use anyhow::{bail, Result};
 /// constant sits between the two.
 const BASE_BYTES: f64 = 20e6;
 /// Measured bytes per byte of [`width_per_pixel`]'s count.
-const LINEAR_COEF: f64 = 0.220;
+const LINEAR_COEF: f64 = 0.216;
 /// Bytes held per byte of a stored stage-2 correlation pyramid (wide images compute
 /// it on the fly instead: model::lookup::CORR_STORE_BYTES).
-const CORR2_COPIES: f64 = 0.648;
+const CORR2_COPIES: f64 = 0.374;
 /// Bytes held per byte of the stage-1 correlation pyramid (1/8 scale, always stored).
 /// Fitted: larger than one copy, it also stands for stage 1's other costs that grow
 /// with P * Wp.
-const CORR1_COPIES: f64 = 3.328;
+const CORR1_COPIES: f64 = 2.272;
 /// Bytes held per byte of one block of attention scores (model::ops::attention).
 const ATTENTION_COPIES: f64 = 1.0;
 
@@ -44,9 +44,10 @@ const ATTENTION_COPIES: f64 = 1.0;
 /// [`COEFFICIENTS`] are fitted by examples/fit_memory.rs (relative least squares) on 9
 /// runs at 2 threads (2-core AMD EPYC, Zen 1): the built-in model at 320x240, 741x500,
 /// 1024x704, 1482x1000, 2000x1350 and 2964x1988, stereoflow-s (random weights) at 512x256,
-/// 960x540 and 1482x1000. Every estimate is within 0.80-1.25 of the measured peak (below
-/// 0.85 only at stereoflow-s's 512x256, by 122 MB; 1.79 GB for the built-in's 1.71 GB at
-/// 2964x1988).
+/// 960x540 and 1482x1000. Every estimate is within 0.79-1.28 of the measured peak: above
+/// 1.16 only at 320x240 (112 MB for 87 MB: the fixed part is the test profile's binary's),
+/// below 0.91 only at stereoflow-s's 512x256 (479 MB for 604 MB); 1.54 GB for the
+/// built-in's 1.49 GB at 2964x1988.
 pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 {
     terms(cfg, weight_bytes, padded).total(COEFFICIENTS) as u64
 }
