@@ -63,42 +63,40 @@ impl Noise {
 
     /// StereoDiT_1/8's noise.
     pub fn stage1(&self) -> Result<Tensor> {
-        match self {
-            Self::Seed {
-                seed,
-                shape,
-                device,
-                after_stage1,
-            } => {
-                let mut rng = Mt19937::new(*seed);
-                let values = rng.standard_normal_f32(count(*shape));
-                *lock(after_stage1) = Some(rng);
-                Tensor::from_vec(values, *shape, device)
-            }
-            Self::Given { stage1, .. } => Ok(stage1.clone()),
-        }
+        self.stage(false)
     }
 
     /// StereoDiT_1/4's noise. From a seed its values follow stage 1's in the stream: they
     /// continue where [`Noise::stage1`] stopped, or stage 1's are drawn again first if it
     /// has not run (21 ms a map at 741x500 on a Zen 1 core).
     pub fn stage2(&self) -> Result<Tensor> {
+        self.stage(true)
+    }
+
+    fn stage(&self, second: bool) -> Result<Tensor> {
         match self {
+            Self::Given { stage1, stage2 } => Ok(if second { stage2 } else { stage1 }.clone()),
             Self::Seed {
                 seed,
                 shape,
                 device,
                 after_stage1,
             } => {
-                let resumed = lock(after_stage1).clone();
-                let mut rng = resumed.unwrap_or_else(|| {
-                    let mut rng = Mt19937::new(*seed);
-                    rng.skip_standard_normals(count(*shape));
-                    rng
-                });
-                Tensor::from_vec(rng.standard_normal_f32(count(*shape)), *shape, device)
+                let n = count(*shape);
+                let mut rng = match second {
+                    false => Mt19937::new(*seed),
+                    true => lock(after_stage1).clone().unwrap_or_else(|| {
+                        let mut rng = Mt19937::new(*seed);
+                        rng.skip_standard_normals(n);
+                        rng
+                    }),
+                };
+                let values = rng.standard_normal_f32(n);
+                if !second {
+                    *lock(after_stage1) = Some(rng);
+                }
+                Tensor::from_vec(values, *shape, device)
             }
-            Self::Given { stage2, .. } => Ok(stage2.clone()),
         }
     }
 }
