@@ -525,20 +525,8 @@ pub fn run_pair(
     run: &PairRun,
     times: &mut StageTimes,
 ) -> Result<PairMaps> {
-    let (maps, kept) = if run.confidence {
-        let maps = predict_scaled_samples(
-            engine,
-            left.clone(),
-            right.clone(),
-            run.scale,
-            run.samples,
-            times,
-        )?;
-        (maps, Some((left, right)))
-    } else {
-        let maps = predict_scaled_samples(engine, left, right, run.scale, run.samples, times)?;
-        (maps, None)
-    };
+    let kept = run.confidence.then(|| (left.clone(), right.clone()));
+    let maps = predict_scaled_samples(engine, left, right, run.scale, run.samples, times)?;
     let (disparity, std) = if maps.len() == 1 {
         (maps.into_iter().next().context("no sample")?, None)
     } else {

@@ -83,13 +83,14 @@ impl Noise {
                 after_stage1,
             } => {
                 let n = count(*shape);
-                let mut rng = match second {
-                    false => Mt19937::new(*seed),
-                    true => lock(after_stage1).clone().unwrap_or_else(|| {
+                let mut rng = if second {
+                    lock(after_stage1).clone().unwrap_or_else(|| {
                         let mut rng = Mt19937::new(*seed);
                         rng.skip_standard_normals(n);
                         rng
-                    }),
+                    })
+                } else {
+                    Mt19937::new(*seed)
                 };
                 let values = rng.standard_normal_f32(n);
                 if !second {
