@@ -82,7 +82,7 @@ pub enum Precision {
 /// a property of the run (`--precision`), not of a layer.
 static BF16: AtomicBool = AtomicBool::new(false);
 
-/// Whether 3x3 stride-1 f32 convolutions may run Winograd F(2x2, 3x3) (the default); off,
+/// Whether 3x3 stride-1 f32 convolutions may run Winograd F(4x4, 3x3) (the default); off,
 /// they run the per-tap GEMMs, as `examples/bench_ops` does to compare the two.
 static WINOGRAD: AtomicBool = AtomicBool::new(true);
 
@@ -180,7 +180,7 @@ enum ConvPath {
     Gathered,
     /// One GEMM per tap over tap-major weights ([`TapMajor`]).
     TapGemm,
-    /// 3x3 stride 1 by Winograd F(2x2, 3x3) over transformed weights ([`WinogradWeights`]).
+    /// 3x3 stride 1 by Winograd F(4x4, 3x3) over transformed weights ([`WinogradWeights`]).
     Winograd,
 }
 
@@ -275,6 +275,23 @@ fn f32_weights_cached(
         )?)),
         ConvPath::Direct | ConvPath::Gathered => None,
     })
+}
+
+/// Bytes of the copy of a convolution's weights of `shape` (cout, cin, kh, kw) that its
+/// layer keeps in its f32 path's layout once run at stride 1: tap-major (as many floats as
+/// the weights) or Winograd's (36 per channel pair, 4x the weights); none for 1x1 kernels
+/// and the direct and gathered paths. The memory guard counts it beside the weights; a
+/// strided layer keeps at most this (never Winograd's).
+pub fn prepared_weight_bytes((cout, cin, kh, kw): (usize, usize, usize, usize)) -> u64 {
+    if (kh, kw) == (1, 1) {
+        return 0;
+    }
+    let floats = match conv_path(cout, cin, (kh, kw), 1) {
+        ConvPath::TapGemm => cout * cin * kh * kw,
+        ConvPath::Winograd => crate::winograd::POINTS * cout * cin,
+        ConvPath::Direct | ConvPath::Gathered => 0,
+    };
+    floats as u64 * 4
 }
 
 /// Makes candle's element-wise ops run on the thread that calls them. candle-core 0.11
@@ -1157,14 +1174,20 @@ fn conv_taps_io(
         .saturating_sub(reach + 1)
         .max(min_rows)
         .clamp(1, hout.max(1));
-    // Winograd's tiles are two rows: bands of whole tiles (a band of odd rows would compute
-    // half a tile more per band, and its outputs would round unlike the whole image's).
+    // Winograd's tiles are four rows: bands of whole tiles (a band cut mid-tile would
+    // compute part of a tile more per band, and its outputs would round unlike the whole
+    // image's), each reading its tiles' whole patches.
+    let tile = crate::winograd::TILE;
     let band_rows = if winograd && band_rows < hout {
-        (band_rows & !1).max(2).min(hout)
+        (band_rows / tile * tile).max(tile).min(hout)
     } else {
         band_rows
     };
-    let hq = band_rows + reach + 1;
+    let hq = if winograd {
+        crate::winograd::plane_rows(band_rows).max(band_rows + reach + 1)
+    } else {
+        band_rows + reach + 1
+    };
     let plane = hq * wq;
     // The per-tap GEMMs read the weights tap-major, Winograd transformed (the gathered path
     // reads them as stored, the direct path its own packing): the layer's copy, or one made
@@ -2477,15 +2500,16 @@ pub(crate) mod tests {
             // The fused ReLU equals ReLU after the convolution.
             let relu = conv2d_act(&x, &wt, Some(&b), p, s, true).unwrap();
             let diff = max_diff(&relu, &want.relu().unwrap());
+            let scale = max_diff(&want, &want.zeros_like().unwrap());
             assert!(
-                diff <= 1e-4,
+                diff <= 1e-5 * scale.max(1.0),
                 "relu case {:?}: {diff}",
                 (n, cin, cout, h, w, kh, kw, p, s)
             );
             let no_bias = conv2d(&x, &wt, None, p, s).unwrap();
             let want_nb = x.conv2d(&wt, p, s, 1, 1).unwrap();
             let diff = max_diff(&no_bias, &want_nb);
-            assert!(diff <= 1e-4, "no-bias case: {diff}");
+            assert!(diff <= 1e-5 * scale.max(1.0), "no-bias case: {diff}");
         }
     }
 
@@ -2894,13 +2918,14 @@ pub(crate) mod tests {
         assert_eq!(path(48, 8, 3, 1), ConvPath::Gathered);
     }
 
-    /// Winograd F(2x2, 3x3) (the path forced, so below its channel threshold too) against the
-    /// per-tap GEMMs it replaces: odd and even sizes (half tiles at the right and bottom),
-    /// paddings 0-2, one pixel, batches, up to the GRUs' 384 inputs, several blocks of tiles
-    /// (256 channels on 40x50: 8 blocks whatever the thread count) and output-channel splits
-    /// (cout 65, 70, 130), fewer outputs than a GEMM tile (24, 31), fresh and in place (bands
-    /// of 2 rows, and 3 asked for: rounded to whole tiles; batch of two), with and without
-    /// ReLU; within 1e-5 of the output's scale.
+    /// Winograd F(4x4, 3x3) (the path forced, so below its channel threshold too) against the
+    /// per-tap GEMMs it replaces: sizes that are and are not multiples of 4 (part tiles at
+    /// the right and bottom), paddings 0-2, one pixel, batches, up to the GRUs' 384 inputs,
+    /// several blocks of tiles (256 channels on 40x50) and output-channel splits (cout 65,
+    /// 70, 130), fewer outputs than a GEMM tile (24, 31), fresh and in place (bands of 4 rows,
+    /// and 6 asked for: rounded to whole tiles; batch of two), with and without ReLU; within
+    /// 5e-5 of the output's scale (F(4x4)'s transforms multiply by up to 8 and divide by 24:
+    /// about ten times F(2x2)'s rounding).
     #[test]
     fn winograd_matches_the_tap_gemms_over_random_shapes() {
         let mut seed = 2500;
@@ -2949,13 +2974,13 @@ pub(crate) mod tests {
                     .zip(&got)
                     .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
                 assert!(
-                    diff <= 1e-5 * scale,
+                    diff <= 5e-5 * scale,
                     "case {:?}, relu {relu}: max diff {diff} (scale {scale})",
                     (n, cin, cout, h, w, p)
                 );
                 if cin == cout && p == 1 {
-                    // In place, bands of 2 rows and of 3 asked for (rounded down to 2).
-                    for rows in [2, 3] {
+                    // In place, bands of 4 rows and of 6 asked for (rounded down to 4).
+                    for rows in [4, 6] {
                         let mut y = x.clone();
                         conv_taps_io(
                             Io::InPlace(&mut y),
@@ -2975,7 +3000,7 @@ pub(crate) mod tests {
                             .zip(&got)
                             .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
                         assert!(
-                            diff <= 1e-5 * scale,
+                            diff <= 5e-5 * scale,
                             "in place, {rows} rows, case {:?}: {diff}",
                             (n, cin, cout, h, w, p)
                         );

@@ -1,15 +1,16 @@
-//! Winograd F(2x2, 3x3) for the f32 3x3 stride-1 convolutions (Lavin and Gray, "Fast
-//! Algorithms for Convolutional Neural Networks", 2016). Each 2x2 block of outputs (a tile)
-//! is A^T [(G g G^T) . (B^T d B)] A of the 4x4 input patch d under it, `.` elementwise, so
-//! the sums over input channels become 16 GEMMs (one per point of the transformed tile)
-//! over a quarter of the pixels: 16 / 36 of the multiplications of the nine per-tap GEMMs.
-//! The transforms are additions (and halves in G, exact in f32); the result differs from
-//! the per-tap GEMMs by rounding only (tested within 1e-5 of the output's scale).
+//! Winograd F(4x4, 3x3) for the f32 3x3 stride-1 convolutions (Lavin and Gray, "Fast
+//! Algorithms for Convolutional Neural Networks", 2016). Each 4x4 block of outputs (a tile)
+//! is A^T [(G g G^T) . (B^T d B)] A of the 6x6 input patch d under it, `.` elementwise, so
+//! the sums over input channels become 36 GEMMs (one per point of the transformed tile)
+//! over a sixteenth of the pixels: 36 / 144 of the multiplications of the nine per-tap
+//! GEMMs (F(2x2, 3x3) does 16 / 36, so its GEMMs are 1.78x these). The interpolation points
+//! are 0, +-1, +-2 and infinity; the result differs from the per-tap GEMMs by rounding only
+//! (tested within 5e-5 of the output's scale, about ten times F(2x2)'s error).
 //!
 //! kernels::conv_taps_io fills a band's zero-padded input planes; [`band`] splits the band's
 //! tiles into blocks, one task per block (and part of the output channels on small maps):
-//! the block's patches transformed into V (16 x Cin x tiles), the 16 GEMMs against the
-//! layer's transformed weights U (16 x Cout x Cin, made once) into M (16 x Cout x tiles),
+//! the block's patches transformed into V (36 x Cin x tiles), the 36 GEMMs against the
+//! layer's transformed weights U (36 x Cout x Cin, made once) into M (36 x Cout x tiles),
 //! M transformed back into the tiles' outputs, bias added, ReLU when asked.
 
 use super::matmul::{matmul, MatRef, Parallelism};
@@ -20,10 +21,14 @@ use super::fastmath::Isa;
 #[cfg(target_arch = "x86_64")]
 use super::fastmath::{load_first8, store_first8};
 
-/// Points of a transformed tile (4 x 4).
-const POINTS: usize = 16;
-/// Tiles the transforms handle at once (one AVX-512 register of lanes).
-const LANES: usize = 16;
+/// Output rows and columns of a tile.
+pub(super) const TILE: usize = 4;
+/// Input rows and columns a tile reads (TILE + 2).
+const PATCH: usize = TILE + 2;
+/// Points of a transformed tile (6 x 6).
+pub(super) const POINTS: usize = PATCH * PATCH;
+/// Tiles the transforms handle at once (one AVX2 register of lanes).
+const LANES: usize = 8;
 /// Floats of V and M a task aims at: one core's L2 (2 MB on the Xeon, 512 KB on Zen 3),
 /// within 64K-512K floats. Many tiles make long GEMMs, whose packed weights are reused over more
 /// columns; too many spill the task's buffers out of cache (on Zen 3, 2 MB tasks ran the
@@ -35,15 +40,63 @@ fn task_floats() -> usize {
 /// Whether a 3x3 stride-1 convolution of `cin` -> `cout` channels is worth the transforms
 /// (else the per-tap GEMMs or the direct loops): the GEMMs' work grows with cin x cout, the
 /// transforms' with cin + cout, so the test is on their ratio, the channels' harmonic mean
-/// 2 cin cout / (cin + cout), at least 36. Measured (scratch timings, one Zen 3 core, 1 and
-/// 2 threads, medians of 11): faster at 48 -> 31 (128x192: 12.7 vs 19.2 ms), 32 -> 48,
-/// 96 -> 32 (15.2 vs 22.0 ms), 112 -> 32 (3.6 vs 6.5 ms); a tie at 24 -> 24 and 32 -> 32,
-/// slower at 16 -> 16 (those go to the direct loops, 32 -> 32 to the tap GEMMs). The earlier rule (both at least 48) left the GRUs'
-/// 96/112 -> 32 out. kernels::conv_path tries the direct loops first (48 -> 31 stays there:
-/// after their 12-accumulator rewrite, 14.0 ms against Winograd's 12.5, and no change over a
-/// whole Motorcycle run when it moved).
+/// 2 cin cout / (cin + cout), at least 36. Measured with F(2x2, 3x3) (scratch timings, one
+/// Zen 3 core, 1 and 2 threads, medians of 11): faster at 48 -> 31 (128x192: 12.7 vs 19.2
+/// ms), 32 -> 48, 96 -> 32 (15.2 vs 22.0 ms), 112 -> 32 (3.6 vs 6.5 ms); a tie at 24 -> 24
+/// and 32 -> 32, slower at 16 -> 16 (those go to the direct loops, 32 -> 32 to the tap
+/// GEMMs). kernels::conv_path tries the direct loops first (48 -> 31 stays there).
 pub(super) fn worth_it(cin: usize, cout: usize) -> bool {
     2 * cin * cout >= 36 * (cin + cout)
+}
+
+/// Plane rows a band of `rows` output rows reads: its whole tiles' patches.
+pub(super) fn plane_rows(rows: usize) -> usize {
+    rows.next_multiple_of(TILE) + 2
+}
+
+/// B^T x of a 6-vector (B^T = [[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1,
+/// 0], [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]]), in `add`, `sub` and
+/// `fma(k, x, y)` = k x + y rounded once: every path runs these same operations, so they
+/// agree bit for bit.
+macro_rules! input_1d {
+    ($x:expr, $add:ident, $sub:ident, $fma:ident) => {{
+        let x: [_; 6] = $x;
+        let (s, d) = ($sub(x[4], x[2]), $sub(x[3], x[1]));
+        [
+            $fma(4.0, x[0], $fma(-5.0, x[2], x[4])),
+            $fma(-4.0, $add(x[1], x[2]), $add(x[3], x[4])),
+            $fma(4.0, $sub(x[1], x[2]), $sub(x[4], x[3])),
+            $fma(2.0, d, s),
+            $fma(-2.0, d, s),
+            $fma(4.0, x[1], $fma(-5.0, x[3], x[5])),
+        ]
+    }};
+}
+
+/// A^T m of a 6-vector (A^T = [[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0],
+/// [0, 1, -1, 8, -8, 1]]), as [`input_1d`].
+macro_rules! output_1d {
+    ($m:expr, $add:ident, $sub:ident, $fma:ident) => {{
+        let m: [_; 6] = $m;
+        let (a, b) = ($add(m[1], m[2]), $sub(m[1], m[2]));
+        let (c, e) = ($add(m[3], m[4]), $sub(m[3], m[4]));
+        [
+            $add($add(m[0], a), c),
+            $fma(2.0, e, b),
+            $fma(4.0, c, a),
+            $add($fma(8.0, e, b), m[5]),
+        ]
+    }};
+}
+
+fn add(x: f32, y: f32) -> f32 {
+    x + y
+}
+fn sub(x: f32, y: f32) -> f32 {
+    x - y
+}
+fn fma(k: f32, x: f32, y: f32) -> f32 {
+    k.mul_add(x, y)
 }
 
 /// A layer's 3x3 weights transformed, U = G g G^T per (output, input) channel pair, point
@@ -53,11 +106,13 @@ pub struct WinogradWeights {
     values: Vec<f32>,
 }
 
-/// G of F(2x2, 3x3): the 4x3 matrix taking a 3-tap kernel to the 4 points.
-const G: [[f32; 3]; 4] = [
-    [1.0, 0.0, 0.0],
-    [0.5, 0.5, 0.5],
-    [0.5, -0.5, 0.5],
+/// G of F(4x4, 3x3): the 6x3 matrix taking a 3-tap kernel to the 6 points.
+const G: [[f64; 3]; PATCH] = [
+    [1.0 / 4.0, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
     [0.0, 0.0, 1.0],
 ];
 
@@ -75,15 +130,16 @@ impl WinogradWeights {
             .par_chunks_mut(matrix.max(1))
             .enumerate()
             .for_each(|(p, u)| {
-                let (gi, gj) = (G[p / 4], G[p % 4]);
+                let (gi, gj) = (G[p / PATCH], G[p % PATCH]);
                 for (oc, v) in u.iter_mut().enumerate() {
                     let g = &raw[oc * 9..oc * 9 + 9];
-                    let mut acc = 0f32;
+                    // In f64, rounded once: the 1/6 and 1/24 are not exact in f32.
+                    let mut acc = 0f64;
                     for a in 0..3 {
-                        let row = gj[0] * g[a * 3] + gj[1] * g[a * 3 + 1] + gj[2] * g[a * 3 + 2];
+                        let row: f64 = (0..3).map(|b| gj[b] * g[a * 3 + b] as f64).sum();
                         acc += gi[a] * row;
                     }
-                    *v = acc;
+                    *v = acc as f32;
                 }
             });
         WinogradWeights { shape, values }
@@ -105,7 +161,7 @@ impl WinogradWeights {
 /// Where a band's input and output lie.
 pub(super) struct Band {
     /// Input channels, each a plane of `hq` x `wq` (zero-padded: output (r, c) reads plane
-    /// rows r..r+3 and columns c..c+3).
+    /// rows r..r+3 and columns c..c+3; hq is at least [`plane_rows`] of `rows`).
     pub cin: usize,
     pub hq: usize,
     pub wq: usize,
@@ -118,7 +174,7 @@ pub(super) struct Band {
     pub row_off: usize,
 }
 
-/// Convolves one band: `u` the layer's transformed weights (16 x Cout x Cin), `bias` (Cout).
+/// Convolves one band: `u` the layer's transformed weights (36 x Cout x Cin), `bias` (Cout).
 pub(super) fn band(planes: &[f32], b: &Band, u: &[f32], bias: &[f32], relu: bool) {
     let (cin, cout) = (b.cin, bias.len());
     assert!(
@@ -126,15 +182,15 @@ pub(super) fn band(planes: &[f32], b: &Band, u: &[f32], bias: &[f32], relu: bool
         "winograd::band: planes or weights too short"
     );
     assert!(
-        b.rows + 3 <= b.hq && b.wout + 2 <= b.wq,
+        plane_rows(b.rows) <= b.hq && b.wout + 2 <= b.wq,
         "winograd::band: planes of {}x{} do not hold {}x{} outputs",
         b.hq,
         b.wq,
         b.rows,
         b.wout
     );
-    let tile_cols = b.wout.div_ceil(2);
-    let tiles = b.rows.div_ceil(2) * tile_cols;
+    let tile_cols = b.wout.div_ceil(TILE);
+    let tiles = b.rows.div_ceil(TILE) * tile_cols;
     if tiles == 0 || cout == 0 {
         return;
     }
@@ -163,23 +219,27 @@ pub(super) fn band(planes: &[f32], b: &Band, u: &[f32], bias: &[f32], relu: bool
             let rows_m = m_rows.min(cout - m0);
             let t0 = blk * block;
             let len = block.min(tiles - t0);
-            buf.resize(POINTS * (cin + rows_m) * len, 0.0);
-            let (v, m) = buf.split_at_mut(POINTS * cin * len);
-            transform_input(planes, b, tile_cols, t0, len, v);
+            // V and M hold whole runs of LANES columns (the last block's spare ones unused):
+            // the GEMMs then never take the one-column path, whose sums round differently,
+            // so an output does not depend on the block or band its tile fell in.
+            let ld = len.next_multiple_of(LANES);
+            buf.resize(POINTS * (cin + rows_m) * ld, 0.0);
+            let (v, m) = buf.split_at_mut(POINTS * cin * ld);
+            transform_input(planes, b, tile_cols, (t0, len, ld), v);
             for p in 0..POINTS {
                 let lhs = u[(p * cout + m0) * cin..].as_ptr();
-                let rhs = v[p * cin * len..].as_ptr();
-                let dst = m[p * rows_m * len..].as_mut_ptr();
-                // SAFETY: dst is this task's rows_m x len part of M, lhs a row-major rows_m x cin
-                // matrix inside U (rows m0..), rhs the cin x len matrix of point p inside V.
+                let rhs = v[p * cin * ld..].as_ptr();
+                let dst = m[p * rows_m * ld..].as_mut_ptr();
+                // SAFETY: dst is this task's rows_m x ld part of M, lhs a row-major rows_m x cin
+                // matrix inside U (rows m0..), rhs the cin x ld matrix of point p inside V.
                 unsafe {
                     matmul(
-                        (rows_m, len, cin),
+                        (rows_m, ld, cin),
                         dst,
-                        len,
+                        ld,
                         false,
                         MatRef::rows(lhs, cin),
-                        MatRef::rows(rhs, len),
+                        MatRef::rows(rhs, ld),
                         Parallelism::None,
                     );
                 }
@@ -188,8 +248,7 @@ pub(super) fn band(planes: &[f32], b: &Band, u: &[f32], bias: &[f32], relu: bool
                 m,
                 b,
                 tile_cols,
-                t0,
-                len,
+                (t0, len, ld),
                 (m0, rows_m),
                 &bias[m0..m0 + rows_m],
                 relu,
@@ -218,23 +277,29 @@ fn runs(
     })
 }
 
-/// V (16 x Cin x len) of the block's tiles: B^T d B of each channel's 4x4 patch, with
-/// B^T = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]: the rows' combination
-/// first, then the columns'. Both paths do the same operations in the same order (equal bit
-/// for bit, tested).
+/// Columns of a run of n tiles from column 4tx that lie inside the plane's rows (the last
+/// tile of a width that is not a multiple of 4 reads past them: zero there, feeding only
+/// cropped outputs).
+fn readable(wq: usize, tx: usize, n: usize) -> usize {
+    (wq - TILE * tx).min(TILE * n + 2)
+}
+
+/// V (36 x Cin x ld) of the block's tiles t0..t0 + len (ld >= len columns, the spare ones
+/// left as they are): B^T d B of each channel's 6x6 patch, the rows' combination first
+/// ([`input_1d`] down each column), then the columns'. Both paths do the same operations in
+/// the same order (equal bit for bit, tested).
 fn transform_input(
     planes: &[f32],
     b: &Band,
     tile_cols: usize,
-    t0: usize,
-    len: usize,
+    (t0, len, ld): (usize, usize, usize),
     v: &mut [f32],
 ) {
     assert!(
-        v.len() == POINTS * b.cin * len,
+        v.len() == POINTS * b.cin * ld,
         "winograd: V has the wrong size"
     );
-    input_on(Isa::best(), planes, b, tile_cols, t0, len, v)
+    input_on(Isa::best(), planes, b, tile_cols, (t0, len, ld), v)
 }
 
 fn input_on(
@@ -242,25 +307,26 @@ fn input_on(
     planes: &[f32],
     b: &Band,
     tile_cols: usize,
-    t0: usize,
-    len: usize,
+    (t0, len, ld): (usize, usize, usize),
     v: &mut [f32],
 ) {
     match isa {
-        // SAFETY: the CPU has the features (Isa::available); band() checked that the planes
-        // hold rows + 3 rows of wq columns per channel, and V's size was checked by the caller.
+        // SAFETY: the CPU has AVX2 and FMA (Isa::available: AVX-512 implies them); band()
+        // checked that the planes hold plane_rows(rows) rows of wq columns per channel, and
+        // V's size was checked by the caller.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { input_avx512(planes, b, tile_cols, t0, len, v) },
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { input_avx2(planes, b, tile_cols, t0, len, v) },
-        _ => portable_input(planes, b, tile_cols, t0, len, v),
+        Isa::Avx512 | Isa::Avx2 => unsafe { input_avx2(planes, b, tile_cols, (t0, len, ld), v) },
+        _ => portable_input(planes, b, tile_cols, (t0, len, ld), v),
     }
 }
 
-/// Columns of a run of n tiles from column 2tx that lie inside the plane's rows (the last
-/// tile of an odd width reads one past them: zero there, feeding only a cropped output).
-fn readable(wq: usize, tx: usize, n: usize) -> usize {
-    (wq - 2 * tx).min(2 * n + 2)
+/// The 36 points of one patch (`d[r][a]`: row r, column a).
+#[inline(always)]
+fn tile_input(d: [[f32; PATCH]; PATCH]) -> [[f32; PATCH]; PATCH] {
+    let cols: [[f32; PATCH]; PATCH] =
+        std::array::from_fn(|a| input_1d!(std::array::from_fn(|r| d[r][a]), add, sub, fma));
+    // cols[a][i]: row i of B^T d at column a.
+    std::array::from_fn(|i| input_1d!(std::array::from_fn(|a| cols[a][i]), add, sub, fma))
 }
 
 /// [`transform_input`] a tile at a time (CPUs without AVX2).
@@ -268,44 +334,28 @@ fn portable_input(
     planes: &[f32],
     b: &Band,
     tile_cols: usize,
-    t0: usize,
-    len: usize,
+    (t0, len, ld): (usize, usize, usize),
     v: &mut [f32],
 ) {
     let (cin, wq, plane) = (b.cin, b.wq, b.hq * b.wq);
     for c in 0..cin {
         for (j, ty, tx, n) in runs(tile_cols, t0, len) {
             let avail = readable(wq, tx, n);
-            let at = c * plane + 2 * ty * wq + 2 * tx;
+            let at = c * plane + TILE * (ty * wq + tx);
             for k in 0..n {
-                let d: [[f32; 4]; 4] = std::array::from_fn(|r| {
+                let d = std::array::from_fn(|r| {
                     std::array::from_fn(|a| {
-                        if 2 * k + a < avail {
-                            planes[at + r * wq + 2 * k + a]
+                        let col = TILE * k + a;
+                        if col < avail {
+                            planes[at + r * wq + col]
                         } else {
                             0.0
                         }
                     })
                 });
-                let t: [[f32; 4]; 4] = std::array::from_fn(|a| {
-                    let col = |r: usize| d[r][a];
-                    [
-                        col(0) - col(2),
-                        col(1) + col(2),
-                        col(2) - col(1),
-                        col(1) - col(3),
-                    ]
-                });
-                // t[a][i]: row i of B^T d at column a.
-                for i in 0..4 {
-                    let vals = [
-                        t[0][i] - t[2][i],
-                        t[1][i] + t[2][i],
-                        t[2][i] - t[1][i],
-                        t[1][i] - t[3][i],
-                    ];
-                    for (jj, val) in vals.into_iter().enumerate() {
-                        v[((i * 4 + jj) * cin + c) * len + j + k] = val;
+                for (i, row) in tile_input(d).iter().enumerate() {
+                    for (jj, &val) in row.iter().enumerate() {
+                        v[((i * PATCH + jj) * cin + c) * ld + j + k] = val;
                     }
                 }
             }
@@ -313,97 +363,112 @@ fn portable_input(
     }
 }
 
-/// Lanes below `n` set.
+/// Columns a run of 8 tiles loads: nine quads of 4, the last for the eighth tile's two
+/// columns past its quad.
 #[cfg(target_arch = "x86_64")]
-fn lanes(n: usize) -> u16 {
-    if n >= 16 {
-        !0
-    } else {
-        (1u16 << n) - 1
-    }
-}
+const RUN_COLS: usize = TILE * (LANES + 1);
 
-/// [`transform_input`] 16 tiles at a time: per row, the run's even and odd columns (tile k
-/// reads columns 2k, 2k + 1, 2k + 2, 2k + 3 of the run) from four masked loads and two
-/// permutes each, then both combinations as whole-register operations.
-/// Safety: AVX-512F; planes hold cin planes of hq x wq with rows + 3 <= hq, and v holds
-/// 16 x cin x len floats.
+/// [`transform_input`] 8 tiles at a time in AVX2 registers: per patch row, quads of four
+/// columns, tile k's and tile k + 4's in one register, transposed (within each 128-bit
+/// lane) into columns a = 0..3 of the 8 tiles; columns 4 and 5 come from the quads one
+/// tile on. A run whose quads reach past the plane's row is read through a zero-padded copy
+/// on the stack. Then the same combinations as the portable path.
+/// Safety: AVX2 and FMA; planes hold cin planes of hq x wq with plane_rows(rows) <= hq, and
+/// v holds 36 x cin x len floats.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn input_avx512(
+#[target_feature(enable = "avx2,fma")]
+unsafe fn input_avx2(
     planes: &[f32],
     b: &Band,
     tile_cols: usize,
-    t0: usize,
-    len: usize,
+    (t0, len, ld): (usize, usize, usize),
     v: &mut [f32],
 ) {
     use std::arch::x86_64::*;
     let (cin, wq, plane) = (b.cin, b.wq, b.hq * b.wq);
-    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    let add = |x: __m256, y: __m256| _mm256_add_ps(x, y);
+    let sub = |x: __m256, y: __m256| _mm256_sub_ps(x, y);
+    let fma = |k: f32, x: __m256, y: __m256| _mm256_fmadd_ps(_mm256_set1_ps(k), x, y);
     let vp = v.as_mut_ptr();
-    // A channel at a time, its runs in order: each plane row is read front to back (run by
-    // run with the channels inside, the loads jumped between planes and waited on memory).
+    let mut edge = [0f32; PATCH * RUN_COLS];
     for c in 0..cin {
         for (j, ty, tx, n) in runs(tile_cols, t0, len) {
-            let avail = readable(wq, tx, n);
-            let store = lanes(n);
-            let masks = [0usize, 16, 2, 18].map(|q| lanes(avail.saturating_sub(q)));
-            let at = planes.as_ptr().add(c * plane + 2 * ty * wq + 2 * tx);
-            // x[r] = [E, O, E1, O1] of row r: columns 2k, 2k + 1, 2k + 2, 2k + 3.
-            let mut x = [[_mm512_setzero_ps(); 4]; 4];
+            let at = planes.as_ptr().add(c * plane + TILE * (ty * wq + tx));
+            let (src, stride) = if wq - TILE * tx >= RUN_COLS {
+                (at, wq)
+            } else {
+                // Only the row's readable columns are read (zero past them).
+                let avail = readable(wq, tx, n);
+                for (r, row) in edge.chunks_exact_mut(RUN_COLS).enumerate() {
+                    std::ptr::copy_nonoverlapping(at.add(r * wq), row.as_mut_ptr(), avail);
+                    row[avail..].fill(0.0);
+                }
+                (edge.as_ptr(), RUN_COLS)
+            };
+            // x[r][a]: column a of patch row r, lane k = tile k.
+            let mut x = [[_mm256_setzero_ps(); PATCH]; PATCH];
             for (r, xr) in x.iter_mut().enumerate() {
-                // Masked-off lanes are not read: the loads stay inside the row's `avail` columns.
-                let row = at.add(r * wq);
-                let ld = |i: usize, q: usize| _mm512_maskz_loadu_ps(masks[i], row.wrapping_add(q));
-                let (a0, a1, a2, a3) = (ld(0, 0), ld(1, 16), ld(2, 2), ld(3, 18));
-                *xr = [
-                    _mm512_permutex2var_ps(a0, even, a1),
-                    _mm512_permutex2var_ps(a0, odd, a1),
-                    _mm512_permutex2var_ps(a2, even, a3),
-                    _mm512_permutex2var_ps(a2, odd, a3),
-                ];
+                let row = src.add(r * stride);
+                let pair = |k: usize| {
+                    _mm256_set_m128(
+                        _mm_loadu_ps(row.add(TILE * (k + 4))),
+                        _mm_loadu_ps(row.add(TILE * k)),
+                    )
+                };
+                let [a0, a1, a2, a3] = transpose4(pair(0), pair(1), pair(2), pair(3));
+                let [a4, a5, _, _] = transpose4(pair(1), pair(2), pair(3), pair(4));
+                *xr = [a0, a1, a2, a3, a4, a5];
             }
-            // t[i][a] = row i of B^T d at column a (a: E, O, E1, O1).
-            let t: [[__m512; 4]; 4] = [
-                std::array::from_fn(|a| _mm512_sub_ps(x[0][a], x[2][a])),
-                std::array::from_fn(|a| _mm512_add_ps(x[1][a], x[2][a])),
-                std::array::from_fn(|a| _mm512_sub_ps(x[2][a], x[1][a])),
-                std::array::from_fn(|a| _mm512_sub_ps(x[1][a], x[3][a])),
-            ];
-            for (i, ti) in t.iter().enumerate() {
-                let vals = [
-                    _mm512_sub_ps(ti[0], ti[2]),
-                    _mm512_add_ps(ti[1], ti[2]),
-                    _mm512_sub_ps(ti[2], ti[1]),
-                    _mm512_sub_ps(ti[1], ti[3]),
-                ];
+            let cols: [[__m256; PATCH]; PATCH] =
+                std::array::from_fn(|a| input_1d!(std::array::from_fn(|r| x[r][a]), add, sub, fma));
+            for i in 0..PATCH {
+                let vals = input_1d!(std::array::from_fn(|a| cols[a][i]), add, sub, fma);
                 for (jj, val) in vals.into_iter().enumerate() {
-                    _mm512_mask_storeu_ps(vp.add(((i * 4 + jj) * cin + c) * len + j), store, val);
+                    store_first8(vp.add(((i * PATCH + jj) * cin + c) * ld + j), n, val);
                 }
             }
         }
     }
 }
 
-/// The block's outputs from M (16 x rows_m x len) for output channels m0..m0 + rows_m:
-/// A^T m A with A^T = [[1, 1, 1, 0], [0, 1, -1, -1]] (rows, then columns), plus the bias,
-/// ReLU when asked; outputs past the band's rows or width (odd sizes) are not written. Both
-/// paths do the same operations in the same order.
+/// The 4x4 transpose within each 128-bit lane: lane half h of output q holds element q of
+/// lane half h of r0..r3.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn transpose4(
+    r0: std::arch::x86_64::__m256,
+    r1: std::arch::x86_64::__m256,
+    r2: std::arch::x86_64::__m256,
+    r3: std::arch::x86_64::__m256,
+) -> [std::arch::x86_64::__m256; 4] {
+    use std::arch::x86_64::*;
+    let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+    let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+    [
+        _mm256_shuffle_ps::<0x44>(t0, t2),
+        _mm256_shuffle_ps::<0xEE>(t0, t2),
+        _mm256_shuffle_ps::<0x44>(t1, t3),
+        _mm256_shuffle_ps::<0xEE>(t1, t3),
+    ]
+}
+
+/// The block's outputs from M (36 x rows_m x ld, its first len columns) for output channels
+/// m0..m0 + rows_m: A^T m A ([`output_1d`] down each column, then along each row), plus the
+/// bias, ReLU when asked; outputs past the band's rows or width are not written. Both paths
+/// do the same operations in the same order.
 #[allow(clippy::too_many_arguments)]
 fn transform_output(
     m: &[f32],
     b: &Band,
     tile_cols: usize,
-    t0: usize,
-    len: usize,
+    (t0, len, ld): (usize, usize, usize),
     (m0, rows_m): (usize, usize),
     bias: &[f32],
     relu: bool,
 ) {
     assert!(
-        m.len() == POINTS * rows_m * len && bias.len() == rows_m,
+        m.len() == POINTS * rows_m * ld && bias.len() == rows_m,
         "winograd: M has the wrong size"
     );
     output_on(
@@ -411,8 +476,7 @@ fn transform_output(
         m,
         b,
         tile_cols,
-        t0,
-        len,
+        (t0, len, ld),
         (m0, rows_m),
         bias,
         relu,
@@ -425,40 +489,31 @@ fn output_on(
     m: &[f32],
     b: &Band,
     tile_cols: usize,
-    t0: usize,
-    len: usize,
+    (t0, len, ld): (usize, usize, usize),
     (m0, rows_m): (usize, usize),
     bias: &[f32],
     relu: bool,
 ) {
     match isa {
-        // SAFETY: the CPU has the features (Isa::available), M's size was checked by the
+        // SAFETY: the CPU has AVX2 and FMA (Isa::available), M's size was checked by the
         // caller; the writes stay inside the band's rows and width of channels m0..m0 + rows_m
         // of dst (the caller's contract).
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { output_avx512(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu) },
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { output_avx2(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu) },
-        _ => portable_output(m, b, tile_cols, t0, len, (m0, rows_m), bias, relu),
+        Isa::Avx512 | Isa::Avx2 => unsafe {
+            output_avx2(m, b, tile_cols, (t0, len, ld), (m0, rows_m), bias, relu)
+        },
+        _ => portable_output(m, b, tile_cols, (t0, len, ld), (m0, rows_m), bias, relu),
     }
 }
 
-/// The 2x2 outputs of one tile from its 16 points, bias added, ReLU when asked.
+/// ReLU as max(y, 0): 0 for NaN and for -0, as AVX2's max(y, 0) gives.
 #[inline(always)]
-fn tile_output(mm: impl Fn(usize) -> f32, bv: f32, relu: bool) -> [[f32; 2]; 2] {
-    let s: [[f32; 4]; 2] = [
-        std::array::from_fn(|a| mm(a) + mm(4 + a) + mm(8 + a)),
-        std::array::from_fn(|a| mm(4 + a) - mm(8 + a) - mm(12 + a)),
-    ];
-    s.map(|r| {
-        let y = [r[0] + r[1] + r[2] + bv, r[1] - r[2] - r[3] + bv];
-        if relu {
-            // 0 for NaN and for -0, as the AVX-512 path's max(y, 0) gives.
-            y.map(|v| if v > 0.0 { v } else { 0.0 })
-        } else {
-            y
-        }
-    })
+fn relu_scalar(y: f32) -> f32 {
+    if y > 0.0 {
+        y
+    } else {
+        0.0
+    }
 }
 
 /// [`transform_output`] a tile at a time (CPUs without AVX2).
@@ -467,8 +522,7 @@ fn portable_output(
     m: &[f32],
     b: &Band,
     tile_cols: usize,
-    t0: usize,
-    len: usize,
+    (t0, len, ld): (usize, usize, usize),
     (m0, rows_m): (usize, usize),
     bias: &[f32],
     relu: bool,
@@ -476,15 +530,21 @@ fn portable_output(
     for (o, &bv) in bias.iter().enumerate() {
         for (j, ty, tx, n) in runs(tile_cols, t0, len) {
             for k in 0..n {
-                let y = tile_output(|p| m[(p * rows_m + o) * len + j + k], bv, relu);
-                for (dy, yr) in y.iter().enumerate() {
-                    let oy = 2 * ty + dy;
-                    let ox = 2 * (tx + k);
+                let mm = |i: usize, a: usize| m[((i * PATCH + a) * rows_m + o) * ld + j + k];
+                let cols: [[f32; TILE]; PATCH] = std::array::from_fn(|a| {
+                    output_1d!(std::array::from_fn(|i| mm(i, a)), add, sub, fma)
+                });
+                let ox = TILE * (tx + k);
+                for dy in 0..TILE {
+                    let oy = TILE * ty + dy;
                     if oy >= b.rows {
                         break;
                     }
+                    let y = output_1d!(std::array::from_fn(|a| cols[a][dy]), add, sub, fma);
                     let row = ((m0 + o) * b.dst_rows + b.row_off + oy) * b.wout;
-                    for (dx, &val) in yr.iter().enumerate().take(b.wout - ox) {
+                    for (dx, &val) in y.iter().enumerate().take(b.wout - ox) {
+                        let val = val + bv;
+                        let val = if relu { relu_scalar(val) } else { val };
                         // SAFETY: output (oy, ox + dx) of channel m0 + o lies inside dst (the
                         // caller's band); only this task writes this tile's outputs.
                         unsafe { *b.dst.get().add(row + ox + dx) = val };
@@ -495,139 +555,10 @@ fn portable_output(
     }
 }
 
-/// [`transform_output`] 16 tiles at a time: each output row's two columns per tile
-/// interleaved by two permutes into 32 consecutive outputs, stored masked to the width.
-/// Safety: AVX-512F; m holds 16 x rows_m x len floats, bias rows_m; dst as in [`Band`].
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn output_avx512(
-    m: &[f32],
-    b: &Band,
-    tile_cols: usize,
-    t0: usize,
-    len: usize,
-    (m0, rows_m): (usize, usize),
-    bias: &[f32],
-    relu: bool,
-) {
-    use std::arch::x86_64::*;
-    let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
-    let hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
-    let zero = _mm512_setzero_ps();
-    let mp = m.as_ptr();
-    // An output channel at a time, its runs in order (M and the output rows read and
-    // written front to back).
-    for (o, &bv) in bias.iter().enumerate() {
-        for (j, ty, tx, n) in runs(tile_cols, t0, len) {
-            let load = lanes(n);
-            let cols = (b.wout - 2 * tx).min(2 * n);
-            let (store_lo, store_hi) = (lanes(cols), lanes(cols.saturating_sub(16)));
-            let mm: [__m512; POINTS] = std::array::from_fn(|p| {
-                _mm512_maskz_loadu_ps(load, mp.add((p * rows_m + o) * len + j))
-            });
-            let s: [[__m512; 4]; 2] = [
-                std::array::from_fn(|a| _mm512_add_ps(_mm512_add_ps(mm[a], mm[4 + a]), mm[8 + a])),
-                std::array::from_fn(|a| {
-                    _mm512_sub_ps(_mm512_sub_ps(mm[4 + a], mm[8 + a]), mm[12 + a])
-                }),
-            ];
-            let bias_v = _mm512_set1_ps(bv);
-            for (dy, r) in s.iter().enumerate() {
-                let oy = 2 * ty + dy;
-                if oy >= b.rows {
-                    break;
-                }
-                let mut y0 = _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(r[0], r[1]), r[2]), bias_v);
-                let mut y1 = _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(r[1], r[2]), r[3]), bias_v);
-                if relu {
-                    // max(y, 0) gives +0 for NaN and -0 (the portable path likewise).
-                    (y0, y1) = (_mm512_max_ps(y0, zero), _mm512_max_ps(y1, zero));
-                }
-                let at = b
-                    .dst
-                    .get()
-                    .add(((m0 + o) * b.dst_rows + b.row_off + oy) * b.wout + 2 * tx);
-                _mm512_mask_storeu_ps(at, store_lo, _mm512_permutex2var_ps(y0, lo, y1));
-                _mm512_mask_storeu_ps(
-                    at.wrapping_add(16),
-                    store_hi,
-                    _mm512_permutex2var_ps(y0, hi, y1),
-                );
-            }
-        }
-    }
-}
-
-/// [`transform_input`] 8 tiles at a time in AVX2 registers: per row, the even and odd
-/// columns of 16 (from two loads, a shuffle and a lane permute each; partial ones at a
-/// row's end through the stack), at the run's start and two columns on, then the same
-/// combinations as the other paths.
-/// Safety: AVX2; as [`input_avx512`].
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn input_avx2(
-    planes: &[f32],
-    b: &Band,
-    tile_cols: usize,
-    t0: usize,
-    len: usize,
-    v: &mut [f32],
-) {
-    use std::arch::x86_64::*;
-    let (cin, wq, plane) = (b.cin, b.wq, b.hq * b.wq);
-    // Even and odd lanes of a:b (16 columns), each in column order.
-    let split = |a: __m256, b: __m256| {
-        let (e, o) = (
-            _mm256_shuffle_ps::<0x88>(a, b),
-            _mm256_shuffle_ps::<0xDD>(a, b),
-        );
-        (
-            _mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(e))),
-            _mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(o))),
-        )
-    };
-    let vp = v.as_mut_ptr();
-    for c in 0..cin {
-        for (j, ty, tx, n) in runs(tile_cols, t0, len) {
-            for k0 in (0..n).step_by(8) {
-                let n8 = 8.min(n - k0);
-                let avail = readable(wq, tx + k0, n8);
-                let at = planes.as_ptr().add(c * plane + 2 * ty * wq + 2 * (tx + k0));
-                let mut x = [[_mm256_setzero_ps(); 4]; 4];
-                for (r, xr) in x.iter_mut().enumerate() {
-                    // Only the row's `avail` columns are read (zero past them).
-                    let row = at.add(r * wq);
-                    let ld = |q: usize| load_first8(row.wrapping_add(q), avail.saturating_sub(q));
-                    let ((e, o), (e1, o1)) = (split(ld(0), ld(8)), split(ld(2), ld(10)));
-                    *xr = [e, o, e1, o1];
-                }
-                let t: [[__m256; 4]; 4] = [
-                    std::array::from_fn(|a| _mm256_sub_ps(x[0][a], x[2][a])),
-                    std::array::from_fn(|a| _mm256_add_ps(x[1][a], x[2][a])),
-                    std::array::from_fn(|a| _mm256_sub_ps(x[2][a], x[1][a])),
-                    std::array::from_fn(|a| _mm256_sub_ps(x[1][a], x[3][a])),
-                ];
-                for (i, ti) in t.iter().enumerate() {
-                    let vals = [
-                        _mm256_sub_ps(ti[0], ti[2]),
-                        _mm256_add_ps(ti[1], ti[2]),
-                        _mm256_sub_ps(ti[2], ti[1]),
-                        _mm256_sub_ps(ti[1], ti[3]),
-                    ];
-                    for (jj, val) in vals.into_iter().enumerate() {
-                        let d = vp.add(((i * 4 + jj) * cin + c) * len + j + k0);
-                        store_first8(d, n8, val);
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// [`transform_output`] 8 tiles at a time in AVX2 registers: each output row's two columns
-/// per tile interleaved (unpack, then a lane permute) into 16 consecutive outputs, stored
-/// up to the width. Safety: AVX2; as [`output_avx512`].
+/// [`transform_output`] 8 tiles at a time in AVX2 registers: each output row's four columns
+/// per tile transposed back (within each 128-bit lane) into quads, tile k's and tile k + 4's
+/// in one register, stored whole or, at a row's end, through the stack up to the width.
+/// Safety: AVX2 and FMA; m holds 36 x rows_m x len floats, bias rows_m; dst as in [`Band`].
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -635,58 +566,58 @@ unsafe fn output_avx2(
     m: &[f32],
     b: &Band,
     tile_cols: usize,
-    t0: usize,
-    len: usize,
+    (t0, len, ld): (usize, usize, usize),
     (m0, rows_m): (usize, usize),
     bias: &[f32],
     relu: bool,
 ) {
     use std::arch::x86_64::*;
+    let add = |x: __m256, y: __m256| _mm256_add_ps(x, y);
+    let sub = |x: __m256, y: __m256| _mm256_sub_ps(x, y);
+    let fma = |k: f32, x: __m256, y: __m256| _mm256_fmadd_ps(_mm256_set1_ps(k), x, y);
     let zero = _mm256_setzero_ps();
     let mp = m.as_ptr();
     for (o, &bv) in bias.iter().enumerate() {
+        let bias_v = _mm256_set1_ps(bv);
         for (j, ty, tx, n) in runs(tile_cols, t0, len) {
-            for k0 in (0..n).step_by(8) {
-                let n8 = 8.min(n - k0);
-                let cols = (b.wout - 2 * (tx + k0)).min(2 * n8);
-                let mm: [__m256; POINTS] = std::array::from_fn(|p| {
-                    load_first8(mp.add((p * rows_m + o) * len + j + k0), n8)
-                });
-                let s: [[__m256; 4]; 2] = [
-                    std::array::from_fn(|a| {
-                        _mm256_add_ps(_mm256_add_ps(mm[a], mm[4 + a]), mm[8 + a])
-                    }),
-                    std::array::from_fn(|a| {
-                        _mm256_sub_ps(_mm256_sub_ps(mm[4 + a], mm[8 + a]), mm[12 + a])
-                    }),
-                ];
-                let bias_v = _mm256_set1_ps(bv);
-                for (dy, r) in s.iter().enumerate() {
-                    let oy = 2 * ty + dy;
-                    if oy >= b.rows {
-                        break;
-                    }
-                    let mut y0 =
-                        _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(r[0], r[1]), r[2]), bias_v);
-                    let mut y1 =
-                        _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(r[1], r[2]), r[3]), bias_v);
+            let cols_out = (b.wout - TILE * tx).min(TILE * n);
+            let mm = |i: usize, a: usize| {
+                load_first8(mp.add(((i * PATCH + a) * rows_m + o) * ld + j), n)
+            };
+            let cols: [[__m256; TILE]; PATCH] = std::array::from_fn(|a| {
+                output_1d!(std::array::from_fn(|i| mm(i, a)), add, sub, fma)
+            });
+            for dy in 0..TILE {
+                let oy = TILE * ty + dy;
+                if oy >= b.rows {
+                    break;
+                }
+                let y = output_1d!(std::array::from_fn(|a| cols[a][dy]), add, sub, fma);
+                let y = y.map(|v| {
+                    let v = _mm256_add_ps(v, bias_v);
                     if relu {
-                        // max(y, 0) gives +0 for NaN and -0 (the portable path likewise).
-                        (y0, y1) = (_mm256_max_ps(y0, zero), _mm256_max_ps(y1, zero));
+                        _mm256_max_ps(v, zero)
+                    } else {
+                        v
                     }
-                    let (ul, uh) = (_mm256_unpacklo_ps(y0, y1), _mm256_unpackhi_ps(y0, y1));
-                    let at = b
-                        .dst
-                        .get()
-                        .add(((m0 + o) * b.dst_rows + b.row_off + oy) * b.wout + 2 * (tx + k0));
-                    let (lo, hi) = (
-                        _mm256_permute2f128_ps::<0x20>(ul, uh),
-                        _mm256_permute2f128_ps::<0x31>(ul, uh),
-                    );
-                    store_first8(at, cols, lo);
-                    if cols > 8 {
-                        store_first8(at.add(8), cols - 8, hi);
+                });
+                let quads = transpose4(y[0], y[1], y[2], y[3]);
+                let at = b
+                    .dst
+                    .get()
+                    .add(((m0 + o) * b.dst_rows + b.row_off + oy) * b.wout + TILE * tx);
+                let store = |dst: *mut f32| {
+                    for (k, q) in quads.iter().enumerate() {
+                        _mm_storeu_ps(dst.add(TILE * k), _mm256_castps256_ps128(*q));
+                        _mm_storeu_ps(dst.add(TILE * (k + 4)), _mm256_extractf128_ps::<1>(*q));
                     }
+                };
+                if cols_out == TILE * LANES {
+                    store(at);
+                } else {
+                    let mut row = [0f32; TILE * LANES];
+                    store(row.as_mut_ptr());
+                    std::ptr::copy_nonoverlapping(row.as_ptr(), at, cols_out);
                 }
             }
         }
@@ -699,9 +630,10 @@ mod tests {
     use crate::tests::values;
 
     /// Each vector path this CPU has against the portable transforms (the convolution
-    /// tests run whichever this CPU takes), bit for bit: runs of 1-16 tiles, odd widths (the
-    /// last tile's column past the row), blocks starting mid-row, output channel parts, with
-    /// and without ReLU.
+    /// tests run whichever this CPU takes), bit for bit: runs of 1-8 tiles, widths that are
+    /// not multiples of 4 (the last tile's columns past the row), runs at the plane's right
+    /// edge and inside it, blocks starting mid-row, output channel parts, with and without
+    /// ReLU.
     #[test]
     fn transform_paths_agree() {
         // (cin, rows, wout, t0, len, rows_m, m0)
@@ -711,21 +643,24 @@ mod tests {
             (1, 2, 1, 0, 1, 1, 0),
             (4, 8, 40, 17, 60, 3, 1),
             (2, 4, 15, 1, 20, 2, 0),
+            (2, 9, 70, 2, 80, 2, 0),
+            (1, 4, 34, 0, 9, 1, 0),
         ]
         .iter()
         .enumerate()
         {
-            let (hq, wq) = (rows + 3, wout + 2);
+            let (hq, wq) = (plane_rows(rows), wout + 2);
             let planes = values(cin * hq * wq, 10 + i as u64);
             let cout = m0 + rows_m;
-            let tile_cols = wout.div_ceil(2);
-            let len = len.min(rows.div_ceil(2) * tile_cols - t0);
-            let m = values(POINTS * rows_m * len, 20 + i as u64);
+            let tile_cols = wout.div_ceil(TILE);
+            let len = len.min(rows.div_ceil(TILE) * tile_cols - t0);
+            let ld = len.next_multiple_of(LANES);
+            let m = values(POINTS * rows_m * ld, 20 + i as u64);
             let bias = values(rows_m, 30 + i as u64);
             for relu in [false, true] {
                 let run = |isa: Isa| {
                     let mut out = vec![f32::NAN; cout * rows * wout];
-                    let mut v = vec![0f32; POINTS * cin * len];
+                    let mut v = vec![0f32; POINTS * cin * ld];
                     let b = Band {
                         cin,
                         hq,
@@ -736,8 +671,17 @@ mod tests {
                         dst_rows: rows,
                         row_off: 0,
                     };
-                    input_on(isa, &planes, &b, tile_cols, t0, len, &mut v);
-                    output_on(isa, &m, &b, tile_cols, t0, len, (m0, rows_m), &bias, relu);
+                    input_on(isa, &planes, &b, tile_cols, (t0, len, ld), &mut v);
+                    output_on(
+                        isa,
+                        &m,
+                        &b,
+                        tile_cols,
+                        (t0, len, ld),
+                        (m0, rows_m),
+                        &bias,
+                        relu,
+                    );
                     (v, out)
                 };
                 let (v0, out0) = run(Isa::Portable);
@@ -745,19 +689,45 @@ mod tests {
                 let written = out0.iter().filter(|v| !v.is_nan()).count();
                 let tiles: usize = (t0..t0 + len)
                     .map(|t| {
-                        (2.min(rows - 2 * (t / tile_cols))) * (2.min(wout - 2 * (t % tile_cols)))
+                        TILE.min(rows - TILE * (t / tile_cols))
+                            * TILE.min(wout - TILE * (t % tile_cols))
                     })
                     .sum();
                 assert_eq!(written, tiles * rows_m, "case {i}");
                 for isa in Isa::available() {
                     let (v1, out1) = run(isa);
-                    assert_eq!(v0, v1, "{isa:?} input transform, case {i}");
+                    let same_v = v0.iter().zip(&v1).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same_v, "{isa:?} input transform, case {i}");
                     let same = out0
                         .iter()
                         .zip(&out1)
                         .all(|(a, b)| a.to_bits() == b.to_bits());
                     assert!(same, "{isa:?} output transform, case {i}, relu {relu}");
                 }
+            }
+        }
+    }
+
+    /// One tile through the transforms and the pointwise product equals the 3x3
+    /// correlation of its 6x6 patch (the matrices are F(4x4, 3x3)'s), within f32 rounding.
+    #[test]
+    fn one_tile_is_the_correlation() {
+        let d = values(POINTS, 3);
+        let g = values(9, 4);
+        let u = WinogradWeights::new(&g, (1, 1, 3, 3)).into_values();
+        let v = tile_input(std::array::from_fn(|r| {
+            std::array::from_fn(|a| d[r * PATCH + a])
+        }));
+        let prod = |i: usize, a: usize| u[i * PATCH + a] * v[i][a];
+        let cols: [[f32; TILE]; PATCH] =
+            std::array::from_fn(|a| output_1d!(std::array::from_fn(|i| prod(i, a)), add, sub, fma));
+        for dy in 0..TILE {
+            let y = output_1d!(std::array::from_fn(|a| cols[a][dy]), add, sub, fma);
+            for (dx, &got) in y.iter().enumerate() {
+                let want: f32 = (0..9)
+                    .map(|t| g[t] * d[(dy + t / 3) * PATCH + dx + t % 3])
+                    .sum();
+                assert!((got - want).abs() <= 1e-5, "({dy}, {dx}): {got} vs {want}");
             }
         }
     }
