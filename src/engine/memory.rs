@@ -3,7 +3,8 @@
 //!
 //! The estimate adds the terms that dominate the engine's peak at padded size
 //! Hp x Wp (P pixels), each from the loaded config:
-//! - the process and the weights (a constant plus the stored bytes in f32);
+//! - the process and the weights (a constant plus the stored bytes in f32, and the
+//!   copies the convolutions keep in their kernels' layouts);
 //! - activations linear in P (feature maps, volumes, GRU states), with a
 //!   per-pixel cost proportional to the config's widths;
 //! - the correlation pyramids, (Hp/s) (Wp/s)^2 floats over their pooled
@@ -27,14 +28,14 @@ use anyhow::{bail, Result};
 /// constant sits between the two.
 const BASE_BYTES: f64 = 20e6;
 /// Measured bytes per byte of [`width_per_pixel`]'s count.
-const LINEAR_COEF: f64 = 0.216;
+const LINEAR_COEF: f64 = 0.124;
 /// Bytes held per byte of a stored stage-2 correlation pyramid (wide images compute
 /// it on the fly instead: model::lookup::CORR_STORE_BYTES).
-const CORR2_COPIES: f64 = 0.374;
+const CORR2_COPIES: f64 = 0.590;
 /// Bytes held per byte of the stage-1 correlation pyramid (1/8 scale, always stored).
 /// Fitted: larger than one copy, it also stands for stage 1's other costs that grow
 /// with P * Wp.
-const CORR1_COPIES: f64 = 2.272;
+const CORR1_COPIES: f64 = 4.205;
 /// Bytes held per byte of one block of attention scores (model::ops::attention).
 const ATTENTION_COPIES: f64 = 1.0;
 
@@ -44,10 +45,10 @@ const ATTENTION_COPIES: f64 = 1.0;
 /// [`COEFFICIENTS`] are fitted by examples/fit_memory.rs (relative least squares) on 9
 /// runs at 2 threads (2-core AMD EPYC, Zen 1): the built-in model at 320x240, 741x500,
 /// 1024x704, 1482x1000, 2000x1350 and 2964x1988, stereoflow-s (random weights) at 512x256,
-/// 960x540 and 1482x1000. Every estimate is within 0.79-1.28 of the measured peak: above
-/// 1.16 only at 320x240 (112 MB for 87 MB: the fixed part is the test profile's binary's),
-/// below 0.91 only at stereoflow-s's 512x256 (479 MB for 604 MB); 1.54 GB for the
-/// built-in's 1.49 GB at 2964x1988.
+/// 960x540 and 1482x1000. Every estimate is within 0.90-1.28 of the measured peak: above
+/// 1.13 only at 320x240 (128 MB for 100 MB: the fixed part is the test profile's binary's),
+/// below 0.92 at the built-in's 2000x1350 (688 MB for 761 MB) and stereoflow-s's 1482x1000
+/// (1561 MB for 1698 MB); 1.59 GB for the built-in's 1.50 GB at 2964x1988.
 pub fn estimate(cfg: &Config, weight_bytes: u64, padded: (usize, usize)) -> u64 {
     terms(cfg, weight_bytes, padded).total(COEFFICIENTS) as u64
 }

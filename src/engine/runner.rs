@@ -194,13 +194,21 @@ impl Engine {
                 (model, header)
             }
         };
-        // The engine holds every tensor in f32, whatever the file stores.
+        // The engine holds every tensor in f32, whatever the file stores, and each
+        // convolution's weights again in its kernel's layout (Winograd's: 4x the weights).
         let weight_bytes = header
             .tensors
             .values()
-            .filter_map(|(_, shape)| crate::io::limits::checked_product(shape))
-            .sum::<u64>()
-            * 4;
+            .filter_map(|(_, shape)| {
+                let prepared = match shape[..] {
+                    [cout, cin, kh, kw] => {
+                        crate::kernels::prepared_weight_bytes((cout, cin, kh, kw))
+                    }
+                    _ => 0,
+                };
+                Some(crate::io::limits::checked_product(shape)? * 4 + prepared)
+            })
+            .sum::<u64>();
         let noise = match noise {
             NoiseSource::Seed(s) => LoadedNoise::Seed(s),
             NoiseSource::File(path) => {
