@@ -1184,7 +1184,7 @@ fn conv_taps_io(
         band_rows
     };
     let hq = if winograd {
-        crate::winograd::plane_rows(band_rows).max(band_rows + reach + 1)
+        crate::winograd::plane_rows(band_rows)
     } else {
         band_rows + reach + 1
     };

@@ -516,6 +516,16 @@ fn relu_scalar(y: f32) -> f32 {
     }
 }
 
+/// The 4x4 outputs of one tile from its 36 points (`m[i][a]`: row i, column a), before
+/// the bias.
+#[inline(always)]
+fn tile_output(m: [[f32; PATCH]; PATCH]) -> [[f32; TILE]; TILE] {
+    let cols: [[f32; TILE]; PATCH] =
+        std::array::from_fn(|a| output_1d!(std::array::from_fn(|i| m[i][a]), add, sub, fma));
+    // cols[a][dy]: row dy of A^T m at column a.
+    std::array::from_fn(|dy| output_1d!(std::array::from_fn(|a| cols[a][dy]), add, sub, fma))
+}
+
 /// [`transform_output`] a tile at a time (CPUs without AVX2).
 #[allow(clippy::too_many_arguments)]
 fn portable_output(
@@ -530,17 +540,15 @@ fn portable_output(
     for (o, &bv) in bias.iter().enumerate() {
         for (j, ty, tx, n) in runs(tile_cols, t0, len) {
             for k in 0..n {
-                let mm = |i: usize, a: usize| m[((i * PATCH + a) * rows_m + o) * ld + j + k];
-                let cols: [[f32; TILE]; PATCH] = std::array::from_fn(|a| {
-                    output_1d!(std::array::from_fn(|i| mm(i, a)), add, sub, fma)
-                });
+                let y = tile_output(std::array::from_fn(|i| {
+                    std::array::from_fn(|a| m[((i * PATCH + a) * rows_m + o) * ld + j + k])
+                }));
                 let ox = TILE * (tx + k);
-                for dy in 0..TILE {
+                for (dy, y) in y.iter().enumerate() {
                     let oy = TILE * ty + dy;
                     if oy >= b.rows {
                         break;
                     }
-                    let y = output_1d!(std::array::from_fn(|a| cols[a][dy]), add, sub, fma);
                     let row = ((m0 + o) * b.dst_rows + b.row_off + oy) * b.wout;
                     for (dx, &val) in y.iter().enumerate().take(b.wout - ox) {
                         let val = val + bv;
@@ -718,11 +726,10 @@ mod tests {
         let v = tile_input(std::array::from_fn(|r| {
             std::array::from_fn(|a| d[r * PATCH + a])
         }));
-        let prod = |i: usize, a: usize| u[i * PATCH + a] * v[i][a];
-        let cols: [[f32; TILE]; PATCH] =
-            std::array::from_fn(|a| output_1d!(std::array::from_fn(|i| prod(i, a)), add, sub, fma));
-        for dy in 0..TILE {
-            let y = output_1d!(std::array::from_fn(|a| cols[a][dy]), add, sub, fma);
+        let y = tile_output(std::array::from_fn(|i| {
+            std::array::from_fn(|a| u[i * PATCH + a] * v[i][a])
+        }));
+        for (dy, y) in y.iter().enumerate() {
             for (dx, &got) in y.iter().enumerate() {
                 let want: f32 = (0..9)
                     .map(|t| g[t] * d[(dy + t / 3) * PATCH + dx + t % 3])
