@@ -185,15 +185,15 @@ enum ConvPath {
 }
 
 fn conv_path(cout: usize, cin: usize, (kh, kw): (usize, usize), stride: usize) -> ConvPath {
-    if cout < DIRECT_BELOW_COUT && cin * kh * kw <= DIRECT_MAX_INPUTS {
-        ConvPath::Direct
-    } else if cin < GATHER_BELOW_CIN {
-        ConvPath::Gathered
-    } else if (kh, kw, stride) == (3, 3, 1)
+    if (kh, kw, stride) == (3, 3, 1)
         && crate::winograd::worth_it(cin, cout)
         && WINOGRAD.load(Ordering::Relaxed)
     {
         ConvPath::Winograd
+    } else if cout < DIRECT_BELOW_COUT && cin * kh * kw <= DIRECT_MAX_INPUTS {
+        ConvPath::Direct
+    } else if cin < GATHER_BELOW_CIN {
+        ConvPath::Gathered
     } else {
         ConvPath::TapGemm
     }
@@ -2426,9 +2426,10 @@ pub(crate) mod tests {
         let mut seed = 1;
         // Several column blocks, on the gathered (few channels) and the per-tap path; small
         // maps with many output channels (split into 64-row parts and a remainder).
-        // Below 32 output channels the direct path (odd channel counts leave a partial block
-        // of 8, odd widths a partial strip of 16); 32 and more the gathered GEMM (few input
-        // channels), the per-tap GEMMs, or Winograd (3x3 stride 1, harmonic mean >= 36).
+        // Winograd for 3x3 stride 1 where the channels' harmonic mean is >= 20; else below 32
+        // output channels the direct path (odd channel counts leave a partial block of 8, odd
+        // widths a partial strip of 16); 32 and more the gathered GEMM (few input channels) or
+        // the per-tap GEMMs.
         let blocks = [
             (1, 4, 8, 70, 90, 3, 3, 1, 1),
             (2, 32, 16, 60, 80, 3, 3, 1, 2),
@@ -2447,7 +2448,7 @@ pub(crate) mod tests {
             (1, 64, 96, 17, 23, 1, 1, 0, 2),
             (1, 5, 7, 9, 8, 1, 1, 0, 3),
             (1, 3, 4, 1, 1, 1, 1, 0, 2),
-            // Winograd (harmonic mean of the channels >= 36), odd sizes.
+            // Winograd (harmonic mean of the channels >= 20), odd sizes.
             (1, 48, 64, 13, 17, 3, 3, 1, 1),
         ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&blocks) {
@@ -2624,7 +2625,7 @@ pub(crate) mod tests {
             (2, 16, 8, 30, 13, 1, 1, 0, 2),
             (1, 20, 40, 31, 13, 3, 3, 1, 2),
             (1, 5, 36, 29, 11, 3, 3, 1, 1),
-            // Winograd (3x3 stride 1, harmonic mean of the channels >= 36): bands of whole tiles.
+            // Winograd (3x3 stride 1, harmonic mean of the channels >= 20): bands of whole tiles.
             (1, 48, 50, 29, 13, 3, 3, 1, 1),
         ];
         for &(n, cin, cout, h, w, kh, kw, p, s) in CONV_CASES.iter().chain(&tall) {
@@ -2675,7 +2676,8 @@ pub(crate) mod tests {
 
     /// The convolution written over its own input gives the new-buffer result bit for bit:
     /// one band, bands of 1-3 rows (at least the padding: 1x1, 3x3, 5x5, 7x7 kernels), batch
-    /// of two, the direct path (few channels), the tap GEMMs (32 channels) and Winograd (40),
+    /// of two, the direct path (few channels), the tap GEMMs (32 channels, 5x5) and Winograd
+    /// (20 and 40),
     /// with and without ReLU; the public entry (conv2d_in_place) too, and a shape it cannot
     /// keep falls back.
     #[test]
@@ -2685,7 +2687,7 @@ pub(crate) mod tests {
         for &(n, c, h, w, k) in &[
             (1, 8, 9, 13, 3),
             (2, 20, 11, 7, 3),
-            (1, 32, 10, 9, 3),
+            (1, 32, 10, 9, 5),
             (1, 40, 10, 9, 3),
             (1, 16, 12, 10, 5),
             (2, 6, 13, 9, 7),
@@ -2891,15 +2893,22 @@ pub(crate) mod tests {
         assert_eq!(path(32, 112, 3, 1), ConvPath::Winograd);
         assert_eq!(
             path(31, 48, 3, 1),
-            ConvPath::Direct,
-            "direct before Winograd below 32 outputs"
+            ConvPath::Winograd,
+            "Winograd before the direct loops"
         );
+        assert_eq!(path(32, 32, 3, 1), ConvPath::Winograd);
+        assert_eq!(path(16, 48, 3, 1), ConvPath::Winograd, "harmonic mean 24");
         assert_eq!(
-            path(32, 32, 3, 1),
-            ConvPath::TapGemm,
-            "harmonic mean 32 < 36"
+            path(16, 16, 3, 1),
+            ConvPath::Direct,
+            "harmonic mean 16 < 20"
         );
-        assert_eq!(path(16, 16, 3, 1), ConvPath::Direct);
+        assert_eq!(path(16, 24, 3, 1), ConvPath::Direct, "harmonic mean 19.2");
+        assert_eq!(
+            path(32, 32, 5, 1),
+            ConvPath::TapGemm,
+            "32 x 25 > DIRECT_MAX_INPUTS"
+        );
         assert_eq!(
             path(8, 72, 3, 1),
             ConvPath::Direct,

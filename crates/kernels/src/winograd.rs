@@ -38,15 +38,16 @@ fn task_floats() -> usize {
     (super::fastmath::l2_cache_bytes() / std::mem::size_of::<f32>()).clamp(64 << 10, 512 << 10)
 }
 /// Whether a 3x3 stride-1 convolution of `cin` -> `cout` channels is worth the transforms
-/// (else the per-tap GEMMs or the direct loops): the GEMMs' work grows with cin x cout, the
+/// (else the direct loops or the per-tap GEMMs): the GEMMs' work grows with cin x cout, the
 /// transforms' with cin + cout, so the test is on their ratio, the channels' harmonic mean
-/// 2 cin cout / (cin + cout), at least 36. Measured with F(2x2, 3x3) (scratch timings, one
-/// Zen 3 core, 1 and 2 threads, medians of 11): faster at 48 -> 31 (128x192: 12.7 vs 19.2
-/// ms), 32 -> 48, 96 -> 32 (15.2 vs 22.0 ms), 112 -> 32 (3.6 vs 6.5 ms); a tie at 24 -> 24
-/// and 32 -> 32, slower at 16 -> 16 (those go to the direct loops, 32 -> 32 to the tap
-/// GEMMs). kernels::conv_path tries the direct loops first (48 -> 31 stays there).
+/// 2 cin cout / (cin + cout), at least 20. Measured against the other paths (scratch timings
+/// on the built-in model's shapes, one Zen 1 EPYC, 1 and 2 threads, medians of 6 taking
+/// turns): Winograd 0.54-0.70x at 32 -> 32 and 48 -> 31, 0.34-0.88x at 24 -> 24, 0.77-0.89x
+/// at 48 -> 16; mixed at 16 -> 16 (0.60-0.87x at 512x768, 1.10-1.15x at 128x192) and slower
+/// at 8 -> 16 (1.2-1.4x), which stay with the direct loops. kernels::conv_path tries this
+/// first.
 pub(super) fn worth_it(cin: usize, cout: usize) -> bool {
-    2 * cin * cout >= 36 * (cin + cout)
+    2 * cin * cout >= 20 * (cin + cout)
 }
 
 /// Plane rows a band of `rows` output rows reads: its whole tiles' patches.
