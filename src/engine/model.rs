@@ -196,17 +196,21 @@ impl StereoFlow {
             }
             None => None,
         };
+        // The feature network before the context network: whichever runs second holds the
+        // other's outputs through its full-resolution trunk, and the two 1/4-scale feature
+        // maps are half the size of the context's nine maps (at 2964x2000 the encoders'
+        // peak of live bytes went from 1399 to 1109 MB, the run's from 1501 to 1412 MB).
+        let (fmap_l, fmap_r) =
+            self.fnet
+                .forward(&lp, &rp, &self.norm, depth.as_ref().map(|d| &d.path1))?;
+        taps.put("fnet.fmap_l", &fmap_l);
+        taps.put("fnet.fmap_r", &fmap_r);
         let context = self.cnet.forward(&lp, &self.norm, depth.as_ref())?;
         for (i, s) in [4, 8, 16].iter().enumerate() {
             taps.put(&format!("cnet.net{s}"), &context.net[i]);
             taps.put(&format!("cnet.inp{s}"), &context.inp[i]);
             taps.put(&format!("cnet.feat{s}"), &context.feat[i]);
         }
-        let (fmap_l, fmap_r) =
-            self.fnet
-                .forward(&lp, &rp, &self.norm, depth.as_ref().map(|d| &d.path1))?;
-        taps.put("fnet.fmap_l", &fmap_l);
-        taps.put("fnet.fmap_r", &fmap_r);
         Ok(Features {
             left: lp,
             right: rp,
