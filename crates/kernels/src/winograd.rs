@@ -43,9 +43,9 @@ fn task_floats() -> usize {
 /// 2 cin cout / (cin + cout), at least 20. Measured against the other paths (scratch timings
 /// on the built-in model's shapes, one Zen 1 EPYC, 1 and 2 threads, medians of 6 taking
 /// turns): Winograd 0.54-0.70x at 32 -> 32 and 48 -> 31, 0.34-0.88x at 24 -> 24, 0.77-0.89x
-/// at 48 -> 16; mixed at 16 -> 16 (0.60-0.87x at 512x768, 1.10-1.15x at 128x192) and slower
-/// at 8 -> 16 (1.2-1.4x), which stay with the direct loops. kernels::conv_path tries this
-/// first.
+/// at 48 -> 16; at 16 -> 16 a tie once the layer's weights are cached (0.96-1.10x from
+/// 128x192 to 512x768) and slower at 8 -> 16 (1.2-1.4x), which stay with the direct loops.
+/// kernels::conv_path tries this first.
 pub(super) fn worth_it(cin: usize, cout: usize) -> bool {
     2 * cin * cout >= 20 * (cin + cout)
 }
